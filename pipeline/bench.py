@@ -1,0 +1,196 @@
+"""``rrte bench NAME --json``: measure a hot path side by side with the baseline a user would
+otherwise pick, in one run, and print one JSON object of measured figures.
+
+Benches: ``tracer`` (Numba RK4/DP45 vs scipy ``solve_ivp`` DOP853 on the seed's equations, and the
+exact invariant solver), ``extract``, ``infer`` (provided by their stages once built).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import platform
+import time
+from typing import Callable
+
+import numba
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.interpolate import CubicSpline
+
+from . import __version__, config, medium as md, scene as sc, tracer as tr
+from .errors import InputError, NotBuiltError
+
+DEFAULT_CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bouncing_330.yaml")
+
+
+def _best_time(fn: Callable[[], object], repeat: int = 5, min_time: float = 0.2) -> float:
+    """Smallest wall time of one call, over ``repeat`` rounds of enough calls to last min_time."""
+    fn()
+    t0 = time.perf_counter()
+    fn()
+    once = max(time.perf_counter() - t0, 1e-7)
+    number = max(1, int(min_time / once))
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / number)
+    return best
+
+
+def _sucrose_liquid(cfg: dict) -> tuple[md.Medium, CubicSpline]:
+    from . import diffusion
+
+    H = cfg["tank"]["liquid_height"]
+    z = np.linspace(0.0, H, cfg["medium"]["grid_nodes"])
+    n = diffusion.index_profile(z, cfg["medium"], H)
+    return md.stratified(z, n, clamped=True), CubicSpline(z, n, bc_type="clamped")
+
+
+def _scipy_ray(spline: CubicSpline, x0, d0, length, rtol):
+    """What a user would write: the seed's omega form with NumPy/SciPy, solved by DOP853."""
+    dspline = spline.derivative()
+
+    def rhs(s, y):
+        n = spline(y[2])
+        g = np.array([0.0, 0.0, dspline(y[2])])
+        w = y[3:]
+        return np.concatenate([w, (g - w.dot(g) * w) / n])
+
+    sol = solve_ivp(rhs, (0.0, length), np.r_[x0, d0], method="DOP853", rtol=rtol, atol=rtol * 1e-2)
+    return sol.y[:3, -1]
+
+
+def bench_tracer(config_path: str = DEFAULT_CONFIG, target_error: float = 1e-9) -> dict:
+    """Figures of the curved-ray tracer on the analytic sucrose profile of the default config."""
+    cfg = config.load(config_path)
+    liquid, spline = _sucrose_liquid(cfg)
+    out: dict = {"config": os.path.basename(config_path), "target_error_m": target_error}
+
+    # 1. raw RK4 throughput through the whole tank (interfaces included), one core, then all cores
+    scene = sc.tank_scene(cfg, liquid=liquid)
+    zs = np.linspace(0.02, 0.045, 64)
+    org = np.array([[-0.05, 0.05, z] for z in zs])
+    st = tr.TraceSettings(method="rk4", step=1e-4, max_length=1.0)
+    tr.trace_many(scene, org[:2], [1.0, 0.0, 0.0], st)  # compile
+    threads = numba.get_num_threads()
+    for label, nthreads in (("1core", 1), ("all_cores", threads)):
+        numba.set_num_threads(nthreads)
+        t0 = time.perf_counter()
+        res = tr.trace_many(scene, org, [1.0, 0.0, 0.0], st)
+        dt = time.perf_counter() - t0
+        out[f"rk4_steps_per_s_{label}"] = float(res["steps"].sum() / dt)
+    numba.set_num_threads(threads)
+    out["threads"] = threads
+
+    # 2. same ray, same final-position error: ours vs solve_ivp(DOP853) on the seed's equations
+    ray_scene = sc.single_medium_scene(liquid, 2.0)
+    x0 = np.array([0.0, 0.05, 0.045])
+    el = np.deg2rad(2.0)
+    d0 = np.array([np.cos(el), 0.0, np.sin(el)])
+    L = 0.15
+    exact = tr.trace(ray_scene, x0, d0, tr.TraceSettings(max_length=L, rtol=1e-14, atol=1e-16)).points[-1]
+
+    def ours(method, tol):
+        kw = dict(step=tol) if method == "rk4" else dict(rtol=tol, atol=tol * 1e-2, step=1e-3)
+        s = tr.TraceSettings(method=method, max_length=L, max_points=2, **kw)
+        opts = s.options(False)
+        boxes, bm, kinds, pars, tab, off, sigt = ray_scene.packed()
+        buf = [np.empty((1, 3)), np.empty((1, 3))] + [np.empty(1) for _ in range(5)]
+        ev = np.zeros((4, tr.EV_FIELDS))
+        rng = np.zeros(1, np.uint64)
+
+        def run():
+            tr.trace_one(x0, d0, 0, 1.0, 0.0, 0.0, 0.0, boxes, bm, kinds, pars, tab, off, sigt, opts,
+                         rng, *buf, ev)
+            return buf[0][0].copy()
+        return run
+
+    def loosest(make, tols):
+        for tol in tols:  # from loose to tight: the first that meets the target
+            f = make(tol)
+            err = float(np.linalg.norm(f() - exact))
+            if err <= target_error:
+                return f, tol, err
+        raise RuntimeError("no tolerance reached the target error")
+
+    tols = [10.0 ** (-k / 2) for k in range(8, 29)]
+    f_dp, tol_dp, err_dp = loosest(lambda t: ours("dp45", t), tols)
+    f_rk, h_rk, err_rk = loosest(lambda h: ours("rk4", h), [1e-2 / 2 ** k for k in range(14)])
+    f_sp, tol_sp, err_sp = loosest(lambda t: (lambda: _scipy_ray(spline, x0, d0, L, t)), tols)
+    t_dp, t_rk = _best_time(f_dp), _best_time(f_rk)
+    t_sp = _best_time(f_sp, repeat=3)
+    out.update(
+        ray_length_m=L,
+        seconds_dp45=t_dp, dp45_rtol=tol_dp, dp45_error_m=err_dp,
+        seconds_rk4=t_rk, rk4_step=h_rk, rk4_error_m=err_rk,
+        seconds_solve_ivp_dop853=t_sp, solve_ivp_rtol=tol_sp, solve_ivp_error_m=err_sp,
+        ratio_vs_solve_ivp=t_sp / min(t_dp, t_rk),
+        ratio_dp45_vs_solve_ivp=t_sp / t_dp,
+        ratio_rk4_vs_solve_ivp=t_sp / t_rk,
+    )
+
+    # 3. the exact invariant solver on the same ray
+    try:
+        from . import stratified
+        inv = stratified.bench_ray(ray_scene, x0, d0, L)
+        out["seconds_invariant"] = inv["seconds"]
+        out["invariant_error_m"] = float(np.linalg.norm(inv["end"] - exact))
+        out["invariant_ratio_vs_solve_ivp"] = t_sp / inv["seconds"]
+    except (ImportError, AttributeError) as exc:
+        out["invariant_ratio_vs_solve_ivp"] = None
+        out["invariant_note"] = f"invariant solver not available: {exc}"
+
+    # 4. accuracy on a closed-form medium (n0 sech(alpha z), 0.5 m of path, tightest setting)
+    n0, alpha, th = 1.45, 20.0, 0.3
+    S = sc.single_medium_scene(md.sech(n0, alpha), 2.0)
+    beta = n0 * np.cos(th)
+    k = np.sqrt(n0**2 - beta**2) / beta
+
+    def sech_err(settings):
+        p = tr.trace(S, np.zeros(3), [np.cos(th), 0, np.sin(th)], settings)
+        t = p.t[-1]
+        ex = np.array([beta * t, 0.0, np.arcsinh(k * np.sin(alpha * beta * t)) / alpha])
+        return float(np.linalg.norm(p.points[-1] - ex))
+
+    out["final_position_error_m"] = sech_err(tr.TraceSettings(max_length=0.5, rtol=1e-14, atol=1e-16))
+    hs = np.array([4e-3, 2e-3, 1e-3, 5e-4])
+    errs = [sech_err(tr.TraceSettings(method="rk4", step=h, max_length=0.5)) for h in hs]
+    out["convergence_order"] = float(np.polyfit(np.log(hs), np.log(errs), 1)[0])
+    out["convergence_errors_m"] = errs
+    return out
+
+
+BENCHES: dict[str, tuple[str, str]] = {
+    "tracer": ("pipeline.bench", "bench_tracer"),
+    "extract": ("pipeline.centerline", "bench_extract"),
+    "infer": ("pipeline.sample", "bench_infer"),
+    "render": ("pipeline.render", "bench_render"),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("name", choices=sorted(BENCHES), help="which hot path to measure")
+    parser.add_argument("--json", action="store_true", help="print one JSON object (the default output)")
+    parser.add_argument("-o", "--output", help="also write the JSON here")
+
+
+def command(args: argparse.Namespace) -> int:
+    module, func = BENCHES[args.name]
+    try:
+        fn = getattr(importlib.import_module(module), func)
+    except (ModuleNotFoundError, AttributeError):
+        raise NotBuiltError(f"bench {args.name}: its stage is not built yet.") from None
+    res = fn()
+    res = {"bench": args.name, "rrte": __version__, "machine": platform.machine(),
+           "cpus": os.cpu_count(), **res}
+    text = json.dumps(res, indent=None if args.json else 1, default=float)
+    print(text)
+    if args.output:
+        from .atomic import write_text
+        write_text(args.output, text + "\n")
+    return 0

@@ -1,0 +1,254 @@
+"""Load, validate and complete a scene/experiment config.
+
+One JSON Schema (``configs/schema.json``) is the single source of truth; the Snakefile validates
+against the same file through ``snakemake.utils.validate``. Every problem becomes an
+:class:`~pipeline.errors.InputError` whose message is one sentence naming the file, the line, the
+key path and the allowed values.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import re
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import yaml
+
+from .errors import InputError
+
+SCHEMA_PATH = Path(__file__).resolve().parent.parent / "configs" / "schema.json"
+
+
+class _Loader(yaml.SafeLoader):
+    """YAML 1.1 reads ``4.6e-10`` (no dot) as a string; SI configs are full of such numbers."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:\d+\.?\d*|\.\d+)[eE][-+]?\d+$"),
+    list("-+0123456789."),
+)
+
+
+@lru_cache(maxsize=1)
+def schema() -> dict:
+    """The config JSON Schema as a dict."""
+    return json.loads(SCHEMA_PATH.read_text())
+
+
+def _line_of(root: yaml.Node | None, path: list) -> int | None:
+    """1-based line of the YAML node at ``path`` (or of its deepest existing parent)."""
+    node, line = root, None
+    if node is not None:
+        line = node.start_mark.line + 1
+    for key in path:
+        if isinstance(node, yaml.MappingNode):
+            for k, v in node.value:
+                if k.value == key:
+                    node, line = v, k.start_mark.line + 1
+                    break
+            else:
+                return line
+        elif isinstance(node, yaml.SequenceNode) and isinstance(key, int) and key < len(node.value):
+            node = node.value[key]
+            line = node.start_mark.line + 1
+        else:
+            return line
+    return line
+
+
+def _subschema(path: list) -> dict:
+    node = schema()
+    for key in path:
+        if isinstance(key, int):
+            node = node.get("items", {})
+        else:
+            node = node.get("properties", {}).get(key, {})
+    return node
+
+
+def _keypath(path: list) -> str:
+    out = ""
+    for key in path:
+        out += f"[{key}]" if isinstance(key, int) else (f".{key}" if out else str(key))
+    return out or "(top level)"
+
+
+def _describe(err: jsonschema.ValidationError) -> tuple[list, str]:
+    """Turn one jsonschema error into (key path, reason)."""
+    path = list(err.absolute_path)
+    sub = err.schema
+    unit = ""
+    desc = _subschema(path).get("description", "")
+    if "," in desc and desc.rsplit(",", 1)[1].strip() in {"m", "s", "m^2/s", "1/m", "W", "rad"}:
+        unit = " " + desc.rsplit(",", 1)[1].strip()
+    v = err.validator
+    if v == "additionalProperties":
+        allowed = sorted(sub.get("properties", {}))
+        extra = sorted(set(err.instance) - set(allowed))
+        where = _keypath(path)
+        return path + [extra[0]], (
+            f"unknown key '{extra[0]}' in {where}; allowed keys are {', '.join(allowed)}"
+        )
+    if v == "required":
+        missing = err.message.split("'")[1]
+        return path, f"missing required key '{missing}' in {_keypath(path)}"
+    if v in {"minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum"}:
+        lo = sub.get("minimum", sub.get("exclusiveMinimum"))
+        hi = sub.get("maximum", sub.get("exclusiveMaximum"))
+        lb = "(" if "exclusiveMinimum" in sub else "["
+        rb = ")" if "exclusiveMaximum" in sub else "]"
+        rng = f"{lb}{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}{rb}"
+        return path, f"{_keypath(path)} = {err.instance!r} is out of range; allowed {rng}{unit}"
+    if v == "type":
+        return path, f"{_keypath(path)} = {err.instance!r} must be of type {sub['type']}"
+    if v == "enum":
+        return path, f"{_keypath(path)} = {err.instance!r} must be one of {', '.join(map(str, sub['enum']))}"
+    if v in {"minItems", "maxItems"}:
+        return path, f"{_keypath(path)} must be a list of {sub.get('minItems')} numbers"
+    if v == "pattern":
+        return path, f"{_keypath(path)} = {err.instance!r} may use only letters, digits, '_', '.', '-'"
+    return path, f"{_keypath(path)}: {err.message}"
+
+
+def _fill_defaults(cfg: dict, sch: dict) -> None:
+    for key, sub in sch.get("properties", {}).items():
+        if key not in cfg and "default" in sub:
+            cfg[key] = copy.deepcopy(sub["default"])
+        if isinstance(cfg.get(key), dict) and sub.get("type") == "object":
+            _fill_defaults(cfg[key], sub)
+        elif key not in cfg and sub.get("type") == "object" and not sub.get("required"):
+            cfg[key] = {}
+            _fill_defaults(cfg[key], sub)
+
+
+def validate(cfg: Any, source: str = "<config>", root: yaml.Node | None = None) -> dict:
+    """Validate ``cfg`` against the schema and the physical checks; return it with defaults filled.
+
+    Raises
+    ------
+    InputError
+        With one sentence: ``"<file>:<line>: <key path> ... allowed ..."``.
+    """
+    if not isinstance(cfg, dict):
+        raise InputError(f"{source}: a config must be a YAML mapping of keys to values, got {type(cfg).__name__}.")
+    validator = jsonschema.Draft202012Validator(schema())
+    errors = sorted(validator.iter_errors(cfg), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
+    if errors:
+        path, reason = _describe(errors[0])
+        line = _line_of(root, path)
+        where = f"{source}:{line}" if line else source
+        raise InputError(f"{where}: {reason}.")
+    cfg = copy.deepcopy(cfg)
+    _fill_defaults(cfg, schema())
+    _physical_checks(cfg, source, root)
+    return cfg
+
+
+def _fail(source: str, root: yaml.Node | None, path: list, reason: str) -> None:
+    line = _line_of(root, path)
+    where = f"{source}:{line}" if line else source
+    raise InputError(f"{where}: {reason}.")
+
+
+def _physical_checks(cfg: dict, source: str, root: yaml.Node | None) -> None:
+    tank, med, laser = cfg["tank"], cfg["medium"], cfg["laser"]
+    if tank["liquid_height"] > tank["inner_height"]:
+        _fail(source, root, ["tank", "liquid_height"],
+              f"tank.liquid_height = {tank['liquid_height']} m is above the tank wall (tank.inner_height = {tank['inner_height']} m)")
+    if med["model"] in {"series", "erf", "fick"}:
+        if med["h0"] > tank["liquid_height"]:
+            _fail(source, root, ["medium", "h0"],
+                  f"medium.h0 = {med['h0']} m is above the liquid surface (tank.liquid_height = {tank['liquid_height']} m)")
+        if med["w_top"] > med["w_bottom"]:
+            _fail(source, root, ["medium", "w_top"],
+                  f"medium.w_top = {med['w_top']} is denser than medium.w_bottom = {med['w_bottom']}; a heavy layer on top is not a stable stratification")
+    if med["model"] in {"linear_n2", "sech"}:
+        z = np.linspace(0.0, tank["liquid_height"], 65)
+        if med["model"] == "linear_n2":
+            n2 = med["n0"] ** 2 + med["n_slope"] * z
+        else:
+            n2 = (med["n0"] / np.cosh(med["alpha"] * (z - med["z_center"]))) ** 2
+        if np.any(n2 < 1.0):
+            _fail(source, root, ["medium", "n_slope" if med["model"] == "linear_n2" else "alpha"],
+                  f"medium.{med['model']} gives n < 1 inside the liquid (min n = {math.sqrt(max(n2.min(), 0)):.4f}); allowed n >= 1")
+    d = np.asarray(laser["direction"], float)
+    if not np.all(np.isfinite(d)) or np.linalg.norm(d) == 0:
+        _fail(source, root, ["laser", "direction"], "laser.direction must be a non-zero vector")
+    p = np.asarray(laser["position"], float)
+    if not _beam_enters_liquid(p, d / np.linalg.norm(d), tank):
+        _fail(source, root, ["laser", "position"],
+              f"the laser at {list(p)} pointing along {list(d)} never enters the liquid "
+              f"(0 < x < {tank['inner_length']}, 0 < y < {tank['inner_width']}, 0 < z < {tank['liquid_height']} m)")
+    tw, tb = tank["wall_thickness"], tank["bottom_thickness"]
+    inside_outer = (-tw < p[0] < tank["inner_length"] + tw and -tw < p[1] < tank["inner_width"] + tw
+                    and -tb < p[2] < tank["inner_height"])
+    if inside_outer:
+        _fail(source, root, ["laser", "position"],
+              f"laser.position = {list(p)} is inside the tank; the laser must sit outside the glass")
+    tr = cfg["tracer"]
+    if tr["max_length"] / tr["step"] > 5e8 and tr["method"] == "rk4":
+        _fail(source, root, ["tracer", "step"],
+              f"tracer.step = {tr['step']} m would need more than 5e8 RK4 steps for tracer.max_length = {tr['max_length']} m")
+
+
+def _beam_enters_liquid(p: np.ndarray, d: np.ndarray, tank: dict) -> bool:
+    """Does the straight line from ``p`` along ``d`` cross the liquid box (ignoring refraction)?"""
+    lo = np.array([0.0, 0.0, 0.0])
+    hi = np.array([tank["inner_length"], tank["inner_width"], tank["liquid_height"]])
+    t0, t1 = 0.0, np.inf
+    for i in range(3):
+        if abs(d[i]) < 1e-300:
+            if not lo[i] < p[i] < hi[i]:
+                return False
+            continue
+        a, b = (lo[i] - p[i]) / d[i], (hi[i] - p[i]) / d[i]
+        t0, t1 = max(t0, min(a, b)), min(t1, max(a, b))
+    return t1 > t0
+
+
+def read_yaml(path: str | Path) -> tuple[Any, yaml.Node | None]:
+    """Parse a YAML file (numbers like ``4.6e-10`` read as floats); return (data, node tree).
+
+    Raises
+    ------
+    InputError
+        If the file is missing, unreadable or not well-formed YAML (naming the line).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: config file not found.") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read config ({exc.__class__.__name__}).") from None
+    try:
+        return yaml.load(text, Loader=_Loader), yaml.compose(text, Loader=_Loader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark else str(path)
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise InputError(f"{where}: malformed YAML ({problem}).") from None
+
+
+def load(path: str | Path) -> dict:
+    """Read a YAML config file, validate it and fill defaults.
+
+    Parameters
+    ----------
+    path : str or Path
+        The YAML file.
+
+    Returns
+    -------
+    dict
+        The validated config with every default made explicit.
+    """
+    data, root = read_yaml(path)
+    return validate(data, str(path), root)
