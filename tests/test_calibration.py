@@ -1,0 +1,93 @@
+"""ChArUco calibration and marker pose on synthetic views rendered through a known lens."""
+
+import numpy as np
+import pytest
+
+from pipeline.calibration import (BOARD_DEFAULTS, calibrate, calibrate_files, make_board, markers_from_config,
+                                  pose_from_markers)
+from pipeline.camera import look_at, read_camera_yaml
+from pipeline.errors import InputError
+from synth_images import charuco_views, marker_corners_world, marker_plane_scene
+
+K_TRUE = np.array([[1400.0, 0.0, 805.3], [0.0, 1395.0, 497.1], [0.0, 0.0, 1.0]])
+DIST_TRUE = np.array([-0.12, 0.05, 0.0, 0.0, 0.0])
+SIZE = (1600, 1000)
+
+
+@pytest.fixture(scope="module")
+def views():
+    board = make_board(BOARD_DEFAULTS)
+    ims, poses = charuco_views(board, K_TRUE, DIST_TRUE, SIZE, n_views=10, seed=1)
+    return ims, poses
+
+
+def test_calibration_recovers_intrinsics(views):
+    ims, _ = views
+    cam, rms, per_view = calibrate(ims, BOARD_DEFAULTS)
+    # acceptance (issue 4): fx, fy within 0.5 %, k1 within 0.01
+    assert abs(cam.K[0, 0] / K_TRUE[0, 0] - 1) < 0.005
+    assert abs(cam.K[1, 1] / K_TRUE[1, 1] - 1) < 0.005
+    assert abs(cam.dist[0] - DIST_TRUE[0]) < 0.01
+    # corners are found to a fraction of a pixel on these anti-aliased, lightly blurred views
+    assert rms < 0.5 and len(per_view) == len(ims) and max(per_view) < 0.5
+    assert (cam.width, cam.height) == SIZE
+
+
+def test_calibration_refusals(views, tmp_path):
+    ims, _ = views
+    with pytest.raises(InputError, match="at least 4 usable views"):
+        calibrate(ims[:3], BOARD_DEFAULTS)
+    with pytest.raises(InputError, match="exceeds calibration.max_rms_px"):
+        calibrate(ims, BOARD_DEFAULTS, {"max_rms_px": 0.01})
+    small = [im[:900, :1500] for im in ims[:1]]
+    with pytest.raises(InputError, match="1500x900"):
+        calibrate(list(ims[:5]) + small, BOARD_DEFAULTS)
+    blank = [np.full((1000, 1600), 128, np.uint8)] * 5
+    with pytest.raises(InputError, match="only 0 of 5"):
+        calibrate(blank, BOARD_DEFAULTS)
+
+
+def test_calibrate_files_writes_yaml_or_nothing(views, tmp_path):
+    import cv2
+    ims, _ = views
+    paths = []
+    for i, im in enumerate(ims[:6]):
+        p = tmp_path / f"v{i}.png"
+        cv2.imwrite(str(p), im)
+        paths.append(p)
+    out = tmp_path / "camera.yaml"
+    cam, rms, _ = calibrate_files(paths, {"board": BOARD_DEFAULTS}, out)
+    back, info = read_camera_yaml(out)
+    np.testing.assert_allclose(back.K, cam.K)
+    assert info["rms"] == pytest.approx(rms)
+    bad_out = tmp_path / "bad.yaml"
+    with pytest.raises(InputError):
+        calibrate_files(paths[:2], {"board": BOARD_DEFAULTS}, bad_out)
+    assert not bad_out.exists()
+
+
+MARKERS = [{"id": i, "center": [x, -0.005, z], "size": 0.025}
+           for i, (x, z) in enumerate([(0.03, 0.12), (0.37, 0.12), (0.37, 0.0), (0.03, 0.0)])]
+
+
+def test_pose_from_four_markers():
+    cam = look_at([0.2, -0.5, 0.06], [0.2, 0.0, 0.05], fx=1400.0, fy=1395.0, cx=805.3, cy=497.1, dist=DIST_TRUE)
+    img = marker_plane_scene(cam, MARKERS, plane_y=-0.005)
+    items = markers_from_config({"items": MARKERS})
+    np.testing.assert_allclose(items[0]["corners_world"], marker_corners_world(MARKERS[0]["center"], 0.025))
+    rvec, tvec, rms = pose_from_markers(img, cam, items)
+    # acceptance: the markers are put back within 0.3 px
+    assert rms < 0.3
+    solved = cam.with_pose(rvec, tvec)
+    allc = np.vstack([m["corners_world"] for m in items])
+    assert np.abs(solved.project(allc) - cam.project(allc)).max() < 0.3
+    # corner noise of ~0.1 px over a 0.34 m baseline seen from 0.5 m: centre to about a millimetre
+    assert np.linalg.norm(solved.center - cam.center) < 2e-3
+
+
+def test_markers_not_found():
+    cam = look_at([0.2, -0.5, 0.06], [0.2, 0.0, 0.05], fx=1400.0)
+    with pytest.raises(InputError, match="none of the configured ArUco markers"):
+        pose_from_markers(np.full((1000, 1600), 200, np.uint8), cam, markers_from_config({"items": MARKERS}))
+    with pytest.raises(InputError, match="at least one marker"):
+        markers_from_config({"items": []})
