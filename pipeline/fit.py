@@ -1,0 +1,746 @@
+"""Maximum a posteriori fit with NLopt, and the ``rrte fit`` command (issue 5).
+
+Strategy (REFERENCES.md 5, [NLopt]): every free parameter is mapped onto [0, 1] (log-scaled ones
+in ``ln x``), a derivative-free global stage (DIRECT-L by default; CRS2-LM or MLSL-LDS) explores
+the unit cube, then a local polish (BOBYQA by default, or Subplex) runs from the global optimum and
+from ``n_starts - 1`` further starting points drawn from the prior; the best polish wins. A fit is
+*converged* only when the winning polish stopped on its own tolerance (not on ``maxeval``), with a
+finite objective. A non-converged fit reports ``estimates: null`` and the reason; its last point
+is kept under ``last_point`` for diagnosis only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import jsonschema
+import nlopt
+import numpy as np
+import yaml
+
+from .atomic import atomic_path, check_writable
+from .errors import InputError, NotBuiltError
+from .likelihood import CORRELATION, NOISE, CenterlineData, Likelihood, LogPosterior
+from .priors import PARAMETER_SCHEMA, ParameterSet
+
+#: a local polish is restarted from its result at most this often, while it gains more than
+#: _POLISH_GAIN in log posterior (a hundredth of the 0.5 that one standard deviation is worth)
+_POLISH_ROUNDS = 6
+_POLISH_GAIN = 5e-3
+GLOBAL_ALGS = ("GN_DIRECT_L", "GN_CRS2_LM", "G_MLSL_LDS")
+LOCAL_ALGS = ("LN_BOBYQA", "LN_SBPLX")
+#: NLopt result codes that mean "stopped because the tolerance was met".
+TOLERANCE_CODES = {nlopt.SUCCESS: "SUCCESS", nlopt.FTOL_REACHED: "FTOL_REACHED",
+                   nlopt.XTOL_REACHED: "XTOL_REACHED", nlopt.STOPVAL_REACHED: "STOPVAL_REACHED"}
+RESULT_NAMES = {**TOLERANCE_CODES, nlopt.MAXEVAL_REACHED: "MAXEVAL_REACHED", nlopt.MAXTIME_REACHED: "MAXTIME_REACHED",
+                nlopt.FAILURE: "FAILURE", nlopt.INVALID_ARGS: "INVALID_ARGS", nlopt.OUT_OF_MEMORY: "OUT_OF_MEMORY",
+                nlopt.ROUNDOFF_LIMITED: "ROUNDOFF_LIMITED", nlopt.FORCED_STOP: "FORCED_STOP"}
+
+#: Centerline CSV columns the extraction stage writes (DESIGN.md, "Contracts between stages").
+CSV_COLUMNS = ("s_px", "x_px", "y_px", "x_undist_px", "y_undist_px", "sx_px", "sy_px", "width_px", "intensity", "flags")
+
+#: JSON Schema of the config's ``fit`` section (for the lead to merge into configs/schema.json).
+FIT_SCHEMA: dict = {
+    "type": "object",
+    "additionalProperties": False,
+    "required": ["parameters"],
+    "properties": {
+        "parameters": {"type": "object", "minProperties": 1, "additionalProperties": PARAMETER_SCHEMA},
+        "likelihood": {
+            "type": "object", "additionalProperties": False,
+            "properties": {
+                "noise": {"enum": list(NOISE), "default": "gaussian"},
+                "nu": {"type": "number", "exclusiveMinimum": 0, "default": 4.0},
+                "correlation": {"enum": list(CORRELATION), "default": "ar1"},
+                "corr_length_px": {"type": ["number", "null"], "minimum": 0, "default": None},
+                "window_back_px": {"type": "number", "exclusiveMinimum": 0, "default": 20.0},
+                "window_factor": {"type": "number", "minimum": 1, "default": 1.5},
+                "window_fwd_px": {"type": "number", "exclusiveMinimum": 0, "default": 20.0},
+                "first_window": {"type": "number", "exclusiveMinimum": 0, "maximum": 1, "default": 0.25},
+                "coordinates": {"enum": ["seen", "undistorted"], "default": "seen",
+                                "description": "compare the forward model with x_px/y_px or x_undist_px/y_undist_px"},
+            },
+        },
+        "optimizer": {
+            "type": "object", "additionalProperties": False,
+            "properties": {
+                "global": {"enum": list(GLOBAL_ALGS), "default": "GN_DIRECT_L"},
+                "local": {"enum": list(LOCAL_ALGS), "default": "LN_BOBYQA"},
+                "n_starts": {"type": "integer", "minimum": 1, "maximum": 1000, "default": 4},
+                "maxeval": {"type": "integer", "minimum": 1, "default": 3000},
+                "seed": {"type": "integer", "minimum": 0, "default": 0},
+            },
+        },
+        "sampler": {
+            "type": "object", "additionalProperties": False,
+            "properties": {
+                "nwalkers": {"type": ["integer", "null"], "minimum": 2, "default": None},
+                "max_steps": {"type": "integer", "minimum": 1, "default": 20000},
+                "check_every": {"type": "integer", "minimum": 1, "default": 100},
+                "target_tau": {"type": "number", "exclusiveMinimum": 0, "default": 50},
+                "seed": {"type": "integer", "minimum": 0, "default": 0},
+                "workers": {"type": ["integer", "null"], "minimum": 1, "default": None},
+            },
+        },
+    },
+}
+
+
+# ----------------------------------------------------------------------------- result
+@dataclass
+class FitResult:
+    """Outcome of :func:`fit_map` (all values physical, in the parameters' units)."""
+
+    estimates: dict[str, float] | None
+    last_point: dict[str, float]
+    theta: list[float]
+    free: list[str]
+    bounds: dict[str, list[float]]
+    units: dict[str, str]
+    objective: float
+    log_posterior: float
+    algorithm: dict[str, str]
+    evaluations: dict[str, int]
+    time_s: float
+    status: dict[str, Any]
+    converged: bool
+    reason: str
+    agreement: int
+    at_bound: list[str]
+    starts: list[dict[str, Any]] = field(default_factory=list)
+    laplace_cov: list[list[float]] | None = None
+    laplace_sd: dict[str, float] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (non-finite numbers become null)."""
+        return _json_safe(asdict(self))
+
+    def write_json(self, path: str | Path) -> None:
+        """Write atomically to ``path``."""
+        write_json(path, self.to_dict())
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _json_safe(obj.tolist())
+    return obj
+
+
+def write_json(path: str | Path, data: Mapping[str, Any]) -> None:
+    """Atomically write ``data`` as indented JSON."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(_json_safe(dict(data)), indent=2) + "\n")
+
+
+# ----------------------------------------------------------------------------- optimiser
+class _Objective:
+    """``-log posterior`` on the unit cube, counting evaluations; non-finite values are replaced by a
+    finite penalty above the worst finite value seen, because NLopt's model-based local methods
+    cannot digest infinities."""
+
+    def __init__(self, logpost: Callable[[np.ndarray], float], params: ParameterSet):
+        self.logpost = logpost
+        self.params = params
+        self.n = 0
+        self.worst = -math.inf
+        self.best = math.inf
+        self.best_u: np.ndarray | None = None
+
+    def __call__(self, u: np.ndarray, grad: np.ndarray) -> float:
+        self.n += 1
+        u = np.clip(u, 0.0, 1.0)
+        val = -float(self.logpost(self.params.from_unit(u)))
+        if not math.isfinite(val):
+            return (self.worst + 1e3) if math.isfinite(self.worst) else 1e30
+        if val > self.worst:
+            self.worst = val
+        if val < self.best:
+            self.best, self.best_u = val, np.array(u)
+        return val
+
+
+def _run(opt: nlopt.opt, obj: _Objective, u0: np.ndarray) -> tuple[np.ndarray, float, int, int]:
+    """Run one NLopt optimisation; return (u, f, status code, evaluations)."""
+    opt.set_min_objective(obj)
+    n0 = obj.n
+    try:
+        u = opt.optimize(np.clip(u0, 0.0, 1.0))
+        f = opt.last_optimum_value()
+        code = opt.last_optimize_result()
+    except nlopt.RoundoffLimited:
+        u, f, code = np.array(u0), math.inf, nlopt.ROUNDOFF_LIMITED
+    except (RuntimeError, ValueError) as exc:
+        u, f, code = np.array(u0), math.inf, nlopt.FAILURE
+        obj.error = str(exc)
+    return np.asarray(u, float), float(f), int(code), obj.n - n0
+
+
+def _hessian(obj: "_Objective", u: np.ndarray, delta: np.ndarray) -> np.ndarray | None:
+    """Central-difference Hessian of the objective on the unit cube (2 n^2 evaluations).
+
+    The stencil is centred at ``u`` moved inside the cube by at most ``delta``, so that every point
+    is a genuine evaluation (an estimate on a bound still gets its curvature).
+    """
+    n = len(u)
+    c = np.clip(u, delta, 1 - delta)
+    f0 = obj(c, None)
+    H = np.empty((n, n))
+    fp = np.empty(n)
+    fm = np.empty(n)
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = delta[i]
+        fp[i], fm[i] = obj(c + e, None), obj(c - e, None)
+        H[i, i] = (fp[i] - 2 * f0 + fm[i]) / delta[i] ** 2
+    for i in range(n):
+        for j in range(i + 1, n):
+            ei = np.zeros(n)
+            ej = np.zeros(n)
+            ei[i], ej[j] = delta[i], delta[j]
+            v = (obj(c + ei + ej, None) - obj(c + ei - ej, None) - obj(c - ei + ej, None)
+                 + obj(c - ei - ej, None)) / (4 * delta[i] * delta[j])
+            H[i, j] = H[j, i] = v
+    return H if np.all(np.isfinite(H)) else None
+
+
+def _whitening(H: np.ndarray) -> np.ndarray:
+    """Matrix ``A`` with ``A^T H A ~ I``; flat or negative directions get a scale of at most 0.5."""
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    scale = 1.0 / np.sqrt(np.maximum(np.abs(w), 1e-300))
+    return V * np.minimum(scale, 0.5)
+
+
+def _local(obj: "_Objective", alg: str, fun_u, z0: np.ndarray, lo: np.ndarray, hi: np.ndarray, step: np.ndarray,
+           xtol: np.ndarray, ftol_abs: float, maxeval: int) -> tuple[np.ndarray, float, int, int]:
+    n = len(z0)
+    loc = nlopt.opt(getattr(nlopt, alg), n)
+    loc.set_lower_bounds(lo)
+    loc.set_upper_bounds(hi)
+    loc.set_xtol_abs(xtol)
+    loc.set_ftol_abs(ftol_abs)
+    loc.set_maxeval(int(maxeval))
+    loc.set_initial_step(step)
+    best = [math.inf, None]
+
+    def f(z, grad):
+        v = fun_u(z)
+        if v < best[0]:
+            best[0], best[1] = v, np.array(z)
+        return v
+
+    loc.set_min_objective(f)
+    n0 = obj.n
+    try:
+        z = loc.optimize(np.clip(z0, lo, hi))
+        code = loc.last_optimize_result()
+    except nlopt.RoundoffLimited:
+        z, code = np.array(z0), nlopt.ROUNDOFF_LIMITED
+    except (RuntimeError, ValueError):
+        z, code = np.array(z0), nlopt.FAILURE
+    fz = best[0]
+    if best[1] is not None:
+        z = best[1]
+    return np.asarray(z, float), float(fz), int(code), obj.n - n0
+
+
+def _polish(obj: "_Objective", u0: np.ndarray, alg: str, maxeval: int, step0: float, xtol: float,
+            ftol_abs: float) -> tuple[np.ndarray, float, int, int, np.ndarray | None]:
+    """Local polish of one start: a box-constrained run, then whitened runs until they stop gaining.
+
+    Derivative-free local methods crawl along the long, thin valleys that strongly correlated
+    parameters make (laser height and angle against the profile parameters). After the first run
+    the Hessian is estimated by finite differences and the search continues in whitened
+    coordinates ``u = u* + A w`` (``A^T H A = I``), where the valley is round and the tolerance
+    ``1e-3`` in ``w`` means a thousandth of a posterior standard deviation. Rounds repeat (new
+    Hessian at the new point) while they gain more than ``_POLISH_GAIN``.
+
+    Returns ``(u, objective, status code, evaluations, Hessian or None)``.
+    """
+    n = len(u0)
+    n_start = obj.n
+    fun_box = lambda z: obj(z, None)  # noqa: E731
+    step = np.minimum(step0, np.maximum(np.minimum(u0, 1 - u0), 1e-4))
+    # the box run only has to bring the start near an optimum; the whitened rounds finish the job
+    u, f, code, _ = _local(obj, alg, fun_box, u0, np.zeros(n), np.ones(n), step, np.full(n, xtol), ftol_abs,
+                           max(maxeval // 4, 1))
+    H = None
+    A = None
+    delta = np.full(n, 1e-3)
+    for _round in range(_POLISH_ROUNDS):
+        left = maxeval - (obj.n - n_start)
+        if left < 2 * n * n + 4 * n + 4:
+            return u, f, nlopt.MAXEVAL_REACHED, obj.n - n_start, H
+        H = _hessian(obj, u, delta) if A is None else _hessian_along(obj, u, A)
+        if H is None:
+            break
+        A = _whitening(H)
+        fun_w = lambda w, u=u, A=A: obj(u + A @ w, None)  # noqa: E731
+        left = maxeval - (obj.n - n_start)
+        w, fw, code, _ = _local(obj, alg, fun_w, np.zeros(n), np.full(n, -50.0), np.full(n, 50.0),
+                                np.full(n, 0.5), np.full(n, 1e-3), ftol_abs, left)
+        gain = f - fw
+        if fw < f:
+            u, f = np.clip(u + A @ w, 0.0, 1.0), fw
+        if code not in TOLERANCE_CODES:
+            break
+        if gain < _POLISH_GAIN:
+            break
+    if A is not None and maxeval - (obj.n - n_start) > 2 * n * n + 1:
+        # the reported curvature: at the final point, along the last principal axes
+        H2 = _hessian_along(obj, u, A)
+        H = H2 if H2 is not None else H
+    return u, f, code, obj.n - n_start, H
+
+
+def _hessian_along(obj: "_Objective", u: np.ndarray, A: np.ndarray) -> np.ndarray | None:
+    """Hessian on the unit cube from central differences along the columns of ``A`` (one step each).
+
+    With ``A`` from a previous Hessian the columns are the principal axes scaled to one posterior
+    standard deviation: every stencil point is then about one sd from ``u``. Axis-aligned steps
+    of a marginal sd would be many *conditional* sd for strongly correlated parameters (far
+    outside the quadratic region), and much smaller steps resolve the objective's small kinks (a
+    point switching to the neighbouring segment of the predicted polyline, most at the sharp
+    corners of reflections), which add (slope jump) / step to the curvature.
+    """
+    n = len(u)
+    f0 = obj(u, None)
+    Hw = np.empty((n, n))
+    fp = np.empty(n)
+    fm = np.empty(n)
+    for i in range(n):
+        fp[i], fm[i] = obj(u + A[:, i], None), obj(u - A[:, i], None)
+        Hw[i, i] = fp[i] - 2 * f0 + fm[i]
+    for i in range(n):
+        for j in range(i + 1, n):
+            v = (obj(u + A[:, i] + A[:, j], None) - obj(u + A[:, i] - A[:, j], None)
+                 - obj(u - A[:, i] + A[:, j], None) + obj(u - A[:, i] - A[:, j], None)) / 4
+            Hw[i, j] = Hw[j, i] = v
+    if not np.all(np.isfinite(Hw)):
+        return None
+    Ai = np.linalg.inv(A)
+    return Ai.T @ Hw @ Ai
+
+
+def fit_map(logpost: Callable[[np.ndarray], float], params: ParameterSet, *, global_alg: str = "GN_DIRECT_L",
+            local_alg: str = "LN_BOBYQA", n_starts: int = 4, maxeval: int = 3000, seed: int = 0,
+            x0: np.ndarray | None = None, global_maxeval: int | None = None, xtol: float = 1e-7,
+            ftol_abs: float = 1e-9) -> FitResult:
+    """Maximum a posteriori estimate: global stage on the unit cube, then multi-start local polish.
+
+    Parameters
+    ----------
+    logpost : callable
+        Log posterior of the free vector in internal coordinates (``-inf`` where impossible).
+    params : ParameterSet
+        Bounds and names.
+    global_alg : {'GN_DIRECT_L', 'GN_CRS2_LM', 'G_MLSL_LDS'}
+    local_alg : {'LN_BOBYQA', 'LN_SBPLX'}
+    n_starts : int
+        Number of local polishes: from the global optimum, from ``x0`` if given, the rest from prior draws.
+    maxeval : int
+        Evaluation budget of each local polish (and of the global stage unless ``global_maxeval``).
+    seed : int
+        Seeds NLopt's stochastic algorithms and the prior draws.
+    x0 : ndarray, optional
+        An extra starting point (internal coordinates), e.g. a previous fit.
+    xtol, ftol_abs : float
+        Local stopping tolerances: step in the unit cube, change of ``-log posterior``.
+
+    Returns
+    -------
+    FitResult
+    """
+    if global_alg not in GLOBAL_ALGS:
+        raise InputError(f"fit.optimizer.global = {global_alg!r} must be one of {', '.join(GLOBAL_ALGS)}.")
+    if local_alg not in LOCAL_ALGS:
+        raise InputError(f"fit.optimizer.local = {local_alg!r} must be one of {', '.join(LOCAL_ALGS)}.")
+    if n_starts < 1 or maxeval < 1:
+        raise InputError("fit.optimizer: n_starts and maxeval must be >= 1.")
+    n = params.ndim
+    t0 = time.perf_counter()
+    nlopt.srand(int(seed))
+    rng = np.random.default_rng(seed)
+    obj = _Objective(logpost, params)
+
+    # --- global stage
+    g = nlopt.opt(getattr(nlopt, global_alg), n)
+    g.set_lower_bounds(np.zeros(n))
+    g.set_upper_bounds(np.ones(n))
+    g.set_maxeval(int(global_maxeval or maxeval))
+    if global_alg == "G_MLSL_LDS":
+        # loose local tolerances inside MLSL, one tight polish afterwards (REFERENCES.md 5 [NLopt])
+        inner = nlopt.opt(getattr(nlopt, local_alg), n)
+        inner.set_ftol_rel(1e-4)
+        inner.set_xtol_rel(1e-3)
+        g.set_local_optimizer(inner)
+    u_mid = params.to_unit(params.sample_prior(1, rng)[0]) if global_alg != "GN_DIRECT_L" else np.full(n, 0.5)
+    ug, fg, code_g, ng = _run(g, obj, u_mid)
+    if obj.best_u is not None and obj.best <= fg:
+        ug, fg = obj.best_u.copy(), obj.best
+
+    # --- local polishes
+    starts_u = [ug]
+    if x0 is not None:
+        starts_u.append(np.clip(params.to_unit(np.asarray(x0, float)), 0, 1))
+    if n_starts > len(starts_u):
+        draws = params.sample_prior(n_starts - len(starts_u), rng)
+        starts_u += [params.to_unit(d) for d in draws]
+    starts_u = starts_u[:max(n_starts, 1 + (x0 is not None))]
+    first_prior = 1 + (x0 is not None)
+    starts = []
+    for k, u0 in enumerate(starts_u):
+        big = 0.05 if k >= first_prior else 0.01
+        u, f, code, ne, hess = _polish(obj, u0, local_alg, maxeval, big, xtol, ftol_abs)
+        starts.append({"start": k, "origin": "global" if k == 0 else ("x0" if (x0 is not None and k == 1) else "prior"),
+                       "objective": f, "status": RESULT_NAMES.get(code, str(code)), "code": code,
+                       "evaluations": ne, "estimate": params.to_dict(params.from_unit(u)), "_u": u, "_H": hess})
+    best = min(starts, key=lambda s: s["objective"] if math.isfinite(s["objective"]) else math.inf)
+    u_best = best.pop("_u")
+    H_best = best.pop("_H")
+    for s in starts:
+        s.pop("_u", None)
+        s.pop("_H", None)
+    cov = None
+    if H_best is not None:
+        # Laplace approximation: covariance of the internal coordinates from the unit-cube Hessian
+        try:
+            w, V = np.linalg.eigh(H_best)
+            if np.all(w > 0):
+                scale = params.upper - params.lower
+                cov = (V / w) @ V.T * np.outer(scale, scale)
+        except np.linalg.LinAlgError:
+            cov = None
+    theta = params.from_unit(u_best)
+    f_best = float(best["objective"])
+    # starts that reached the same optimum: within 0.05 in log posterior (far below one sigma, 0.5)
+    agreement = sum(1 for s in starts if math.isfinite(s["objective"]) and s["objective"] - f_best < 0.05)
+    at_bound = [p.name for p, u in zip(params.free, u_best) if min(u, 1 - u) < 1e-6]
+
+    reasons = []
+    converged = True
+    if not math.isfinite(f_best):
+        converged = False
+        reasons.append("no start reached a finite log posterior")
+    elif best["code"] not in TOLERANCE_CODES:
+        converged = False
+        reasons.append(f"the best local polish stopped with {best['status']} after {best['evaluations']} "
+                       f"evaluations, before reaching its tolerance (maxeval = {maxeval})")
+    if converged:
+        reasons.append(f"local polish ({local_alg}) reached its tolerance ({best['status']})")
+        if len(starts) > 1:
+            reasons.append(f"{agreement} of {len(starts)} starts reached the best objective")
+        if at_bound:
+            reasons.append(f"estimate on a bound for {', '.join(at_bound)}")
+    last = params.to_dict(theta)
+    return FitResult(
+        estimates=last if converged else None,
+        last_point=last,
+        theta=[float(t) for t in theta],
+        free=params.names,
+        bounds={p.name: [p.lower, p.upper] for p in params.parameters},
+        units={p.name: p.unit for p in params.parameters},
+        objective=f_best,
+        log_posterior=-f_best,
+        algorithm={"global": global_alg, "local": local_alg},
+        evaluations={"global": ng, "local": int(sum(s["evaluations"] for s in starts)), "total": obj.n},
+        time_s=time.perf_counter() - t0,
+        status={"global": {"code": code_g, "name": RESULT_NAMES.get(code_g, str(code_g))},
+                "local": {"code": best["code"], "name": best["status"]}},
+        converged=converged,
+        reason="; ".join(reasons),
+        agreement=agreement,
+        at_bound=at_bound,
+        starts=starts,
+        laplace_cov=None if cov is None else cov.tolist(),
+        laplace_sd=None if cov is None else {nm: float(math.sqrt(c)) for nm, c in zip(params.names, np.diag(cov))},
+    )
+
+
+def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any) -> FitResult:
+    """MAP fit that first estimates the residual correlation length when it is not a parameter.
+
+    With ``correlation`` 'ar1' or 'thin', no fixed ``corr_length_px`` and no ``corr_length_px``
+    parameter, a first fit treats the points as independent (still a consistent estimator of the
+    curve), the correlation length is estimated from its residuals, and a second fit, started from
+    the first, uses it. The estimate is stored in the likelihood and reported in ``extra``.
+    """
+    need = (likelihood.correlation != "none" and likelihood.corr_length_px is None
+            and "corr_length_px" not in params)
+    if need:
+        corr = likelihood.correlation
+        likelihood.correlation = "none"
+        try:
+            first = fit_map(LogPosterior(params, likelihood), params, **kw)
+        finally:
+            likelihood.correlation = corr
+        if math.isfinite(first.objective):
+            likelihood.estimate_correlation_length(first.last_point)
+        else:
+            likelihood.corr_length_px = [0.0] * len(likelihood.datasets)
+        kw = dict(kw)
+        kw["x0"] = np.asarray(first.theta)
+        res = fit_map(LogPosterior(params, likelihood), params, **kw)
+        res.extra["first_stage"] = {"correlation": "none", "objective": first.objective,
+                                    "converged": first.converged, "evaluations": first.evaluations["total"]}
+        res.evaluations["total"] += first.evaluations["total"]
+        res.time_s += first.time_s
+    else:
+        res = fit_map(LogPosterior(params, likelihood), params, **kw)
+    res.extra["likelihood"] = likelihood.settings()
+    return res
+
+
+# ----------------------------------------------------------------------------- inputs
+def read_centerline_csv(path: str | Path, coordinates: str = "seen") -> CenterlineData:
+    """Read a centerline CSV (columns :data:`CSV_COLUMNS`, extra columns ignored, ``#`` comments allowed).
+
+    Raises
+    ------
+    InputError
+        Naming the file and line: missing file, empty file, missing columns, wrong column count,
+        a non-numeric or non-finite value, fewer than 3 points, or arc length out of order.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: centerline file not found.") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read centerline file ({exc.__class__.__name__}).") from None
+    rows = [(i + 1, line) for i, line in enumerate(text.splitlines()) if line.strip() and not line.lstrip().startswith("#")]
+    if not rows:
+        raise InputError(f"{path}: empty centerline file (no header, no points).")
+    hline, header = rows[0]
+    cols = [c.strip() for c in next(csv.reader([header]))]
+    missing = [c for c in CSV_COLUMNS if c not in cols]
+    if missing:
+        raise InputError(f"{path}:{hline}: header lacks column '{missing[0]}'; expected at least {', '.join(CSV_COLUMNS)}.")
+    idx = {c: cols.index(c) for c in CSV_COLUMNS}
+    if len(rows) < 2:
+        raise InputError(f"{path}: centerline file has a header but no points.")
+    data = np.empty((len(rows) - 1, len(CSV_COLUMNS)))
+    for k, (lineno, line) in enumerate(rows[1:]):
+        fields = next(csv.reader([line]))
+        if len(fields) != len(cols):
+            raise InputError(f"{path}:{lineno}: expected {len(cols)} comma-separated values, got {len(fields)}.")
+        for j, c in enumerate(CSV_COLUMNS):
+            raw = fields[idx[c]].strip()
+            try:
+                val = float(raw)
+            except ValueError:
+                raise InputError(f"{path}:{lineno}: column {c} = {raw!r} is not a number.") from None
+            if not math.isfinite(val):
+                raise InputError(f"{path}:{lineno}: column {c} = {raw!r} is not finite.")
+            data[k, j] = val
+    col = {c: data[:, j] for j, c in enumerate(CSV_COLUMNS)}
+    if len(data) < 3:
+        raise InputError(f"{path}: a centerline needs at least 3 points, got {len(data)}.")
+    bad = np.flatnonzero((col["sx_px"] <= 0) | (col["sy_px"] <= 0))
+    if bad.size:
+        raise InputError(f"{path}:{rows[1 + bad[0]][0]}: standard errors sx_px, sy_px must be > 0.")
+    dec = np.flatnonzero(np.diff(col["s_px"]) < 0)
+    if dec.size:
+        raise InputError(f"{path}:{rows[2 + dec[0]][0]}: s_px decreases; points must be in beam order from the laser entry.")
+    xy = ("x_px", "y_px") if coordinates == "seen" else ("x_undist_px", "y_undist_px")
+    pts = np.column_stack((col[xy[0]], col[xy[1]]))
+    return CenterlineData(pts, np.column_stack((col["sx_px"], col["sy_px"])), col["s_px"], name=str(path))
+
+
+def write_centerline_csv(path: str | Path, columns: Mapping[str, np.ndarray]) -> None:
+    """Write centerline columns (at least :data:`CSV_COLUMNS`) as CSV, atomically."""
+    names = list(CSV_COLUMNS) + [c for c in columns if c not in CSV_COLUMNS]
+    n = len(columns["s_px"])
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(names)
+            for i in range(n):
+                w.writerow([int(columns[c][i]) if c == "flags" else repr(float(columns[c][i])) for c in names])
+
+
+def _experiment_of(csv_path: Path) -> str | None:
+    """Experiment name from the centerline's JSON sidecar (``X.csv.json`` or ``X.json``), if any."""
+    for side in (csv_path.with_name(csv_path.name + ".json"), csv_path.with_suffix(".json")):
+        if side.is_file():
+            try:
+                meta = json.loads(side.read_text())
+            except (OSError, ValueError):
+                raise InputError(f"{side}: sidecar is not valid JSON.") from None
+            cfg = meta.get("config") if isinstance(meta, dict) else None
+            name = meta.get("experiment") if isinstance(meta, dict) else None
+            if name is None and isinstance(cfg, dict):
+                name = cfg.get("name")
+            return None if name is None else str(name)
+    return None
+
+
+def check_same_experiment(paths: Sequence[str | Path]) -> None:
+    """A time series must be photos of one experiment: sidecar experiment names must agree."""
+    seen: dict[str, str] = {}
+    for p in paths:
+        name = _experiment_of(Path(p))
+        if name is not None:
+            seen.setdefault(name, str(p))
+    if len(seen) > 1:
+        (a, pa), (b, pb) = list(seen.items())[:2]
+        raise InputError(f"{pb}: belongs to experiment '{b}' but {pa} to '{a}'; a time series must come from one experiment.")
+
+
+def load_inference_config(path: str | Path) -> tuple[dict, dict]:
+    """Load a config with a ``fit`` section; return ``(full config, fit section with defaults)``.
+
+    The scene part is validated by :mod:`pipeline.config`. If the shared schema does not (yet)
+    know the ``fit`` key, that section is validated here against :data:`FIT_SCHEMA`.
+    """
+    from . import config as cfgmod
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: config file not found.") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read config ({exc.__class__.__name__}).") from None
+    try:
+        root = yaml.compose(text, Loader=cfgmod._Loader)
+        data = yaml.load(text, Loader=cfgmod._Loader)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}" if mark else str(path)
+        raise InputError(f"{where}: malformed YAML ({getattr(exc, 'problem', None) or exc}).") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: a config must be a YAML mapping of keys to values.")
+    if "fit" not in data:
+        raise InputError(f"{path}: missing the 'fit' section (fit.parameters with a prior and bounds per parameter).")
+    if "fit" in cfgmod.schema().get("properties", {}):
+        cfg = cfgmod.validate(data, str(path), root)
+    else:
+        rest = {k: v for k, v in data.items() if k != "fit"}
+        cfg = cfgmod.validate(rest, str(path), root)
+        cfg["fit"] = data["fit"]
+    fit_section = validate_fit_section(cfg["fit"], str(path), root)
+    cfg["fit"] = fit_section
+    return cfg, fit_section
+
+
+def validate_fit_section(section: Any, source: str = "<config>", root: Any = None) -> dict:
+    """Validate a ``fit`` section against :data:`FIT_SCHEMA` and fill its defaults."""
+    from . import config as cfgmod
+
+    v = jsonschema.Draft202012Validator(FIT_SCHEMA)
+    errs = sorted(v.iter_errors(section), key=lambda e: len(e.absolute_path))
+    if errs:
+        e = errs[0]
+        keypath = ["fit"] + list(e.absolute_path)
+        line = cfgmod._line_of(root, keypath) if root is not None else None
+        where = f"{source}:{line}" if line else source
+        kp = ".".join(map(str, keypath))
+        if e.validator == "additionalProperties":
+            extra = sorted(set(e.instance) - set(e.schema.get("properties", {})))
+            msg = f"unknown key '{extra[0]}' in {kp}; allowed keys are {', '.join(sorted(e.schema.get('properties', {})))}"
+        elif e.validator == "enum":
+            msg = f"{kp} = {e.instance!r} must be one of {', '.join(map(str, e.schema['enum']))}"
+        else:
+            msg = f"{kp}: {e.message}"
+        raise InputError(f"{where}: {msg}.")
+    out = json.loads(json.dumps(section))
+    for key in ("likelihood", "optimizer", "sampler"):
+        sub = out.setdefault(key, {})
+        for k, spec in FIT_SCHEMA["properties"][key]["properties"].items():
+            sub.setdefault(k, spec.get("default"))
+    return out
+
+
+def get_forward_model(config: dict) -> Callable[[Mapping[str, float], int], np.ndarray]:
+    """``pipeline.forward.build_forward_model(config)``, imported lazily (built by another stage)."""
+    import importlib
+
+    try:
+        forward = importlib.import_module("pipeline.forward")
+    except ModuleNotFoundError as exc:
+        if exc.name == "pipeline.forward":
+            raise NotBuiltError("rrte fit: the physical forward model (pipeline.forward.build_forward_model) is not built yet.") from None
+        raise
+    build = getattr(forward, "build_forward_model", None)
+    if build is None:
+        raise NotBuiltError("rrte fit: pipeline.forward has no build_forward_model(config) yet.")
+    return build(config)
+
+
+def build_problem(csv_paths: Sequence[str | Path], config_path: str | Path,
+                  forward: Callable | None = None) -> tuple[dict, dict, ParameterSet, Likelihood]:
+    """Read inputs and assemble ``(config, fit section, parameters, likelihood)`` for the CLI."""
+    cfg, fs = load_inference_config(config_path)
+    params = ParameterSet.from_config(fs["parameters"])
+    lk = fs["likelihood"]
+    check_same_experiment(csv_paths)
+    datasets = [read_centerline_csv(p, lk["coordinates"]) for p in csv_paths]
+    if forward is None:
+        forward = get_forward_model(cfg)
+    like = Likelihood(datasets, forward, noise=lk["noise"], nu=lk["nu"], correlation=lk["correlation"],
+                      corr_length_px=lk["corr_length_px"], window_back_px=lk["window_back_px"],
+                      window_factor=lk["window_factor"], window_fwd_px=lk["window_fwd_px"],
+                      first_window=lk["first_window"])
+    return cfg, fs, params, like
+
+
+# ----------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``rrte fit``."""
+    parser.add_argument("centerlines", nargs="+", metavar="CENTERLINE.csv",
+                        help="centerline CSV(s); several are photos of one experiment (shared physics, per-photo nuisance)")
+    parser.add_argument("-c", "--config", required=True, help="YAML config with a fit section")
+    parser.add_argument("-o", "--output", required=True, help="fit JSON to write")
+    parser.add_argument("--global-alg", choices=GLOBAL_ALGS, default=None, help="override fit.optimizer.global")
+    parser.add_argument("--local-alg", choices=LOCAL_ALGS, default=None, help="override fit.optimizer.local")
+    parser.add_argument("--n-starts", type=int, default=None, help="override fit.optimizer.n_starts")
+    parser.add_argument("--maxeval", type=int, default=None, help="override fit.optimizer.maxeval")
+    parser.add_argument("--seed", type=int, default=None, help="override fit.optimizer.seed")
+
+
+def optimizer_kwargs(fs: dict, args: argparse.Namespace | None = None) -> dict:
+    """Optimiser settings from the fit section, with command-line overrides."""
+    o = fs["optimizer"]
+    kw = {"global_alg": o["global"], "local_alg": o["local"], "n_starts": o["n_starts"],
+          "maxeval": o["maxeval"], "seed": o["seed"]}
+    if args is not None:
+        for a, k in (("global_alg", "global_alg"), ("local_alg", "local_alg"), ("n_starts", "n_starts"),
+                     ("maxeval", "maxeval"), ("seed", "seed")):
+            if getattr(args, a, None) is not None:
+                kw[k] = getattr(args, a)
+    if kw["n_starts"] < 1 or kw["maxeval"] < 1:
+        raise InputError("fit.optimizer: n_starts and maxeval must be >= 1.")
+    return kw
+
+
+def command(args: argparse.Namespace) -> int:
+    """``rrte fit``: MAP fit of one or several centerlines; writes fit JSON; 0 if converged, else 1."""
+    check_writable(args.output)
+    cfg, fs, params, like = build_problem(args.centerlines, args.config)
+    res = fit_with_correlation(like, params, **optimizer_kwargs(fs, args))
+    res.extra["inputs"] = [str(p) for p in args.centerlines]
+    res.extra["config"] = str(args.config)
+    res.write_json(args.output)
+    state = "converged" if res.converged else "NOT converged"
+    print(f"rrte fit: {state} ({res.reason}); -log posterior {res.objective:.6g}, "
+          f"{res.evaluations['total']} evaluations, {res.time_s:.2f} s -> {args.output}")
+    return 0 if res.converged else 1

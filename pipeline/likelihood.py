@@ -1,0 +1,423 @@
+"""Likelihood of observed beam centerlines given a predicted curve (issue 5).
+
+Residuals
+---------
+Each observed point's residual is its signed perpendicular distance to the predicted polyline
+(positive to the left of the direction of travel). A bouncing or reflected beam is multi-valued
+in x and its branches may cross, so the nearest segment of the *whole* polyline can belong to the
+wrong branch. The observed points come in beam order with an arc length ``s``; the kernel tracks
+them along the predicted curve: point ``i`` may only match the part of the predicted polyline
+whose arc length lies in the window
+
+    [S_{i-1} - back,  S_{i-1} + factor * (s_i - s_{i-1}) + fwd]
+
+around the predicted arc length ``S_{i-1}`` of the previous point's match (the first point
+searches ``[0, first_window * total length]``, i.e. near the laser entry). Branches that cross are
+separated along the curve by far more than the window, so a point at a crossing keeps to its own
+branch; because the window follows the previous match instead of a global map ``s -> S``, the
+arc-length inflation of a noisy observed polyline (a few % per pixel of jitter) and gaps in the
+observation do not accumulate into a drift. ``factor > 1`` allows for gaps whose chord is shorter
+than the arc they skip.
+
+Noise models
+------------
+Total variance of point ``i``: ``v_i = sigma_i^2 + s_extra^2``, with ``sigma_i`` the extraction's
+standard error projected on the predicted normal and ``s_extra`` a fitted scatter (parameter
+``s_extra_px``, 0 if absent). Neighbouring points are correlated (the extraction smooths along the
+beam); ``correlation`` selects how that is handled:
+
+``'ar1'`` (default)  exact Gaussian likelihood of a stationary Ornstein-Uhlenbeck (continuous AR(1))
+                     process sampled at the observed arc lengths: ``Corr(r_i, r_j) =
+                     exp(-|s_i - s_j| / lambda)``, evaluated in O(N) by its Markov factorisation.
+                     With ``noise='student_t'`` the innovations are Student-t (robust to outliers).
+``'thin'``           keep every k-th residual, k = ceil of the integrated correlation length
+                     ``(1 + rho) / (1 - rho)`` in points, and treat them as independent.
+``'none'``           independent points (overconfident when neighbours are correlated).
+
+``lambda`` (``corr_length_px``) is a fitted parameter if the :class:`~pipeline.priors.ParameterSet`
+contains ``corr_length_px``; otherwise it is estimated from the residuals at a point estimate
+(:meth:`Likelihood.estimate_correlation_length`, the lag-1 autocorrelation of the standardised
+residuals) and held fixed. The coverage test (tests/test_sample.py) and ``bench_infer`` compare the
+options on AR(1)-correlated synthetic data; ``'ar1'`` is the default because its intervals are the
+honest ones there.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+from numba import njit
+from scipy import special
+
+from .errors import InputError
+
+ForwardModel = Callable[[Mapping[str, float], int], np.ndarray]
+
+NOISE = ("gaussian", "student_t")
+CORRELATION = ("ar1", "thin", "none")
+
+
+@dataclass
+class CenterlineData:
+    """One observed centerline in beam order.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 2)
+        Pixel coordinates.
+    sigma : ndarray, shape (N,) or (N, 2)
+        Per-point standard errors (isotropic, or separate x and y), px.
+    s : ndarray, shape (N,)
+        Arc length from the laser entry (non-decreasing), px.
+    name : str
+        Source, for messages.
+    """
+
+    points: np.ndarray
+    sigma: np.ndarray
+    s: np.ndarray
+    name: str = "<data>"
+
+    def __post_init__(self) -> None:
+        self.points = np.ascontiguousarray(self.points, dtype=float)
+        n = len(self.points)
+        sig = np.asarray(self.sigma, float)
+        if sig.ndim == 1:
+            sig = np.column_stack((sig, sig))
+        self.sigma = np.ascontiguousarray(sig)
+        self.s = np.ascontiguousarray(self.s, dtype=float)
+        if self.points.shape != (n, 2) or self.sigma.shape != (n, 2) or self.s.shape != (n,):
+            raise InputError(f"{self.name}: points, standard errors and arc length must have one row per point.")
+        if n < 3:
+            raise InputError(f"{self.name}: a centerline needs at least 3 points, got {n}.")
+        if not (np.all(np.isfinite(self.points)) and np.all(np.isfinite(self.sigma)) and np.all(np.isfinite(self.s))):
+            raise InputError(f"{self.name}: centerline contains non-finite values.")
+        if np.any(self.sigma <= 0):
+            raise InputError(f"{self.name}: standard errors must be > 0.")
+        if np.any(np.diff(self.s) < 0):
+            i = int(np.argmax(np.diff(self.s) < 0)) + 1
+            raise InputError(f"{self.name}: arc length decreases at point {i}; points must be in beam order.")
+
+    def __len__(self) -> int:
+        return len(self.s)
+
+
+# ----------------------------------------------------------------------------- kernels
+@njit(cache=True)
+def track_residuals(points, s_obs, sigma_xy, poly, back, factor, fwd, first_window):
+    """Signed perpendicular residuals of ordered points to a polyline, tracked along its arc length.
+
+    Parameters
+    ----------
+    points : (N, 2) float64
+    s_obs : (N,) float64, observed arc length, non-decreasing
+    sigma_xy : (N, 2) float64, standard errors in x and y
+    poly : (M, 2) float64, predicted polyline in beam order
+    back, factor, fwd : float, the tracking window (module docstring), px
+    first_window : float, the first point searches arc length [0, first_window], px
+
+    Returns
+    -------
+    r : (N,) signed distance (left of travel positive)
+    sig : (N,) standard error projected on the matched segment's normal
+    pos : (N,) predicted arc length of each match
+    """
+    n = points.shape[0]
+    m = poly.shape[0]
+    r = np.empty(n)
+    sig = np.empty(n)
+    pos = np.empty(n)
+    S = np.empty(m)
+    S[0] = 0.0
+    for j in range(1, m):
+        S[j] = S[j - 1] + math.hypot(poly[j, 0] - poly[j - 1, 0], poly[j, 1] - poly[j - 1, 1])
+    cur = 0.0
+    for i in range(n):
+        if i == 0:
+            lo = 0.0
+            hi = first_window
+        else:
+            lo = cur - back
+            hi = cur + factor * (s_obs[i] - s_obs[i - 1]) + fwd
+        # segments [j, j+1] overlapping [lo, hi]
+        j0 = np.searchsorted(S, lo, side="right") - 1
+        if j0 < 0:
+            j0 = 0
+        j1 = np.searchsorted(S, hi, side="left")
+        if j1 > m - 1:
+            j1 = m - 1
+        if j1 <= j0:
+            j1 = min(j0 + 1, m - 1)
+            j0 = max(j1 - 1, 0)
+        px = points[i, 0]
+        py = points[i, 1]
+        best = np.inf
+        bsign = 1.0
+        bpos = 0.0
+        bnx = 0.0
+        bny = 1.0
+        for j in range(j0, j1):
+            ax = poly[j, 0]
+            ay = poly[j, 1]
+            dx = poly[j + 1, 0] - ax
+            dy = poly[j + 1, 1] - ay
+            ln = S[j + 1] - S[j]
+            if ln <= 0.0:
+                continue
+            t = ((px - ax) * dx + (py - ay) * dy) / (ln * ln)
+            # clamp to the segment and to the window
+            tlo = max(0.0, (lo - S[j]) / ln)
+            thi = min(1.0, (hi - S[j]) / ln)
+            if thi < tlo:
+                continue
+            if t < tlo:
+                t = tlo
+            elif t > thi:
+                t = thi
+            qx = ax + t * dx - px
+            qy = ay + t * dy - py
+            d2 = qx * qx + qy * qy
+            if d2 < best:
+                best = d2
+                cross = dx * (py - ay) - dy * (px - ax)
+                bsign = 1.0 if cross >= 0.0 else -1.0
+                bpos = S[j] + t * ln
+                bnx = -dy / ln
+                bny = dx / ln
+        if best == np.inf:  # degenerate polyline: distance to its first vertex
+            best = (px - poly[0, 0]) ** 2 + (py - poly[0, 1]) ** 2
+            bpos = 0.0
+        r[i] = bsign * math.sqrt(best)
+        sig[i] = math.sqrt((bnx * sigma_xy[i, 0]) ** 2 + (bny * sigma_xy[i, 1]) ** 2)
+        pos[i] = bpos
+        cur = bpos
+    return r, sig, pos
+
+
+@njit(cache=True)
+def _ou_phi(s, corr_length, i):
+    if corr_length <= 0.0:
+        return 0.0
+    ds = s[i] - s[i - 1]
+    if ds < 1e-9 * corr_length:
+        ds = 1e-9 * corr_length  # coincident points: nearly, not exactly, perfectly correlated
+    return math.exp(-ds / corr_length)
+
+
+@njit(cache=True)
+def ar1_gaussian_loglike(r, v, s, corr_length):
+    """Exact log-likelihood of ``r ~ N(0, C)``, ``C_ij = sqrt(v_i v_j) exp(-|s_i - s_j| / corr_length)``.
+
+    Markov factorisation of the Ornstein-Uhlenbeck process: with ``e_i = r_i / sqrt(v_i)`` and
+    ``phi_i = exp(-(s_i - s_{i-1}) / corr_length)``, ``e_i | e_{i-1} ~ N(phi_i e_{i-1}, 1 - phi_i^2)``.
+    ``corr_length <= 0`` gives independent points.
+    """
+    n = r.shape[0]
+    ll = 0.0
+    prev = 0.0
+    for i in range(n):
+        e = r[i] / math.sqrt(v[i])
+        ll -= 0.5 * math.log(2.0 * math.pi * v[i])
+        if i == 0:
+            ll -= 0.5 * e * e
+        else:
+            phi = _ou_phi(s, corr_length, i)
+            q = 1.0 - phi * phi
+            u = e - phi * prev
+            ll -= 0.5 * math.log(q) + 0.5 * u * u / q
+        prev = e
+    return ll
+
+
+@njit(cache=True)
+def ar1_student_loglike(r, v, s, corr_length, nu, log_norm):
+    """Log-likelihood of an OU/AR(1) process with Student-t innovations of ``nu`` dof.
+
+    ``u_i = (e_i - phi_i e_{i-1}) / sqrt(1 - phi_i^2) ~ t_nu`` (unit scale), ``e_i = r_i / sqrt(v_i)``;
+    ``log_norm`` is ``log Gamma((nu+1)/2) - log Gamma(nu/2) - 0.5 log(nu pi)``. ``corr_length <= 0``
+    gives independent Student-t points of scale ``sqrt(v_i)``.
+    """
+    n = r.shape[0]
+    ll = 0.0
+    prev = 0.0
+    for i in range(n):
+        e = r[i] / math.sqrt(v[i])
+        if i == 0:
+            q = 1.0
+            u = e
+        else:
+            phi = _ou_phi(s, corr_length, i)
+            q = 1.0 - phi * phi
+            u = (e - phi * prev) / math.sqrt(q)
+        ll += log_norm - 0.5 * (nu + 1.0) * math.log1p(u * u / nu) - 0.5 * math.log(v[i] * q)
+        prev = e
+    return ll
+
+
+def student_log_norm(nu: float) -> float:
+    """Log normalisation of the unit Student-t density."""
+    return float(special.gammaln((nu + 1) / 2) - special.gammaln(nu / 2) - 0.5 * math.log(nu * math.pi))
+
+
+def thinning_step(corr_length: float, spacing: float) -> int:
+    """Points per independent residual: ceil of the integrated AR(1) time ``(1 + rho) / (1 - rho)``."""
+    if corr_length <= 0 or spacing <= 0:
+        return 1
+    rho = math.exp(-spacing / corr_length)
+    return max(1, math.ceil((1 + rho) / (1 - rho) - 1e-12))
+
+
+def estimate_correlation_length(r: np.ndarray, v: np.ndarray, s: np.ndarray) -> float:
+    """Correlation length (px) of residuals from their lag-1 autocorrelation.
+
+    ``rho_1 = sum e_i e_{i+1} / sum e_i^2`` of the standardised, mean-removed residuals, converted
+    with the median spacing: ``lambda = -median(ds) / ln(rho_1)``; 0 when ``rho_1 <= 0``.
+    """
+    e = np.asarray(r, float) / np.sqrt(v)
+    e = e - e.mean()
+    den = float(np.dot(e, e))
+    if len(e) < 3 or den <= 0:
+        return 0.0
+    rho = float(np.dot(e[1:], e[:-1])) / den
+    ds = float(np.median(np.diff(s)))
+    if rho <= 0 or ds <= 0:
+        return 0.0
+    rho = min(rho, 1 - 1e-9)
+    return -ds / math.log(rho)
+
+
+# ----------------------------------------------------------------------------- likelihood
+class Likelihood:
+    """Log-likelihood of one or several centerlines for a forward model.
+
+    Parameters
+    ----------
+    datasets : sequence of CenterlineData
+        One per photo; photo ``i`` is compared with ``forward(theta, i)``.
+    forward : callable
+        ``forward(theta_dict, dataset_index) -> (M, 2)`` predicted polyline in pixels.
+    noise : {'gaussian', 'student_t'}
+    nu : float
+        Student-t degrees of freedom.
+    correlation : {'ar1', 'thin', 'none'}
+        See the module docstring.
+    corr_length_px : float or sequence of float, optional
+        Fixed correlation length per dataset (px); estimated later if None and not a parameter.
+    window_back_px, window_factor, window_fwd_px, first_window : float
+        The tracking window; ``first_window`` is a fraction of the predicted length.
+    """
+
+    def __init__(self, datasets: Sequence[CenterlineData], forward: ForwardModel, *, noise: str = "gaussian",
+                 nu: float = 4.0, correlation: str = "ar1", corr_length_px: float | Sequence[float] | None = None,
+                 window_back_px: float = 20.0, window_factor: float = 1.5, window_fwd_px: float = 20.0,
+                 first_window: float = 0.25):
+        if noise not in NOISE:
+            raise InputError(f"fit.likelihood.noise = {noise!r} must be one of {', '.join(NOISE)}.")
+        if correlation not in CORRELATION:
+            raise InputError(f"fit.likelihood.correlation = {correlation!r} must be one of {', '.join(CORRELATION)}.")
+        if not nu > 0:
+            raise InputError(f"fit.likelihood.nu = {nu} must be > 0.")
+        self.datasets = list(datasets)
+        if not self.datasets:
+            raise InputError("fit: no centerline given.")
+        self.forward = forward
+        self.noise = noise
+        self.nu = float(nu)
+        self.correlation = correlation
+        n = len(self.datasets)
+        if corr_length_px is None:
+            self.corr_length_px: list[float] | None = None
+        elif np.ndim(corr_length_px) == 0:
+            self.corr_length_px = [float(corr_length_px)] * n
+        else:
+            self.corr_length_px = [float(c) for c in corr_length_px]
+        self.window = (float(window_back_px), float(window_factor), float(window_fwd_px), float(first_window))
+        self._log_norm = student_log_norm(self.nu)
+        self._spacing = [float(np.median(np.diff(d.s))) for d in self.datasets]
+
+    def residuals(self, theta: Mapping[str, float], index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(r, sigma_perp, predicted arc length)`` of dataset ``index`` at ``theta``."""
+        d = self.datasets[index]
+        poly = np.ascontiguousarray(self.forward(theta, index), dtype=float)
+        if poly.ndim != 2 or poly.shape[1] != 2 or len(poly) < 2 or not np.all(np.isfinite(poly)):
+            nan = np.full(len(d), np.nan)
+            return nan, nan, nan
+        back, factor, fwd, first = self.window
+        S_tot = float(np.sum(np.hypot(*np.diff(poly, axis=0).T)))
+        return track_residuals(d.points, d.s, d.sigma, poly, back, factor, fwd, first * S_tot)
+
+    def _corr(self, theta: Mapping[str, float], index: int) -> float:
+        if self.correlation == "none":
+            return 0.0
+        if "corr_length_px" in theta:
+            return float(theta["corr_length_px"])
+        if self.corr_length_px is None:
+            raise RuntimeError("correlation length not set: call estimate_correlation_length first "
+                               "or make corr_length_px a parameter")
+        return self.corr_length_px[index]
+
+    def loglike_one(self, theta: Mapping[str, float], index: int) -> float:
+        """Log-likelihood of dataset ``index``."""
+        r, sig, _ = self.residuals(theta, index)
+        if not np.all(np.isfinite(r)):
+            return -math.inf
+        s_extra = float(theta.get("s_extra_px", 0.0))
+        v = sig * sig + s_extra * s_extra
+        s = self.datasets[index].s
+        lam = self._corr(theta, index)
+        if self.correlation == "thin":
+            k = thinning_step(lam, self._spacing[index])
+            r, v, s = r[::k], v[::k], s[::k]
+            lam = 0.0
+        if self.noise == "gaussian":
+            return float(ar1_gaussian_loglike(r, v, s, lam))
+        return float(ar1_student_loglike(r, v, s, lam, self.nu, self._log_norm))
+
+    def __call__(self, theta: Mapping[str, float]) -> float:
+        """Total log-likelihood: the sum over the datasets."""
+        total = 0.0
+        for i in range(len(self.datasets)):
+            total += self.loglike_one(theta, i)
+            if not math.isfinite(total):
+                return -math.inf
+        return total
+
+    def estimate_correlation_length(self, theta: Mapping[str, float]) -> list[float]:
+        """Estimate and store each dataset's residual correlation length at ``theta`` (px)."""
+        out = []
+        s_extra = float(theta.get("s_extra_px", 0.0))
+        for i, d in enumerate(self.datasets):
+            r, sig, _ = self.residuals(theta, i)
+            out.append(estimate_correlation_length(r, sig**2 + s_extra**2, d.s) if np.all(np.isfinite(r)) else 0.0)
+        self.corr_length_px = out
+        return out
+
+    def settings(self) -> dict:
+        """JSON-ready description of the likelihood options."""
+        back, factor, fwd, first = self.window
+        return {"noise": self.noise, "nu": self.nu, "correlation": self.correlation,
+                "corr_length_px": self.corr_length_px, "window_back_px": back, "window_factor": factor,
+                "window_fwd_px": fwd, "first_window": first,
+                "n_points": [len(d) for d in self.datasets], "datasets": [d.name for d in self.datasets]}
+
+
+class LogPosterior:
+    """``log prior + log likelihood`` as a function of the free vector (internal coordinates).
+
+    Picklable when its likelihood's forward model is, so it can be shipped to a process pool.
+    """
+
+    def __init__(self, params, likelihood: Likelihood):
+        self.params = params
+        self.likelihood = likelihood
+
+    def __call__(self, theta: np.ndarray) -> float:
+        lp = self.params.log_prior(theta)
+        if not math.isfinite(lp):
+            return -math.inf
+        ll = self.likelihood(self.params.to_dict(theta))
+        out = lp + ll
+        return out if math.isfinite(out) else -math.inf

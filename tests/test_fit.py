@@ -1,0 +1,240 @@
+"""Tests of pipeline.fit and pipeline.priors: recovery on the toy model, bad input, honest status."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.errors import InputError, NotBuiltError
+from pipeline.fit import (GLOBAL_ALGS, build_problem, command, fit_map, fit_with_correlation, read_centerline_csv,
+                          write_centerline_csv)
+from pipeline.likelihood import CenterlineData, Likelihood, LogPosterior
+from pipeline.priors import Parameter, ParameterSet
+from pipeline.toy_curves import ToyBounce, simulate_observation
+
+ROOT = Path(__file__).resolve().parent.parent
+TRUTH = {"ell": math.sqrt(2 * 4.6e-10 * 86400.0), "h": 0.030, "z0": 0.033, "theta0": 0.002, "s_extra_px": 0.1}
+LAM = 18.0
+
+
+def fisher_covariance(like: Likelihood, params: ParameterSet, theta: dict) -> np.ndarray:
+    """Inverse Fisher information (physical units) of the AR(1) Gaussian model, plus normal priors.
+
+    J = d r / d theta by central differences of the residuals; F = J^T C^-1 J with the AR(1)
+    covariance C_ij = sqrt(v_i v_j) exp(-|s_i - s_j| / lambda), built densely here (independent of
+    the O(N) recursion in the likelihood).
+    """
+    r0, sig, _ = like.residuals(theta, 0)
+    v = sig**2 + theta["s_extra_px"] ** 2
+    s = like.datasets[0].s
+    C = np.sqrt(np.outer(v, v)) * np.exp(-np.abs(s[:, None] - s[None, :]) / LAM)
+    names = params.names
+    J = np.empty((len(r0), len(names)))
+    for k, n in enumerate(names):
+        h = 1e-4 * (params[n].upper - params[n].lower)
+        tp, tm = dict(theta), dict(theta)
+        tp[n] += h
+        tm[n] -= h
+        J[:, k] = (like.residuals(tp, 0)[0] - like.residuals(tm, 0)[0]) / (2 * h)
+    F = J.T @ np.linalg.solve(C, J)
+    for k, n in enumerate(names):
+        if params[n].prior == "normal":
+            F[k, k] += 1 / params[n].sigma ** 2
+    return np.linalg.inv(F)
+
+
+@pytest.fixture(scope="module")
+def toy_fit():
+    m = ToyBounce()
+    params = m.default_parameters(fixed={"s_extra_px": TRUTH["s_extra_px"]})
+    obs = simulate_observation(m, TRUTH, np.random.default_rng(11), corr_length_px=LAM)
+    like = Likelihood([CenterlineData(obs.points, obs.sigma, obs.s)], m, correlation="ar1", corr_length_px=LAM)
+    res = fit_map(LogPosterior(params, like), params, seed=3)
+    return m, params, like, res
+
+
+def test_recovers_truth_within_fisher_errors(toy_fit):
+    m, params, like, res = toy_fit
+    assert res.converged, res.reason
+    cov = fisher_covariance(like, params, TRUTH)
+    sd = np.sqrt(np.diag(cov))
+    for k, n in enumerate(params.names):
+        # 4 sigma: a correct estimator fails this with probability 6e-5 per parameter
+        assert abs(res.estimates[n] - TRUTH[n]) < 4 * sd[k], (n, res.estimates[n], TRUTH[n], sd[k])
+    # the fit's Laplace sd (finite-difference Hessian at the MAP, internal coordinates: ln ell)
+    # matches the Fisher sd at the truth; for a nearly linear model observed and expected
+    # information agree to a few %, 25 % leaves room for the Hessian's finite differences
+    for k, n in enumerate(params.names):
+        lap = res.laplace_sd[n] * (res.estimates[n] if params[n].scale == "log" else 1.0)
+        assert 0.75 < lap / sd[k] < 1.33, (n, lap, sd[k])
+    # the MAP is at least as probable as the truth (it is the maximum)
+    assert res.log_posterior >= LogPosterior(params, like)(params.from_dict(TRUTH)) - 1e-6
+
+
+@pytest.mark.parametrize("alg", GLOBAL_ALGS)
+def test_every_global_algorithm_reaches_the_map(toy_fit, alg):
+    m, params, like, ref = toy_fit
+    res = fit_map(LogPosterior(params, like), params, global_alg=alg, local_alg="LN_BOBYQA", n_starts=2, seed=1)
+    assert res.converged and res.algorithm["global"] == alg
+    # same optimum: within 0.05 in log posterior (a tenth of what one standard deviation costs)
+    assert abs(res.objective - ref.objective) < 0.05
+
+
+def test_tiny_maxeval_is_reported_as_not_converged(toy_fit, tmp_path):
+    m, params, like, _ = toy_fit
+    res = fit_map(LogPosterior(params, like), params, maxeval=30, n_starts=1)
+    assert not res.converged
+    assert res.estimates is None  # never a number presented as an estimate
+    assert "MAXEVAL" in res.reason or "MAXEVAL" in res.status["local"]["name"]
+    out = tmp_path / "fit.json"
+    res.write_json(out)
+    data = json.loads(out.read_text())
+    assert data["converged"] is False and data["estimates"] is None and data["reason"]
+    for key in ("bounds", "objective", "algorithm", "evaluations", "time_s", "status"):
+        assert key in data
+    assert not list(tmp_path.glob(".fit.json.*"))  # no temporary left behind
+
+
+def test_bounds_excluding_prior_mass():
+    with pytest.raises(InputError, match=r"fit.parameters.z0: bounds \[0.05, 0.06\] exclude the prior's mass \(mean 0.033, sd 0.001\)"):
+        ParameterSet.from_config({"z0": {"prior": "normal", "mu": 0.033, "sigma": 0.001, "lower": 0.05, "upper": 0.06}})
+    # lognormal: the message gives the distribution's own mean and sd
+    with pytest.raises(InputError, match="exclude the prior's mass"):
+        ParameterSet.from_config({"D": {"prior": "lognormal", "mu": 4.6e-10, "sigma": 0.1, "lower": 1e-9, "upper": 2e-9}})
+    # a bound cutting the tail is fine
+    ps = ParameterSet.from_config({"z0": {"prior": "normal", "mu": 0.033, "sigma": 0.001, "lower": 0.0325, "upper": 0.04}})
+    assert ps.ndim == 1
+    for bad, msg in [({"lower": 1, "upper": 0}, "below upper"), ({"lower": 0, "upper": 1, "prior": "normal"}, "needs both"),
+                     ({"lower": 0, "upper": 1, "scale": "log"}, "lower > 0"), ({"lower": 0, "upper": 1, "fixed": 2}, "outside"),
+                     ({"lower": 0, "upper": 1, "foo": 2}, "unknown key 'foo'"), ({"upper": 1}, "missing required key 'lower'")]:
+        with pytest.raises(InputError, match=msg):
+            ParameterSet.from_config({"a": bad})
+
+
+def test_parameter_set_prior_and_mapping():
+    p = [Parameter("a", "m", 1.0, 4.0, "loguniform", scale="log"),
+         Parameter("b", "", -1.0, 1.0, "normal", mu=0.2, sigma=0.5),
+         Parameter("c", "", 0.0, 1.0, fixed=0.5)]
+    ps = ParameterSet(p)
+    assert ps.names == ["a", "b"] and ps.ndim == 2
+    x = ps.from_dict({"a": 2.0, "b": 0.1})
+    assert x[0] == pytest.approx(math.log(2.0))
+    assert ps.to_dict(x) == pytest.approx({"a": 2.0, "b": 0.1, "c": 0.5})
+    # density of ln a under a loguniform prior is flat: 1 / ln(4); b: truncated normal
+    from scipy import stats
+    ref_b = stats.truncnorm.logpdf(0.1, (-1 - 0.2) / 0.5, (1 - 0.2) / 0.5, loc=0.2, scale=0.5)
+    assert ps.log_prior(x) == pytest.approx(-math.log(math.log(4.0)) + ref_b, rel=1e-12)
+    assert ps.log_prior(np.array([math.log(5.0), 0.0])) == -math.inf
+    draws = ps.physical(ps.sample_prior(20000, 0))
+    # loguniform median sqrt(1 * 4) = 2; 4 sd of the sample median (~1.2 / (2 f sqrt n)) ~ 0.02
+    assert np.median(draws[:, 0]) == pytest.approx(2.0, abs=0.04)
+    assert np.all((draws[:, 1] >= -1) & (draws[:, 1] <= 1))
+
+
+def write_csv(path, obs):
+    write_centerline_csv(path, obs.to_columns())
+
+
+def test_centerline_csv_errors(tmp_path):
+    f = tmp_path / "c.csv"
+    f.write_text("")
+    with pytest.raises(InputError, match=r"c.csv: empty centerline file"):
+        read_centerline_csv(f)
+    f.write_text("s_px,x_px,y_px,x_undist_px,y_undist_px,sx_px,sy_px,width_px,intensity,flags\n")
+    with pytest.raises(InputError, match="header but no points"):
+        read_centerline_csv(f)
+    good = "0,1,2,1,2,0.5,0.5,3,1,0\n1,2,2,2,2,0.5,0.5,3,1,0\n2,3,2,3,2,0.5,0.5,3,1,0\n"
+    f.write_text("s_px,x_px,y_px,x_undist_px,y_undist_px,sx_px,sy_px,width_px,intensity,flags\n" + good + "3,4,2,4,2,0.5\n")
+    with pytest.raises(InputError, match=r"c.csv:5: expected 10 comma-separated values, got 6"):
+        read_centerline_csv(f)
+    f.write_text("s_px,x_px,y_px,x_undist_px,y_undist_px,sx_px,sy_px,width_px,intensity,flags\n" + good + "3,abc,2,4,2,0.5,0.5,3,1,0\n")
+    with pytest.raises(InputError, match=r"c.csv:5: column x_px = 'abc' is not a number"):
+        read_centerline_csv(f)
+    f.write_text("s_px,x_px,y_px\n0,1,2\n")
+    with pytest.raises(InputError, match=r"c.csv:1: header lacks column 'x_undist_px'"):
+        read_centerline_csv(f)
+    with pytest.raises(InputError, match="not found"):
+        read_centerline_csv(tmp_path / "missing.csv")
+
+
+def make_config(tmp_path, fit_section) -> Path:
+    cfg = yaml.safe_load((ROOT / "configs" / "bouncing_330.yaml").read_text())
+    cfg["fit"] = fit_section
+    p = tmp_path / "cfg.yaml"
+    p.write_text(yaml.safe_dump(cfg))
+    return p
+
+
+TOY_FIT_SECTION = {
+    "parameters": {
+        "ell": {"prior": "loguniform", "lower": 0.004, "upper": 0.014, "scale": "log", "unit": "m"},
+        "h": {"prior": "uniform", "lower": 0.025, "upper": 0.035, "unit": "m"},
+        "z0": {"prior": "normal", "mu": 0.033, "sigma": 0.001, "lower": 0.029, "upper": 0.037, "unit": "m"},
+        "theta0": {"prior": "normal", "mu": 0.0, "sigma": 0.01, "lower": -0.03, "upper": 0.03, "unit": "rad"},
+        "s_extra_px": {"prior": "loguniform", "lower": 0.02, "upper": 1.0, "scale": "log", "unit": "px"},
+    },
+    "likelihood": {"correlation": "ar1"},
+}
+
+
+def test_cli_path_with_toy_forward_time_series(tmp_path):
+    # two photos of the same toy experiment, through the CSV files and the config the CLI reads
+    m = ToyBounce()
+    paths = []
+    for k in range(2):
+        obs = simulate_observation(m, TRUTH, np.random.default_rng(20 + k), corr_length_px=LAM)
+        p = tmp_path / f"c{k}.csv"
+        write_csv(p, obs)
+        paths.append(p)
+    cfgp = make_config(tmp_path, TOY_FIT_SECTION)
+    cfg, fs, params, like = build_problem(paths, cfgp, forward=m)
+    assert like.correlation == "ar1" and len(like.datasets) == 2
+    res = fit_with_correlation(like, params, n_starts=2, maxeval=4000, seed=0)
+    assert res.converged, res.reason
+    assert "first_stage" in res.extra  # correlation length estimated from a first, independent-points fit
+    lam = res.extra["likelihood"]["corr_length_px"]
+    assert all(3 < c < 60 for c in lam)
+    # D to within 5 Laplace sd of the truth (ell in log coordinates)
+    assert abs(math.log(res.estimates["ell"] / TRUTH["ell"])) < 5 * res.laplace_sd["ell"]
+
+
+def test_config_fit_section_errors(tmp_path):
+    bad = json.loads(json.dumps(TOY_FIT_SECTION))
+    bad["likelihood"]["correlation"] = "ar2"
+    with pytest.raises(InputError, match=r"fit.likelihood.correlation = 'ar2' must be one of ar1, thin, none"):
+        build_problem([], make_config(tmp_path, bad), forward=ToyBounce())
+    bad = json.loads(json.dumps(TOY_FIT_SECTION))
+    bad["optimizer"] = {"algo": "x"}
+    with pytest.raises(InputError, match="unknown key 'algo' in fit.optimizer"):
+        build_problem([], make_config(tmp_path, bad), forward=ToyBounce())
+
+
+def test_time_series_of_different_experiments(tmp_path):
+    m = ToyBounce()
+    paths = []
+    for k, name in enumerate(["tank_a", "tank_b"]):
+        p = tmp_path / f"c{k}.csv"
+        write_csv(p, simulate_observation(m, TRUTH, k))
+        (tmp_path / f"c{k}.csv.json").write_text(json.dumps({"config": {"name": name}}))
+        paths.append(p)
+    with pytest.raises(InputError, match="belongs to experiment 'tank_b'.*one experiment"):
+        build_problem(paths, make_config(tmp_path, TOY_FIT_SECTION), forward=m)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("pipeline.forward") is not None, reason="pipeline.forward exists now")
+def test_missing_forward_model_is_not_built(tmp_path):
+    p = tmp_path / "c.csv"
+    write_csv(p, simulate_observation(ToyBounce(), TRUTH, 0))
+    args = argparse.Namespace(centerlines=[str(p)], config=str(make_config(tmp_path, TOY_FIT_SECTION)),
+                              output=str(tmp_path / "fit.json"), global_alg=None, local_alg=None, n_starts=None,
+                              maxeval=None, seed=None)
+    with pytest.raises(NotBuiltError):
+        command(args)
+    assert not (tmp_path / "fit.json").exists()
