@@ -41,17 +41,17 @@ EVENT_REFRACT, EVENT_REFLECT, EVENT_TIR, EVENT_EXIT = 1, 2, 3, 4
 EVENT_NAMES = {EVENT_REFRACT: "refract", EVENT_REFLECT: "reflect", EVENT_TIR: "tir", EVENT_EXIT: "exit"}
 
 # ---- termination status
-LEFT_WORLD, MAX_LENGTH, MAX_EVENTS, MAX_POINTS, MAX_STEPS = 0, 1, 2, 3, 4
+LEFT_WORLD, MAX_LENGTH, MAX_EVENTS, MAX_POINTS, MAX_STEPS, MAX_DEPTH = 0, 1, 2, 3, 4, 5
 STATUS_NAMES = {LEFT_WORLD: "left_world", MAX_LENGTH: "max_length", MAX_EVENTS: "max_events",
-                MAX_POINTS: "max_points", MAX_STEPS: "max_steps"}
+                MAX_POINTS: "max_points", MAX_STEPS: "max_steps", MAX_DEPTH: "max_depth"}
 
 # ---- branch policies at a Fresnel split
 DOMINANT, TRANSMIT, REFLECT, RANDOM = 0, 1, 2, 3
 POLICIES = {"dominant": DOMINANT, "transmit": TRANSMIT, "reflect": REFLECT, "random": RANDOM}
 
 # ---- options vector
-O_METHOD, O_H, O_RTOL, O_ATOL, O_SMAX, O_MAXEV, O_POLICY, O_FRACS, O_MAXSTEPS, O_RECORD = range(10)
-N_OPTS = 10
+O_METHOD, O_H, O_RTOL, O_ATOL, O_SMAX, O_MAXEV, O_POLICY, O_FRACS, O_MAXSTEPS, O_RECORD, O_TAUMAX = range(11)
+N_OPTS = 11
 RK4, DP45 = 0, 1
 
 _NUDGE = 1e-9  # m: how far past a face we probe to find the region a ray enters
@@ -301,7 +301,8 @@ def trace_one(x0, d0, region, w0, s0, opl0, tau0, boxes, box_med, kinds, pars, t
     """
     method = int(opts[O_METHOD])
     rtol, atol = opts[O_RTOL], opts[O_ATOL]
-    smax = opts[O_SMAX]
+    smax_total = opts[O_SMAX]
+    taumax = opts[O_TAUMAX]
     max_ev = min(int(opts[O_MAXEV]), ev.shape[0])
     policy = int(opts[O_POLICY])
     frac_s = opts[O_FRACS]
@@ -329,6 +330,14 @@ def trace_one(x0, d0, region, w0, s0, opl0, tau0, boxes, box_med, kinds, pars, t
         kind, par, tabm = kinds[m], pars[m], tab[off[m]:off[m + 1]]
         axis = -1
         at_smax = False
+        # Stop at the arc length limit, or where the optical depth reaches taumax (a photon's
+        # sampled free flight), whichever comes first in this region.
+        smax = smax_total
+        depth_stop = False
+        if sigt[m] > 0.0 and taumax < np.inf:
+            s_tau = y[6] + (taumax - tau) / sigt[m]
+            if s_tau < smax:
+                smax, depth_stop = s_tau, True
         if kind == md.HOMOGENEOUS:
             n = par[0]
             pn = math.sqrt(y[3] ** 2 + y[4] ** 2 + y[5] ** 2)
@@ -419,7 +428,7 @@ def trace_one(x0, d0, region, w0, s0, opl0, tau0, boxes, box_med, kinds, pars, t
                 return MAX_POINTS, npts, nev, region, steps
             npts += 1
         if at_smax:
-            status = MAX_LENGTH
+            status = MAX_DEPTH if depth_stop else MAX_LENGTH
             break
         if axis < 0:
             status = MAX_STEPS
@@ -593,6 +602,7 @@ class TraceSettings:
         o[O_FRACS] = self.frac_s
         o[O_MAXSTEPS] = self.max_steps
         o[O_RECORD] = 1.0 if record else 0.0
+        o[O_TAUMAX] = np.inf
         return o
 
 

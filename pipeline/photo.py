@@ -1,0 +1,80 @@
+"""From rendered radiance to what a person or a camera gives: an sRGB preview, and a photo-like
+JPEG with the defects extraction must survive (shot and read noise, a Bayer mosaic and its
+demosaicing, a saturated beam core, JPEG compression, EXIF capture time)."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import io
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from .atomic import atomic_path
+from .imageio import linear_to_srgb
+
+
+def auto_exposure(rgb: np.ndarray, white: float = 0.9, percentile: float = 99.95) -> float:
+    """Scale that maps the bright end of the image (a robust maximum) to ``white``."""
+    lum = rgb.max(axis=-1)
+    ref = np.percentile(lum, percentile)
+    if not np.isfinite(ref) or ref <= 0:
+        ref = lum.max() if lum.max() > 0 else 1.0
+    return white / ref
+
+
+def to_srgb8(rgb: np.ndarray, exposure: float | None = None) -> np.ndarray:
+    """Tone-map linear radiance to 8-bit sRGB (clip after exposure)."""
+    k = auto_exposure(rgb) if exposure is None else exposure
+    return (np.clip(linear_to_srgb(np.clip(rgb * k, 0, 1)), 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def write_preview(path, rgb: np.ndarray, exposure: float | None = None) -> None:
+    """An 8-bit sRGB PNG a person can look at."""
+    img = to_srgb8(rgb, exposure)
+    ok, buf = cv2.imencode(".png", img[..., ::-1])
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.tobytes())
+
+
+def photo_like(rgb: np.ndarray, cfg: dict) -> np.ndarray:
+    """Simulate a camera: returns an 8-bit sRGB image (before JPEG compression).
+
+    The exposure puts the brightest beam pixel at ``photo.saturation`` times the full well, so a
+    value above 1 clips the core like an over-exposed photo.
+    """
+    p = cfg["photo"]
+    rng = np.random.default_rng(p["seed"])
+    full_well = p["full_well"]
+    peak = np.percentile(rgb.max(axis=-1), 99.99)
+    gain = p["saturation"] * full_well / max(peak, 1e-30)
+    e = rgb * gain + p["ambient"] * full_well  # electrons, plus a dim room's ambient light
+    H, W, _ = e.shape
+    mosaic = np.empty((H, W))
+    # RGGB: R at (even, even), G at (even, odd) and (odd, even), B at (odd, odd)
+    mosaic[0::2, 0::2] = e[0::2, 0::2, 0]
+    mosaic[0::2, 1::2] = e[0::2, 1::2, 1]
+    mosaic[1::2, 0::2] = e[1::2, 0::2, 1]
+    mosaic[1::2, 1::2] = e[1::2, 1::2, 2]
+    mosaic = rng.poisson(np.clip(mosaic, 0, None)).astype(float) + rng.normal(0, p["read_noise"], mosaic.shape)
+    raw = np.clip(mosaic / full_well, 0, 1)
+    raw16 = (raw * 65535 + 0.5).astype(np.uint16)
+    # OpenCV names Bayer codes by the second row's 2nd and 3rd pixels: our RGGB is its "BG"
+    bgr = cv2.demosaicing(raw16, cv2.COLOR_BayerBG2BGR)
+    lin = bgr[..., ::-1].astype(np.float64) / 65535.0
+    return (np.clip(linear_to_srgb(lin), 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def write_photo(path, rgb: np.ndarray, cfg: dict) -> None:
+    """Write the photo-like JPEG at ``photo.jpeg_quality`` with EXIF DateTimeOriginal."""
+    img = Image.fromarray(photo_like(rgb, cfg))
+    exif = Image.Exif()
+    t = cfg["photo"]["capture_time"]
+    stamp = _dt.datetime.fromisoformat(t).strftime("%Y:%m:%d %H:%M:%S")
+    exif[0x0132] = stamp  # DateTime
+    exif.get_ifd(0x8769)[0x9003] = stamp  # DateTimeOriginal
+    buf = io.BytesIO()
+    img.save(buf, format="JPEG", quality=int(cfg["photo"]["jpeg_quality"]), exif=exif.tobytes())
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buf.getvalue())

@@ -1,0 +1,498 @@
+"""``rrte simulate``: render a laser-through-sugar scene by non-linear photon mapping.
+
+Light transport follows the seed (DESIGN.md "Physics"): photons from the laser travel on curved
+paths (``pipeline.photons``); camera rays, traced backwards through the front glass and the
+graded liquid on curved paths too (so the camera sees the beam displaced, as a real camera does),
+gather the beam radiance estimate
+
+    L(camera) = sum_j K(d_j) DeltaPhi_j P(omega_j . omega_view) tau_j / n(u_j)^2,
+
+with K the 2D Epanechnikov kernel of radius r in the distance d_j from photon j to the camera
+ray, DeltaPhi_j the power the photon scatters, P the Henyey-Greenstein phase function, tau_j the
+camera ray's transmittance (Fresnel factors and exp(-sigma_t s)) from u_j to the camera, and the
+1/n^2 that turns radiance in the liquid into basic radiance L/n^2, which is what crosses the
+interfaces to the camera in air unchanged apart from the Fresnel factors.
+
+The image holds radiance in W m^-2 sr^-1: channels R, G, B (the laser's colour times its
+radiance, plus the ambient-lit background), and ground-truth channels ``truth.dist_px``
+(distance to the true beam centerline as the camera sees it) and ``truth.depth_m`` (camera-space
+depth of that centerline point). The header holds the full config and the ground truth (true 3D
+beam path; its projection in pixels) as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+import numba as nb
+import numpy as np
+from numba import njit
+
+from . import __version__, camera as cammod, config, medium as md, photons as ph, scene as sc, tracer as tr
+from .atomic import atomic_path, check_writable
+from .errors import InputError
+
+_INV_4PI = 1.0 / (4.0 * math.pi)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _hg(cos_t, g):
+    """Henyey-Greenstein phase function, 1/sr."""
+    den = 1.0 + g * g - 2.0 * g * cos_t
+    return _INV_4PI * (1.0 - g * g) / (den * math.sqrt(den))
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _herm(P, D, s, j, u, out):
+    """Cubic Hermite point on polyline interval j at fraction u (tangents = directions * length)."""
+    ds = s[j + 1] - s[j]
+    u2 = u * u
+    u3 = u2 * u
+    h00 = 2 * u3 - 3 * u2 + 1
+    h10 = u3 - 2 * u2 + u
+    h01 = -2 * u3 + 3 * u2
+    h11 = u3 - u2
+    for a in range(3):
+        out[a] = h00 * P[j, a] + h10 * ds * D[j, a] + h01 * P[j + 1, a] + h11 * ds * D[j + 1, a]
+
+
+@njit(cache=True, error_model="numpy")
+def _gather_segment(A, B, s_a, s_b, trans_a, sig_t, grid_o, cell, gshape, gstart, gpos, gdir, gpow,
+                    radius, g, lkind, lpar, ltab):
+    """Beam radiance gathered from photons within ``radius`` of the short chord A-B."""
+    ex, ey, ez = B[0] - A[0], B[1] - A[1], B[2] - A[2]
+    L2 = ex * ex + ey * ey + ez * ez
+    if L2 <= 0.0:
+        return 0.0
+    inv_len = 1.0 / math.sqrt(L2)
+    vx, vy, vz = -ex * inv_len, -ey * inv_len, -ez * inv_len  # toward the camera
+    ci = int(math.floor((A[0] - grid_o[0]) / cell))
+    cj = int(math.floor((A[1] - grid_o[1]) / cell))
+    ck = int(math.floor((A[2] - grid_o[2]) / cell))
+    nx, ny, nz = gshape[0], gshape[1], gshape[2]
+    if ci < -1 or cj < -1 or ck < -1 or ci > nx or cj > ny or ck > nz:
+        return 0.0
+    r2 = radius * radius
+    knorm = 2.0 / (math.pi * r2)
+    total = 0.0
+    for i in range(max(ci - 1, 0), min(ci + 2, nx)):
+        for j in range(max(cj - 1, 0), min(cj + 2, ny)):
+            base = (i * ny + j) * nz
+            for k in range(max(ck - 1, 0), min(ck + 2, nz)):
+                c = base + k
+                for p in range(gstart[c], gstart[c + 1]):
+                    px, py, pz = gpos[p, 0] - A[0], gpos[p, 1] - A[1], gpos[p, 2] - A[2]
+                    t = (px * ex + py * ey + pz * ez) / L2
+                    if t < 0.0 or t >= 1.0:  # each photon counts on the one chord it projects into
+                        continue
+                    dx, dy, dz = px - t * ex, py - t * ey, pz - t * ez
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 >= r2:
+                        continue
+                    cos_t = gdir[p, 0] * vx + gdir[p, 1] * vy + gdir[p, 2] * vz
+                    n2, _, _, _ = md.n2_half_grad(lkind, lpar, ltab, gpos[p, 0], gpos[p, 1], gpos[p, 2])
+                    tau = sig_t * (s_a + t * (s_b - s_a))
+                    total += knorm * (1.0 - d2 / r2) * gpow[p] * _hg(cos_t, g) * trans_a * math.exp(-tau) / n2
+    return total
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box,
+                   tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, out,
+                   out_steps):
+    n = origins.shape[0]
+    chunk = 256
+    nchunks = (n + chunk - 1) // chunk
+    lm = box_med[0]
+    lkind, lpar, ltab = kinds[lm], pars[lm], tab[off[lm]:off[lm + 1]]
+    sig_l = sigt[lm]
+    cap = int(opts[tr.O_MAXEV])
+    for c in nb.prange(nchunks):
+        maxp = 4096
+        P = np.empty((maxp, 3))
+        D = np.empty((maxp, 3))
+        s = np.empty(maxp)
+        o = np.empty(maxp)
+        w = np.empty(maxp)
+        ta = np.empty(maxp)
+        tp = np.empty(maxp)
+        ev = np.empty((max(cap, 1), tr.EV_FIELDS))
+        rng = np.zeros(1, np.uint64)
+        A = np.empty(3)
+        B = np.empty(3)
+        M = np.empty(3)
+        for i in range(c * chunk, min(n, (c + 1) * chunk)):
+            st, npts, nev, reg, steps = tr.trace_one(origins[i], dirs[i], -1, 1.0, 0.0, 0.0, 0.0, boxes,
+                                                     box_med, kinds, pars, tab, off, sigt, opts, rng,
+                                                     P, D, s, o, w, ta, tp, ev)
+            out_steps[i] = steps
+            beam = 0.0
+            for j in range(npts - 1):
+                ds = s[j + 1] - s[j]
+                if ds <= 0.0:
+                    continue
+                _herm(P, D, s, j, 0.5, M)
+                if not (liquid_box[0] <= M[0] <= liquid_box[1] and liquid_box[2] <= M[1] <= liquid_box[3]
+                        and liquid_box[4] <= M[2] <= liquid_box[5]):
+                    continue
+                # skip chords whose bounding box (plus the kernel) misses the photon grid
+                lo_y = min(P[j, 1], P[j + 1, 1]) - 2 * radius
+                hi_y = max(P[j, 1], P[j + 1, 1]) + 2 * radius
+                if hi_y < grid_o[1] or lo_y > grid_o[1] + cell * gshape[1]:
+                    continue
+                m = int(math.ceil(ds / radius))
+                trans = w[j + 1] * math.exp(-ta[j])
+                _herm(P, D, s, j, 0.0, A)
+                for q in range(m):
+                    _herm(P, D, s, j, (q + 1.0) / m, B)
+                    beam += _gather_segment(A, B, (q * ds) / m, ((q + 1.0) * ds) / m, trans, sig_l, grid_o,
+                                            cell, gshape, gstart, gpos, gdir, gpow, radius, g, lkind, lpar, ltab)
+                    A[0], A[1], A[2] = B[0], B[1], B[2]
+            out[i, 0] = beam
+            # the background plane y = bg[1], seen where the ray crosses it outside the tank
+            out[i, 1] = 0.0
+            if bg[0] > 0.0:
+                for j in range(npts - 1):
+                    y0, y1 = P[j, 1] - bg[1], P[j + 1, 1] - bg[1]
+                    if y0 == y1 or (y0 > 0.0) == (y1 > 0.0) or _in_box(tank_box, P[j]):
+                        continue
+                    t = y0 / (y0 - y1)
+                    x = P[j, 0] + t * (P[j + 1, 0] - P[j, 0])
+                    z = P[j, 2] + t * (P[j + 1, 2] - P[j, 2])
+                    a = int(math.floor((x - bg[2]) / bg[4]))
+                    b = int(math.floor((z - bg[3]) / bg[4]))
+                    inside = 0 <= a < int(bg[7]) and 0 <= b < int(bg[8])
+                    lum = bg[9] if not inside else (bg[5] if (a + b) % 2 == 0 else bg[6])
+                    out[i, 1] = lum * w[j + 1] * math.exp(-ta[j + 1])
+                    break
+            # basic radiance L/n^2 arrives at the camera; a camera under water sees n^2 times it
+            out[i, 0] *= n2cam
+            out[i, 1] *= n2cam
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _in_box(b, p):
+    return b[0] < p[0] < b[1] and b[2] < p[1] < b[3] and b[4] < p[2] < b[5]
+
+
+# --------------------------------------------------------------------------- scene set-up
+
+
+def laser_rgb(wavelength: float) -> np.ndarray:
+    """Linear sRGB colour of a monochromatic source, normalised to unit luminance-weighted sum.
+
+    A coarse piecewise-linear visible-spectrum ramp (after Bruton's wavelength-to-RGB), enough
+    to tell a green laser (532 nm) from a red one (633/650 nm).
+    """
+    nm = wavelength * 1e9
+    if nm < 440:
+        rgb = [(440 - nm) / 60, 0.0, 1.0]
+    elif nm < 490:
+        rgb = [0.0, (nm - 440) / 50, 1.0]
+    elif nm < 510:
+        rgb = [0.0, 1.0, (510 - nm) / 20]
+    elif nm < 580:
+        rgb = [(nm - 510) / 70, 1.0, 0.0]
+    elif nm < 645:
+        rgb = [1.0, (645 - nm) / 65, 0.0]
+    else:
+        rgb = [1.0, 0.0, 0.0]
+    rgb = np.asarray(rgb)
+    return rgb / (0.2126 * rgb[0] + 0.7152 * rgb[1] + 0.0722 * rgb[2])
+
+
+def _camera_settings() -> tr.TraceSettings:
+    # RK4 at 2 mm: the camera rays' curvature in the gradient is <~ 10 /m, so the position error
+    # is < 1e-9 m, four orders below a pixel's footprint (~30 um)
+    return tr.TraceSettings(method="rk4", step=2e-3, max_length=5.0, max_events=32, max_points=4096,
+                            policy="dominant")
+
+
+def _check_scene(cfg: dict, cam: cammod.Camera, scene: sc.Scene) -> None:
+    t = cfg["tank"]
+    corners = np.array([[x, y, z] for x in (0, t["inner_length"]) for y in (0, t["inner_width"])
+                        for z in (0, t["liquid_height"])])
+    pc = (corners - cam.center) @ cam.R.T
+    if np.all(pc[:, 2] <= 0):
+        raise InputError("camera: the tank is behind the camera (check camera.position and camera.target).")
+    uv = cam.project(corners[pc[:, 2] > 0])
+    if (uv[:, 0].max() < 0 or uv[:, 0].min() > cam.width or uv[:, 1].max() < 0 or uv[:, 1].min() > cam.height):
+        raise InputError("camera: the camera sees no part of the tank's liquid (check camera.position, "
+                         "camera.target and the focal length).")
+    if cfg["render"]["laser"] and sc.LIQUID not in _regions_hit(cfg, scene):
+        raise InputError("laser: the laser beam never reaches the liquid (it misses the tank or is "
+                         "reflected away at the wall).")
+
+
+def _regions_hit(cfg: dict, scene: sc.Scene) -> set:
+    p = tr.trace(scene, cfg["laser"]["position"], cfg["laser"]["direction"],
+                 tr.TraceSettings(max_length=5.0, max_points=200000))
+    return {int(e[tr.EV_TO]) for e in p.events}
+
+
+def render_settings(cfg: dict) -> dict:
+    """The ``render`` section with defaults."""
+    return cfg["render"]
+
+
+def estimate_memory(cfg: dict) -> float:
+    """Bytes the render will need (photons + image buffers), to refuse absurd configs."""
+    r = cfg["render"]
+    cam = cfg["camera"]
+    length = cfg["tracer"]["max_length"]
+    n_first = r["sub_rays"] * length / r["photon_spacing"] * 4  # a few bright branches per sub-ray
+    n_walk = r["photons"] * (min(r["max_orders"], 12) * 7 * 8) if r["mode"] == "multiple" else 0
+    pixels = cam["width"] * cam["height"]
+    return n_first * 7 * 8 * 2 + n_walk + pixels * 8 * 12
+
+
+def render(cfg: dict, progress: bool = True) -> dict:
+    """Render the scene of a validated config.
+
+    Returns
+    -------
+    dict
+        ``rgb`` (H, W, 3) float32 radiance, ``beam`` (H, W) beam radiance, ``background`` (H, W),
+        ``truth_dist_px``, ``truth_depth_m`` (H, W), ``truth`` (JSON-able ground truth),
+        ``stats`` (timings and counts).
+    """
+    from tqdm import tqdm
+
+    r = cfg["render"]
+    cam = cammod.camera_from_config(cfg["camera"])
+    liquid = md.liquid_from_config(cfg)
+    scene = sc.tank_scene(cfg, liquid=liquid, extra_points=np.array([cam.center]))
+    _check_scene(cfg, cam, scene)
+    need = estimate_memory(cfg)
+    if need > r["max_memory_gb"] * 2**30:
+        raise InputError(f"render: this config would need about {need / 2**30:.1f} GiB "
+                         f"(render.max_memory_gb = {r['max_memory_gb']}); lower render.photons, "
+                         f"render.sub_rays or the camera resolution.")
+    stats: dict = {}
+    settings = tr.settings_from_config(cfg)
+    photons, branches = ph.Photons.concat([]), []
+    t0 = time.perf_counter()
+    if r["laser"]:
+        bar = tqdm(total=r["sub_rays"], desc="laser sub-rays", disable=not progress, leave=False)
+        photons, branches = ph.first_scatter_photons(cfg, scene, settings, r["sub_rays"], r["photon_spacing"],
+                                                     seed=r["seed"], progress=bar)
+        bar.close()
+    stats["seconds_photons_first"] = time.perf_counter() - t0
+    stats["photons_first"] = len(photons)
+    if r["laser"] and r["mode"] == "multiple":
+        t0 = time.perf_counter()
+        wseed = r["seed"] + 1 if r["walk_seed"] is None else r["walk_seed"]
+        walk, balance = ph.random_walk_photons(cfg, scene, r["photons"], seed=wseed,
+                                               max_orders=r["max_orders"])
+        stats["seconds_photons_walk"] = time.perf_counter() - t0
+        stats["photons_walk"] = len(walk)
+        stats["walk_balance"] = balance
+        stats["photons_per_s"] = r["photons"] / stats["seconds_photons_walk"]
+        photons = ph.Photons.concat([photons, walk])
+    grid = ph.PhotonGrid.build(photons, r["kernel_radius"])
+
+    # camera rays, in row bands so the progress bar moves; k x k rays per pixel when supersampling
+    W, H, k = cam.width, cam.height, r["supersample"]
+    sub = (np.arange(k) + 0.5) / k - 0.5
+    su, sv = np.meshgrid(sub, sub)
+    out = np.zeros((H * W, 2))
+    steps = 0
+    opts = _camera_settings().options(True)
+    boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
+    bg = _background_params(cfg)
+    reg = scene.region_of(cam.center)
+    n2cam = float(scene.media[scene.box_medium[reg]].index(cam.center[None])[0] ** 2)
+    t0 = time.perf_counter()
+    band = max(1, H // 20)
+    bar = tqdm(total=H, desc="camera rows", disable=not progress, leave=False)
+    for r0 in range(0, H, band):
+        r1 = min(H, r0 + band)
+        uu, vv = np.meshgrid(np.arange(W, dtype=float), np.arange(r0, r1, dtype=float))
+        pix = np.column_stack([(uu.ravel()[:, None] + su.ravel()).ravel(), (vv.ravel()[:, None] + sv.ravel()).ravel()])
+        o, d = cam.pixel_rays(pix)
+        res = np.zeros((len(pix), 2))
+        st = np.zeros(len(pix), np.int64)
+        _render_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab,
+                       off, sigt, opts, boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), n2cam, grid.origin,
+                       grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
+                       r["kernel_radius"], liquid.hg_g, bg, res, st)
+        out[r0 * W:r1 * W] = res.reshape(-1, k * k, 2).mean(axis=1)
+        steps += int(st.sum())
+        bar.update(r1 - r0)
+    bar.close()
+    stats["seconds_camera"] = time.perf_counter() - t0
+    stats["camera_rays"] = H * W * k * k
+    stats["camera_ray_steps"] = steps
+    stats["camera_ray_steps_per_s"] = steps / stats["seconds_camera"]
+    beam = out[:, 0].reshape(H, W)
+    background = out[:, 1].reshape(H, W)
+    rgb = beam[..., None] * laser_rgb(cfg["laser"]["wavelength"]) + background[..., None]
+
+    from . import truth
+    t0 = time.perf_counter()
+    if r["laser"]:
+        gt = truth.ground_truth(cfg, scene, cam)
+        dist, depth = truth.distance_channels(gt, cam)
+    else:
+        gt = dict(beam_xyz_m=[], beam_px=[], visible=[], depth_m=[], events=[])
+        dist, depth = np.full((H, W), np.inf), np.full((H, W), np.nan)
+    stats["seconds_truth"] = time.perf_counter() - t0
+    return dict(rgb=rgb.astype(np.float32), beam=beam, background=background, truth_dist_px=dist,
+                truth_depth_m=depth, truth=gt, stats=stats, camera=cam, scene=scene)
+
+
+def _background_params(cfg: dict) -> np.ndarray:
+    bg = cfg["render"]["background"]
+    p = np.zeros(10)
+    if bg["type"] == "checkerboard":
+        p[:10] = [1.0, bg["plane_y"], bg["origin"][0], bg["origin"][1], bg["square"], bg["white"], bg["black"],
+                  bg["squares"][0], bg["squares"][1], bg["wall"]]
+    elif bg["type"] == "wall":
+        p[:10] = [1.0, bg["plane_y"], 0, 0, 1.0, 0, 0, 0, 0, bg["wall"]]
+    return p
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("config", help="scene config (YAML)")
+    parser.add_argument("-o", "--output", required=True, help="OpenEXR image to write")
+    parser.add_argument("--preview", help="also write an 8-bit sRGB PNG preview here")
+    parser.add_argument("--photo", help="also write a photo-like JPEG (noise, Bayer, JPEG) here")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def command(args: argparse.Namespace) -> int:
+    cfg = config.load(args.config)
+    for p in (args.output, args.preview, args.photo):
+        if p:
+            check_writable(p)
+    res = render(cfg, progress=not args.quiet)
+    from . import imageio, photo
+    header = dict(config=json.dumps(cfg), truth=json.dumps(res["truth"]), software=f"rrte {__version__}",
+                  units="W m^-2 sr^-1 (linear radiance)")
+    chans = {"R": res["rgb"][..., 0], "G": res["rgb"][..., 1], "B": res["rgb"][..., 2],
+             "truth.dist_px": res["truth_dist_px"].astype(np.float32),
+             "truth.depth_m": res["truth_depth_m"].astype(np.float32)}
+    imageio.write_exr(args.output, chans, header)
+    if args.preview:
+        photo.write_preview(args.preview, res["rgb"])
+    if args.photo:
+        photo.write_photo(args.photo, res["rgb"], cfg)
+    s = res["stats"]
+    print(f"{args.output}: {res['camera'].width}x{res['camera'].height}, {s['photons_first']} first-scatter "
+          f"photons, camera {s['seconds_camera']:.1f} s")
+    return 0
+
+
+def _kdtree_gather(scene: sc.Scene, cam: cammod.Camera, grid: ph.PhotonGrid, pixels: np.ndarray,
+                   radius: float, g: float) -> np.ndarray:
+    """The baseline a user would write: scipy's cKDTree over the photons, queried along each
+    camera ray's chords (same rays, same kernel, same estimate; no Numba)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(grid.position)
+    liquid = scene.media[scene.box_medium[sc.LIQUID]]
+    sig = liquid.sigma_s + liquid.sigma_a
+    o, d = cam.pixel_rays(pixels)
+    out = np.zeros(len(pixels))
+    st = _camera_settings()
+    for i in range(len(pixels)):
+        p = tr.trace(scene, o[i], d[i], st)
+        for j in range(len(p.points) - 1):
+            ds = p.s[j + 1] - p.s[j]
+            mid = ph.hermite(p.points[j], p.points[j + 1], p.directions[j] * ds, p.directions[j + 1] * ds, 0.5)
+            if ds <= 0 or not ph.in_liquid(scene, mid[None])[0]:
+                continue
+            m = int(np.ceil(ds / radius))
+            u = np.linspace(0, 1, m + 1)
+            pts = ph.hermite(p.points[j], p.points[j + 1], p.directions[j] * ds, p.directions[j + 1] * ds, u)
+            trans = p.weight[j + 1] * np.exp(-p.optical_depth[j])
+            for q in range(m):
+                A, B = pts[q], pts[q + 1]
+                e = B - A
+                L2 = e @ e
+                cand = tree.query_ball_point(0.5 * (A + B), radius + 0.5 * np.sqrt(L2))
+                if not cand:
+                    continue
+                P = grid.position[cand] - A
+                t = P @ e / L2
+                dd = P - t[:, None] * e
+                d2 = (dd**2).sum(1)
+                ok = (t >= 0) & (t < 1) & (d2 < radius**2)
+                if not ok.any():
+                    continue
+                v = -e / np.sqrt(L2)
+                cos_t = grid.direction[cand][ok] @ v
+                n2 = liquid.index(grid.position[cand][ok]) ** 2
+                den = 1 + g * g - 2 * g * cos_t
+                hg = (1 - g * g) / (4 * np.pi * den * np.sqrt(den))
+                tau = sig * (q + t[ok]) * ds / m
+                out[i] += np.sum(2 / (np.pi * radius**2) * (1 - d2[ok] / radius**2) * grid.power[cand][ok]
+                                 * hg * trans * np.exp(-tau) / n2)
+    return out
+
+
+def bench_render(config_path: str | None = None) -> dict:
+    """Render figures of the default bouncing scene at 1280x800 (single and multiple scattering)."""
+    import copy
+    from pathlib import Path
+
+    path = config_path or str(Path(__file__).resolve().parent.parent / "configs" / "bouncing_330.yaml")
+    cfg = config.load(path)
+    cfg["camera"].update(width=1280, height=800)
+    small = copy.deepcopy(cfg)
+    small["camera"].update(width=64, height=40, fx=cfg["camera"]["fx"] / 20)
+    render(small, progress=False)  # compile the kernels outside the timings
+    out: dict = {"config": Path(path).name, "width": 1280, "height": 800}
+    t0 = time.perf_counter()
+    a = render(cfg, progress=False)
+    out["seconds_single_scatter"] = time.perf_counter() - t0
+    out["single_scatter_stats"] = a["stats"]
+    out["camera_ray_steps_per_s"] = a["stats"]["camera_ray_steps_per_s"]
+    c2 = copy.deepcopy(cfg)
+    c2["render"]["seed"] = cfg["render"]["seed"] + 100
+    b = render(c2, progress=False)
+    core = a["beam"] > 0.5 * np.percentile(a["beam"], 99.9)
+    diff = (a["beam"] - b["beam"])[core]
+    out["beam_core_pixels"] = int(core.sum())
+    out["beam_core_rel_noise"] = float(diff.std() / np.sqrt(2) / a["beam"][core].mean())
+    cm = copy.deepcopy(cfg)
+    cm["render"]["mode"] = "multiple"
+    t0 = time.perf_counter()
+    m = render(cm, progress=False)
+    out["seconds_multiple_scatter"] = time.perf_counter() - t0
+    out["photons_per_s"] = m["stats"]["photons_per_s"]
+    out["multiple_scatter_stats"] = m["stats"]
+    # gather: our Numba kernel vs a scipy cKDTree gather on the same 300 pixels near the beam
+    scene, cam = a["scene"], a["camera"]
+    rows, cols = np.nonzero(core)
+    pick = np.linspace(0, len(rows) - 1, 300).astype(int)
+    pix = np.column_stack([cols[pick], rows[pick]]).astype(float)
+    liquid = scene.media[scene.box_medium[sc.LIQUID]]
+    photons, _ = ph.first_scatter_photons(cfg, scene, tr.settings_from_config(cfg), cfg["render"]["sub_rays"],
+                                          cfg["render"]["photon_spacing"], seed=cfg["render"]["seed"])
+    grid = ph.PhotonGrid.build(photons, cfg["render"]["kernel_radius"])
+    boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
+    o, d = cam.pixel_rays(pix)
+    res = np.zeros((len(pix), 2))
+    st = np.zeros(len(pix), np.int64)
+    args = (np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab, off, sigt,
+            _camera_settings().options(True), boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), 1.0, grid.origin,
+            grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
+            cfg["render"]["kernel_radius"], liquid.hg_g, _background_params(cfg), res, st)
+    t0 = time.perf_counter()
+    _render_kernel(*args)
+    t_ours = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    base = _kdtree_gather(scene, cam, grid, pix, cfg["render"]["kernel_radius"], liquid.hg_g)
+    t_base = time.perf_counter() - t0
+    out["gather_seconds_per_pixel_numba"] = t_ours / len(pix)
+    out["gather_seconds_per_pixel_ckdtree"] = t_base / len(pix)
+    out["gather_ratio_vs_ckdtree"] = t_base / t_ours
+    out["gather_max_rel_diff_vs_ckdtree"] = float(np.max(np.abs(res[:, 0] - base)) / np.max(base))
+    return out

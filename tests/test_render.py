@@ -1,0 +1,229 @@
+"""The renderer against closed forms and its own ground truth."""
+
+import copy
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pipeline import config, fresnel, imageio, photons as ph, render, scene as sc, tracer as tr
+
+from conftest import CONFIGS
+
+
+def _cfg(**camera):
+    cfg = config.load(CONFIGS / "bouncing_330.yaml")
+    cfg["camera"].update(camera)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def main_branch_render():
+    # the default scene at the default pixel scale (fx = 1500 px), main branch only
+    cfg = _cfg(width=800, height=500, fx=1500.0)
+    cfg["tracer"]["min_branch_weight"] = 1.0
+    return cfg, render.render(cfg, progress=False)
+
+
+def test_ridge_coincides_with_the_projected_truth(main_branch_render):
+    cfg, res = main_branch_render
+    img, gt = res["beam"], res["truth"]
+    px, X = np.array(gt["beam_px"]), np.array(gt["beam_xyz_m"])
+    # away from the bounce (where the down and up legs meet) and the walls
+    sel = np.array(gt["visible"]) & (X[:, 2] > 0.003) & (X[:, 0] > 0.01) & (X[:, 0] < 0.39)
+    assert sel.sum() > 300
+    assert gt["miss_m_max"] < 1e-8  # the truth projection itself converged
+    px = px[sel]
+    offsets, missing = [], 0
+    # column-wise centroids; each leg of the bounce is a separate branch of y(x)
+    sgn = np.sign(np.diff(px[:, 1]))
+    breaks = np.union1d(np.flatnonzero(sgn[1:] != sgn[:-1]) + 1, np.flatnonzero(np.abs(np.diff(px[:, 0])) > 3) + 1)
+    for leg in np.split(px, breaks):
+        if len(leg) < 4:
+            continue
+        leg = leg[np.argsort(leg[:, 0])]
+        for c in range(int(np.ceil(leg[0, 0])) + 1, int(leg[-1, 0]) - 1):
+            yt = np.interp(c, leg[:, 0], leg[:, 1])
+            slope = np.interp(c, leg[1:, 0], np.diff(leg[:, 1]) / np.diff(leg[:, 0]))
+            r0 = int(np.floor(yt)) - 4
+            prof = img[r0:r0 + 10, c]
+            if prof.sum() <= 0:
+                missing += 1
+                continue
+            yc = (prof * np.arange(r0, r0 + 10)).sum() / prof.sum()
+            offsets.append((yc - yt) / np.hypot(1.0, slope))
+    offsets = np.array(offsets)
+    assert len(offsets) > 300 and missing < 0.02 * len(offsets), missing
+    assert np.sqrt(np.mean(offsets**2)) < 0.1
+
+
+def test_beam_radiance_matches_the_closed_form():
+    """Homogeneous liquid, horizontal beam, camera looking straight at it: the radiance summed
+    across the beam is sigma_s Phi P(90 deg) T_cam / n^2 (the n^2 law of basic radiance)."""
+    cfg = _cfg(width=64, height=400, fx=3000.0, position=[0.2, -0.6, 0.04], target=[0.2, 0.05, 0.04])
+    n_l, sig_s, sig_a, g = 1.36, 0.8, 0.2, 0.6
+    cfg["medium"].update(model="homogeneous", n0=n_l, sigma_s=sig_s, sigma_a=sig_a, hg_g=g)
+    cfg["laser"].update(position=[-0.05, 0.05, 0.04], direction=[1.0, 0.0, 0.0])
+    cfg["tracer"]["min_branch_weight"] = 1.0
+    res = render.render(cfg, progress=False)
+    cam = res["camera"]
+    t = cfg["tank"]
+    ng, tw = t["glass_index"], t["wall_thickness"]
+    sig_t = sig_s + sig_a
+    c = int(round(cam.K[0, 2]))
+    rows = np.arange(cam.height)
+    o, d = cam.pixel_rays(np.column_stack([np.full(len(rows), c), rows]).astype(float))
+    # straight rays with Snell at the faces y = -tw and y = 0: height and Fresnel at the beam plane
+    zeta, T_cam, path_l = [], [], []
+    for di in d:
+        s_t = np.hypot(di[0], di[2])  # sine of the angle to the face normal, in air
+        cg, cl = np.sqrt(1 - (s_t / ng) ** 2), np.sqrt(1 - (s_t / n_l) ** 2)
+        z = o[0, 2] + di[2] / di[1] * (-tw - o[0, 1]) + di[2] / (ng * cg) * tw + di[2] / (n_l * cl) * 0.05
+        zeta.append(z)
+        Rs, Rp, Ts1, Tp1, _ = fresnel.fresnel(1.0, ng, di[1])
+        _, _, Ts2, Tp2, _ = fresnel.fresnel(ng, n_l, cg)
+        # the renderer weights each face by the polarisation-averaged T, face by face
+        T_cam.append((0.5 * (Ts1 + Tp1)) * (0.5 * (Ts2 + Tp2)))
+        path_l.append(0.05 / cl)
+    zeta, T_cam, path_l = map(np.array, (zeta, T_cam, path_l))
+    dz = np.abs(np.gradient(zeta))
+    # the laser's flux at x = 0.2: Fresnel at air->glass->liquid (normal incidence), attenuation
+    f = cfg["laser"]["polarization_s"]
+    T_in = 1 - (f * fresnel.fresnel(1.0, ng, 1.0)[0] + (1 - f) * fresnel.fresnel(1.0, ng, 1.0)[1])
+    T_in *= 1 - (f * fresnel.fresnel(ng, n_l, 1.0)[0] + (1 - f) * fresnel.fresnel(ng, n_l, 1.0)[1])
+    phi = cfg["laser"]["power"] * T_in * np.exp(-sig_t * 0.2)
+    P90 = (1 - g * g) / (4 * np.pi * (1 + g * g) ** 1.5)
+    L = res["beam"][:, c]
+    measured = np.sum(L / (T_cam * np.exp(-sig_t * path_l)) * dz)
+    expected = sig_s * phi * P90 / n_l**2
+    # The sum over rows is a Riemann sum of the beam's cross-section (sigma ~0.3 mm) at the pixel
+    # pitch in the beam plane: 0.5 % off at 0.43 mm/px (fx = 1500), within 0.5 % at 0.21 mm/px
+    # (here) and at 0.11 mm/px, i.e. converging as the pixels shrink; photons along the sub-rays
+    # are staggered by a stratified phase so their 0.2 mm spacing does not alias with the kernel.
+    assert measured == pytest.approx(expected, rel=5e-3)
+
+
+def test_random_walk_flux_balances_the_deterministic_branches():
+    """Photons with Russian roulette on Fresnel and absorption (no scattering) leave the scene
+    with the flux the deterministic branch tracer predicts, within binomial error."""
+    cfg = _cfg()
+    cfg["medium"].update(sigma_s=0.0, sigma_a=3.0)
+    cfg["medium"]["sigma_s"] = 1e-12  # the walk needs sigma_t > 0; scattering is negligible
+    liquid = render.md.liquid_from_config(cfg)
+    scene = sc.tank_scene(cfg, liquid=liquid)
+    st = tr.settings_from_config(cfg)
+    st.min_branch_weight, st.max_branches = 1e-6, 2000
+    paths = tr.trace_branches(scene, cfg["laser"]["position"], cfg["laser"]["direction"], st)
+    leaving = sum(p.transmittance[-1] for p in paths if p.status == "left_world")
+    N = 40000
+    _, bal = ph.random_walk_photons(cfg, scene, N, seed=3)
+    frac = bal["escaped"] / bal["emitted"]
+    sd = np.sqrt(leaving * (1 - leaving) / N)
+    assert abs(frac - leaving) < 4 * sd + 1e-4  # 1e-4: branches below 1e-6 weight not traced
+    assert bal["escaped"] + bal["absorbed"] == pytest.approx(bal["emitted"], rel=1e-12)
+
+
+def test_non_absorbing_scene_returns_all_flux():
+    cfg = _cfg()
+    cfg["medium"].update(sigma_s=5.0, sigma_a=0.0)
+    scene = sc.tank_scene(cfg)
+    _, bal = ph.random_walk_photons(cfg, scene, 4000, seed=5, max_orders=1000)
+    assert bal["absorbed"] == 0.0
+    assert bal["escaped"] == pytest.approx(bal["emitted"], rel=1e-12)
+
+
+def test_multiple_scattering_noise_falls_as_one_over_sqrt_n():
+    cfg = _cfg(width=48, height=30, fx=150.0)
+    cfg["medium"].update(sigma_s=4.0, sigma_a=0.1, hg_g=0.3)
+    cfg["render"].update(mode="multiple", sub_rays=1, kernel_radius=3e-3)
+    cfg["render"]["photon_spacing"] = 1e-2
+    diffs = {}
+    for N in (4000, 16000):
+        imgs = []
+        for seed in (11, 12):
+            c = copy.deepcopy(cfg)
+            c["render"].update(photons=N, walk_seed=seed)
+            imgs.append(render.render(c, progress=False)["beam"])
+        diffs[N] = imgs[0] - imgs[1]
+    mask = np.abs(diffs[16000]) > 0
+    assert mask.sum() > 200
+    v1, v2 = diffs[4000][mask].var(), diffs[16000][mask].var()
+    # variance ratio 4 for 1/sqrt(N) noise; with n effectively independent pixels the log of a
+    # ratio of sample variances has sd ~ sqrt(2/n + 2/n); pixels closer than the kernel share
+    # photons, so take n = pixels / 4
+    n = mask.sum() / 4
+    assert abs(np.log(v1 / v2) - np.log(4.0)) < 4 * np.sqrt(4 / n)
+
+
+@pytest.mark.parametrize("edit,words", [
+    (lambda c: c["camera"].update(target=[1.2, -0.6, 0.04]), "sees no part of the tank"),
+    (lambda c: c["camera"].update(target=[0.2, -1.5, 0.04]), "behind the camera"),
+    (lambda c: c["laser"].update(position=[-0.05, 0.05, 0.12], direction=[1.0, 0.0, 0.0]), "never enters the liquid"),
+    (lambda c: c["render"].update(photons=10**9, mode="multiple"), "would need about"),
+])
+def test_bad_scenes_exit_2_and_write_nothing(tmp_path, edit, words):
+    import yaml
+    cfg = config.read_yaml(CONFIGS / "bouncing_330.yaml")[0]
+    cfg.setdefault("camera", {}).update(width=64, height=40)
+    cfg.setdefault("render", {})
+    full = config.load(CONFIGS / "bouncing_330.yaml")
+    for k in ("camera", "render"):
+        cfg[k] = {**full[k], **cfg[k]}
+    edit(cfg)
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "img.exr"
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "simulate", str(f), "-o", str(out), "--quiet"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    assert words in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists() and list(tmp_path.iterdir()) == [f]
+
+
+def test_unwritable_output_exits_2(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "simulate", str(CONFIGS / "bouncing_330.yaml"),
+                        "-o", "/nonexistent/dir/img.exr", "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2 and "does not exist" in r.stderr
+
+
+def test_simulate_writes_exr_with_truth_preview_and_photo(tmp_path):
+    import yaml
+    cfg = config.read_yaml(CONFIGS / "bouncing_330.yaml")[0]
+    cfg["camera"] = {"width": 160, "height": 100, "fx": 187.5}
+    cfg["render"] = {"sub_rays": 8}
+    cfg["photo"] = {"capture_time": "2014-05-06T07:08:09"}
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    exr, png, jpg = tmp_path / "i.exr", tmp_path / "p.png", tmp_path / "f.jpg"
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "simulate", str(f), "-o", str(exr), "--preview",
+                        str(png), "--photo", str(jpg), "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    chans, attrs = imageio.read_exr(exr)
+    assert {"R", "G", "B", "truth.dist_px", "truth.depth_m"} <= set(chans)
+    assert chans["G"].dtype == np.float32 and chans["G"].shape == (100, 160)
+    truth = imageio.header_json(attrs, "truth")
+    cfg_back = imageio.header_json(attrs, "config")
+    assert cfg_back["name"] == "bouncing_330" and len(truth["beam_px"]) > 10
+    # the truth distance channel is zero on the projected centerline
+    px = np.array(truth["beam_px"])[np.array(truth["visible"])]
+    u, v = np.round(px[len(px) // 2]).astype(int)
+    assert chans["truth.dist_px"][v, u] < 0.75
+    img, meta = imageio.read_image(jpg)
+    assert img.shape[:2] == (100, 160)
+    assert meta["capture_time"].isoformat().startswith("2014-05-06T07:08:09")
+    assert imageio.read_image(png)[0].shape[:2] == (100, 160)
+
+
+def test_photo_like_keeps_colours_and_clips_the_core():
+    from pipeline import photo
+    cfg = {"photo": dict(seed=0, full_well=20000.0, saturation=0.5, ambient=0.0, read_noise=0.0)}
+    for ch in range(3):
+        rgb = np.zeros((40, 40, 3))
+        rgb[..., ch] = 1.0
+        img = photo.photo_like(rgb, cfg)[10:30, 10:30].reshape(-1, 3).mean(0)
+        assert img.argmax() == ch and img[ch] > 150 and np.delete(img, ch).max() < 2
+    cfg["photo"]["saturation"] = 2.0
+    rgb = np.zeros((40, 40, 3))
+    rgb[..., 1] = 1.0
+    assert photo.photo_like(rgb, cfg)[20, 20, 1] == 255
