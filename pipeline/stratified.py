@@ -1,0 +1,1595 @@
+"""Exact laser paths through the tank when the liquid's index depends on z only.
+
+In a medium n(z) the horizontal components of the optical momentum p = n omega are invariants
+(Snell's law in the continuous limit, DESIGN.md "Physics": n cos(elevation) = beta), and with the
+ray parameter t of Sharma et al. (Appl. Opt. 21, 1982; dx/dt = p, ds = n dt) the vertical motion
+obeys p_z^2 = n(z)^2 - beta^2 = g(z).  Between turning points (g = 0) z is monotone and
+
+    t = int dz / sqrt(g),   s = int n dz / sqrt(g),   OPL = int n^2 dz / sqrt(g),
+
+the horizontal distance being beta * t along a fixed horizontal direction.  So a ray is not
+integrated step by step: it is a sequence of *legs* (z monotone between two levels), each a
+quadrature, joined at turning points and at the planar faces of the tank, where Snell's law (the
+tangential momentum is conserved exactly, component by component) and the Fresnel equations act.
+
+Quadrature (why it is exact to rounding, ~1e-15 m over a metre of path)
+-----------------------------------------------------------------------
+* Each leg [z_lo, z_hi] is split at its midpoint into two halves, each integrated in the variable
+  u with z = z_end -+ u^2 anchored at its own end.  Near a turning point g ~ |g'| u^2, so the
+  integrand 2 u w / sqrt(g) is analytic in u: the 1/sqrt|z - z_t| singularity disappears (the
+  classical substitution for Abel-type integrals).  The turning point itself is found by a
+  safeguarded Newton iteration on the spline cubic (or in closed form for the analytic media).
+* A STRATIFIED medium is a C2 cubic spline: its third derivative jumps at every knot, which would
+  cap the order of any rule spanning a knot.  Panels are therefore the spline cells (mapped to u),
+  on each of which the integrand is analytic and a few-point Gauss-Legendre rule converges
+  geometrically.  The analytic media use uniform panels in u.
+* An end that is not a turning point but nearly grazing (g small at a face) has a complex
+  singularity close to the real axis; the first panel is then graded geometrically towards the
+  anchor and the panels near it get more nodes (``nodes + 6``), the standard hp-remedy.
+* g = n^2 - beta^2 is evaluated as g(anchor) + [g(z) - g(anchor)] with the bracket in divided-
+  difference form, so that the tiny g near a turning point keeps its relative precision.
+* Error estimate: every panel is also integrated with one node fewer; the sum of the absolute
+  differences bounds the error of the leg (the rules converge geometrically, so the lower rule's
+  error dominates the higher rule's).  ``StratifiedPath.error_estimate`` adds up the resulting
+  position bounds |p|_max dt + ds over all legs traversed.
+
+Legs are cached within a trace: beta is conserved bitwise across horizontal faces (only p_z is
+recomputed there), so every arch of a bouncing beam repeats the same legs, computed once.  A trace
+of the paper's bouncing beam through the whole tank plus 500 points sampled on it takes ~0.13 ms
+(``bench_invariant``).
+
+Scenes are the axis-aligned boxes of :mod:`pipeline.scene`.  A box filled with a z-only graded
+medium (STRATIFIED, LINEAR_N2, SECH) must not be overlapped by a box of higher priority (true of
+the tank's liquid); homogeneous boxes hold straight segments.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+from numba import njit
+
+from . import medium as md
+from .errors import InputError
+from .fresnel import fresnel, reflectance
+from .scene import Scene
+
+# --------------------------------------------------------------------------- public constants
+
+REFRACT, REFLECT, TIR, EXIT = 0, 1, 2, 3
+EVENT_NAMES = ("refract", "reflect", "TIR", "exit-world")
+ST_EXIT, ST_MAX_EVENTS, ST_MAX_LENGTH, ST_MAX_LEGS, ST_STUCK = 0, 1, 2, 3, 4
+STATUS_NAMES = ("exit-world", "max-events", "max-length", "max-legs", "stuck")
+POLICIES = {"dominant": 0, "transmit": 1, "reflect": 2}
+DEFAULT_NODES = 4
+#: Panel width in u = sqrt(|z - z_end|) (m^0.5) for the analytic media (no knots).
+DEFAULT_DU = 0.005
+Z_ONLY_KINDS = (md.HOMOGENEOUS, md.STRATIFIED, md.LINEAR_N2, md.SECH)
+
+EVENT_DTYPE = np.dtype([
+    ("pos", float, 3), ("kind", np.int64), ("region_from", np.int64), ("region_to", np.int64),
+    ("n1", float), ("n2", float), ("R", float), ("T", float), ("weight_in", float),
+    ("weight", float), ("s", float), ("opl", float), ("alt_dir", float, 3),
+    ("alt_weight", float), ("axis", np.int64), ("side", np.int64),
+])
+PIECE_DTYPE = np.dtype([
+    ("curved", bool), ("region", np.int64), ("s0", float), ("s1", float), ("opl0", float),
+    ("opl1", float), ("z0", float), ("z1", float), ("weight", float), ("error", float),
+])
+
+# --------------------------------------------------------------------------- packed layouts
+
+_MAXN = 24
+
+
+def _gauss_table(nmax: int) -> tuple[np.ndarray, np.ndarray]:
+    x = np.zeros((nmax + 1, nmax))
+    w = np.zeros((nmax + 1, nmax))
+    for n in range(1, nmax + 1):
+        xi, wi = np.polynomial.legendre.leggauss(n)
+        x[n, :n] = xi
+        w[n, :n] = wi
+    return x, w
+
+
+_GLX, _GLW = _gauss_table(_MAXN)
+
+# panel rows: variable range [UA, UB] (UA < UB), anchor ZA, z = ZA + SG u^2, node count NN,
+# cumulative T, S, O from the leg's z_lo to the panel's lower-z end ZL.
+# CELL: the spline cell the panel lies in (-1 for the analytic media); GA, NA, CA: g, n and
+# spline cell at the anchor (GA = 0 at a turning point), for the cancellation-free g.
+P_UA, P_UB, P_ZA, P_SG, P_NN, P_T, P_S, P_O, P_ZL, P_CELL, P_GA, P_NA, P_CA = range(13)
+NPANC = 13
+# leg rows
+(L_ZLO, L_ZHI, L_B2, L_REG, L_P0, L_P1, L_T, L_S, L_O, L_ET, L_ES, L_EO, L_NMAX, L_LOT,
+ L_HIT) = range(15)
+NLEGC = 15
+# piece rows (common part, then straight or curved part)
+(Q_KIND, Q_REG, Q_S0, Q_S1, Q_O0, Q_O1, Q_W, Q_ERR, Q_MED) = range(9)
+(Q_X, Q_Y, Q_Z, Q_DX, Q_DY, Q_DZ, Q_N) = range(9, 16)          # straight
+(Q_HX, Q_HY, Q_ZS, Q_EX, Q_EY, Q_BETA, Q_LEG, Q_SIG, Q_ZE, Q_CT, Q_CS, Q_CO) = range(9, 21)
+NPIEC = 21
+# event rows
+(E_X, E_Y, E_Z, E_KIND, E_RF, E_RT, E_N1, E_N2, E_R, E_T, E_WIN, E_W, E_S, E_OPL, E_AX, E_AY,
+ E_AZ, E_AW, E_AXIS, E_SIDE) = range(20)
+NEVC = 20
+
+_STRAT = md.STRATIFIED
+_LIN = md.LINEAR_N2
+_SECH = md.SECH
+_HOM = md.HOMOGENEOUS
+
+# --------------------------------------------------------------------------- Numba: quadrature
+
+
+@njit(cache=True, inline="always")
+def _nz(kind, par, tab, z):
+    """(n^2, d(n^2/2)/dz, n) of a z-only medium.
+
+    The same formulas as :func:`pipeline.medium.n2_half_grad` (and the same ``_spline_n``), so
+    the values agree bitwise (tested); inlined here because the general evaluator, with its 3D
+    branches, is not inlined by Numba and costs ~25 ns a call against ~4 ns.
+    """
+    if kind == _STRAT:
+        n, dn = md._spline_n(par, tab, z)
+        return n * n, n * dn, n
+    if kind == _LIN:
+        n2 = par[0] + par[1] * z
+        return n2, 0.5 * par[1], math.sqrt(n2)
+    if kind == _SECH:
+        a = par[1] * (z - par[2])
+        sc = 1.0 / math.cosh(a)
+        n2 = par[0] * par[0] * sc * sc
+        return n2, -n2 * par[1] * math.tanh(a), math.sqrt(n2)
+    return par[0] * par[0], 0.0, abs(par[0])
+
+
+@njit(cache=True, inline="always")
+def _nz_cell(kind, par, tab, cell, z):
+    """(n^2, n) with the spline cell known in advance (no floor division per node).
+
+    The arithmetic is that of ``medium._spline_n`` for the same cell, so the values are
+    bitwise those of :func:`pipeline.medium.n2_half_grad` (tested).
+    """
+    if cell >= 0:
+        u = z - (par[0] + cell * par[1])
+        c = 4 * cell
+        n = tab[c] + u * (tab[c + 1] + u * (tab[c + 2] + u * tab[c + 3]))
+        return n * n, n
+    n2, _, n = _nz(kind, par, tab, z)
+    return n2, n
+
+
+@njit(cache=True, inline="always")
+def _g(kind, par, tab, z, beta2):
+    """g = n^2 - beta^2, n^2 and dg/dz at height z."""
+    n2, hz, _ = _nz(kind, par, tab, z)
+    return n2 - beta2, n2, 2.0 * hz
+
+
+@njit(cache=True, inline="always")
+def _integrand(kind, par, tab, za, sg, beta2, u, cell, ga, na, ca):
+    """Integrands of t, s, OPL in the variable u (z = za + sg u^2).
+
+    g is evaluated as g(za) + [g(z) - g(za)] with the bracket in a form free of cancellation
+    (divided differences), with g(za) = 0 at a turning point: near the anchor g ~ |g'| u^2 is
+    tiny, and n(z)^2 - beta^2 computed directly would lose ~1e-16 / g of it, enough to put a
+    1e-12 m noise floor on a path with a few turning points.
+    """
+    du2 = sg * u * u
+    z = za + du2
+    if kind == _STRAT:
+        if cell == ca:
+            z0c = par[0] + cell * par[1]
+            wa = za - z0c
+            w = z - z0c
+            c = 4 * cell
+            c1, c2, c3 = tab[c + 1], tab[c + 2], tab[c + 3]
+            n = tab[c] + w * (c1 + w * (c2 + w * c3))
+            dn = du2 * (c1 + c2 * (w + wa) + c3 * (w * w + w * wa + wa * wa))
+            g = ga + dn * (n + na)
+            n2 = n * n
+        else:
+            n2, n = _nz_cell(kind, par, tab, cell, z)
+            g = n2 - beta2
+    elif kind == _LIN:
+        n2 = par[0] + par[1] * z
+        n = math.sqrt(n2)
+        g = ga + par[1] * du2
+    elif kind == _SECH:
+        a = par[1] * (z - par[2])
+        aa = par[1] * (za - par[2])
+        ch, cha = math.cosh(a), math.cosh(aa)
+        n2 = par[0] * par[0] / (ch * ch)
+        n = math.sqrt(n2)
+        # sech^2 a - sech^2 aa = -sinh(a + aa) sinh(a - aa) / (cosh^2 a cosh^2 aa)
+        g = ga - n2 * math.sinh(a + aa) * math.sinh(par[1] * du2) / (cha * cha)
+    else:
+        n2 = par[0] * par[0]
+        n = abs(par[0])
+        g = ga
+    if g < 1e-300:  # a node can only touch g = 0 through rounding at a turning point
+        g = 1e-300
+    f = 2.0 * u / math.sqrt(g)
+    return f, f * n, f * n2
+
+
+@njit(cache=True)
+def _gauss(kind, par, tab, za, sg, beta2, a, b, nn, cell, ga, na, ca):
+    """Gauss-Legendre (nn nodes) of the three integrands over u in [a, b]."""
+    c = 0.5 * (a + b)
+    h = 0.5 * (b - a)
+    t = 0.0
+    s = 0.0
+    o = 0.0
+    for i in range(nn):
+        ft, fs, fo = _integrand(kind, par, tab, za, sg, beta2, c + h * _GLX[nn, i], cell, ga, na, ca)
+        w = _GLW[nn, i]
+        t += w * ft
+        s += w * fs
+        o += w * fo
+    return h * t, h * s, h * o
+
+
+@njit(cache=True)
+def _rho(kind, par, tab, za, sg, beta2, turn, ga, dga, u):
+    """Relative departure of g from its leading behaviour at the anchor (constant g_a, or
+    |g'_a| u^2 at a turning point): small means the integrand is nearly polynomial on [0, u]."""
+    g, _, _ = _g(kind, par, tab, za + sg * u * u, beta2)
+    if turn:
+        ref = abs(dga) * u * u
+    else:
+        ref = ga
+    if ref <= 0.0:
+        return np.inf
+    return abs(g / ref - 1.0)
+
+
+@njit(cache=True)
+def _breakpoint(kind, par, za, sg, um, du, kfirst, j):
+    """j-th (j >= 1) panel end outward from the anchor, in u; ``um`` at the far end."""
+    if kind == _STRAT:
+        k = kfirst + int(sg) * (j - 1)
+        nseg = int(par[2])
+        if k < 1 or k > nseg - 1:
+            return um
+        d = sg * (par[0] + k * par[1] - za)
+        if d <= 0.0:
+            return um
+        u = math.sqrt(d)
+        return u if u < um else um
+    u = j * du
+    return u if u < um else um
+
+
+@njit(cache=True)
+def _integrate_rows(kind, par, tab, beta2, want_err, pan, i0, i1, err):
+    """Fill the integrals of panel rows i0..i1-1 whose UA, UB, ZA, SG, NN are set.
+
+    One tight loop (rather than a call per panel: passing arrays to a non-inlined Numba
+    function costs reference counting on every call, more than the quadrature of a panel).
+    """
+    nseg = int(par[2])
+    for i in range(i0, i1):
+        a, b, za, sg, nn = pan[i, P_UA], pan[i, P_UB], pan[i, P_ZA], pan[i, P_SG], int(pan[i, P_NN])
+        ga, na, ca = pan[i, P_GA], pan[i, P_NA], int(pan[i, P_CA])
+        cell = -1
+        if kind == _STRAT:
+            um = 0.5 * (a + b)
+            cell = int(math.floor((za + sg * um * um - par[0]) / par[1]))
+            cell = min(max(cell, 0), nseg - 1)
+        t, s, o = _gauss(kind, par, tab, za, sg, beta2, a, b, nn, cell, ga, na, ca)
+        pan[i, P_CELL] = cell
+        pan[i, P_T] = t
+        pan[i, P_S] = s
+        pan[i, P_O] = o
+        pan[i, P_ZL] = za + a * a if sg > 0 else za - b * b
+        if want_err:
+            t1, s1, o1 = _gauss(kind, par, tab, za, sg, beta2, a, b, nn - 1, cell, ga, na, ca)
+            err[0] += abs(t - t1)
+            err[1] += abs(s - s1)
+            err[2] += abs(o - o1)
+
+
+@njit(cache=True)
+def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0, err):
+    """Panels of the half leg from anchor ``za`` to ``zm`` (outward order) into rows i0...
+
+    Returns the next free row.  ``err`` accumulates |I_N - I_{N-1}| for T, S, O.
+    """
+    um = math.sqrt(abs(zm - za))
+    if um == 0.0:
+        return i0
+    ga, _, dga = _g(kind, par, tab, za, beta2)
+    nnear = min(nodes + 6, _MAXN)
+    kfirst = 0
+    if kind == _STRAT:
+        f = (za - par[0]) / par[1]
+        if sg > 0:
+            kfirst = int(math.floor(f)) + 1
+            if kfirst < 1:
+                kfirst = 1
+        else:
+            kfirst = int(math.ceil(f)) - 1
+            if kfirst > int(par[2]) - 1:
+                kfirst = int(par[2]) - 1
+        # a knot that coincides with the anchor (to rounding) is not a panel end
+        if sg * (par[0] + kfirst * par[1] - za) <= 1e-9 * par[1]:
+            kfirst += int(sg)
+    i = i0
+    u1 = _breakpoint(kind, par, za, sg, um, du, kfirst, 1)
+    near = _rho(kind, par, tab, za, sg, beta2, turn, ga, dga, u1) > 0.01
+    if near:
+        # Geometric grading towards the anchor until g is within 1 % of its leading behaviour.
+        levels = 0
+        uj = u1
+        while levels < 60:
+            uj *= 0.5
+            levels += 1
+            if _rho(kind, par, tab, za, sg, beta2, turn, ga, dga, uj) <= 0.01:
+                break
+        pan[i, P_UA], pan[i, P_UB], pan[i, P_NN] = 0.0, uj, nnear
+        i += 1
+        for lev in range(levels, 0, -1):
+            a = u1 * 0.5 ** lev
+            pan[i, P_UA], pan[i, P_UB], pan[i, P_NN] = a, (2.0 * a if lev > 1 else u1), nnear
+            i += 1
+    else:
+        pan[i, P_UA], pan[i, P_UB], pan[i, P_NN] = 0.0, u1, nodes
+        i += 1
+    ua = u1
+    j = 2
+    while ua < um:
+        ub = _breakpoint(kind, par, za, sg, um, du, kfirst, j)
+        if ub > ua:
+            pan[i, P_UA], pan[i, P_UB] = ua, ub
+            pan[i, P_NN] = nnear if (near and ub - ua > 0.05 * ua) else nodes
+            i += 1
+            ua = ub
+        j += 1
+    pan[i0:i, P_ZA] = za
+    pan[i0:i, P_SG] = sg
+    # anchor data for the cancellation-free g: the anchor's cell is the one the first panel
+    # starts in, on the side the half extends to
+    ca = -1
+    if kind == _STRAT:
+        ca = int(math.floor((za + sg * 1e-6 * par[1] - par[0]) / par[1]))
+        ca = min(max(ca, 0), int(par[2]) - 1)
+    _, _, na = _nz(kind, par, tab, za)
+    pan[i0:i, P_GA] = 0.0 if turn else ga
+    pan[i0:i, P_NA] = na
+    pan[i0:i, P_CA] = ca
+    _integrate_rows(kind, par, tab, beta2, want_err, pan, i0, i, err)
+    return i
+
+
+@njit(cache=True)
+def _grow(a, need):
+    if need <= a.shape[0]:
+        return a
+    cap = max(need, 2 * a.shape[0])
+    b = np.empty((cap, a.shape[1]))
+    b[: a.shape[0]] = a
+    return b
+
+
+@njit(cache=True)
+def _build_leg(kind, par, tab, z_lo, z_hi, beta2, lo_turn, hi_turn, nodes, du, want_err, pan, npan):
+    """Panels and cumulative integrals of the leg [z_lo, z_hi]; returns (pan, new npan, totals, errors)."""
+    zm = 0.5 * (z_lo + z_hi)
+    if kind == _STRAT:
+        nk = int((z_hi - z_lo) / par[1]) + 4
+    else:
+        nk = 2 * (int(math.sqrt(0.5 * (z_hi - z_lo)) / du) + 2)
+    pan = _grow(pan, npan + nk + 2 * 64)
+    err = np.zeros(3)
+    i1 = _half(kind, par, tab, z_lo, zm, 1.0, beta2, lo_turn, nodes, du, want_err, pan, npan, err)
+    i2 = _half(kind, par, tab, z_hi, zm, -1.0, beta2, hi_turn, nodes, du, want_err, pan, i1, err)
+    # the upper half was generated downward from z_hi: reverse it into z order
+    a, b = i1, i2 - 1
+    while a < b:
+        for c in range(NPANC):
+            tmp = pan[a, c]
+            pan[a, c] = pan[b, c]
+            pan[b, c] = tmp
+        a += 1
+        b -= 1
+    t = 0.0
+    s = 0.0
+    o = 0.0
+    for r in range(npan, i2):
+        dt, ds, do = pan[r, P_T], pan[r, P_S], pan[r, P_O]
+        pan[r, P_T] = t
+        pan[r, P_S] = s
+        pan[r, P_O] = o
+        t += dt
+        s += ds
+        o += do
+    return pan, i2, t, s, o, err[0], err[1], err[2]
+
+
+@njit(cache=True)
+def _partial(kind, par, tab, pan, r, x, beta2):
+    """(T, S, O) from the lower-z end of panel r to the point whose variable is x."""
+    za, sg, nn, cell = pan[r, P_ZA], pan[r, P_SG], int(pan[r, P_NN]), int(pan[r, P_CELL])
+    ga, na, ca = pan[r, P_GA], pan[r, P_NA], int(pan[r, P_CA])
+    if sg > 0:
+        return _gauss(kind, par, tab, za, sg, beta2, pan[r, P_UA], x, nn, cell, ga, na, ca)
+    return _gauss(kind, par, tab, za, sg, beta2, x, pan[r, P_UB], nn, cell, ga, na, ca)
+
+
+@njit(cache=True)
+def _leg_at_z(kind, par, tab, pan, legrow, z):
+    """Cumulative (T, S, O) from the leg's z_lo to height z (clamped into the leg)."""
+    p0, p1, beta2 = int(legrow[L_P0]), int(legrow[L_P1]), legrow[L_B2]
+    if p1 <= p0 or z <= legrow[L_ZLO]:
+        return 0.0, 0.0, 0.0
+    if z >= legrow[L_ZHI]:
+        return legrow[L_T], legrow[L_S], legrow[L_O]
+    lo, hi = p0, p1 - 1
+    while lo < hi:  # last panel whose lower end is <= z
+        mid = (lo + hi + 1) // 2
+        if pan[mid, P_ZL] <= z:
+            lo = mid
+        else:
+            hi = mid - 1
+    r = lo
+    za, sg = pan[r, P_ZA], pan[r, P_SG]
+    x = math.sqrt(max(sg * (z - za), 0.0))
+    x = min(max(x, pan[r, P_UA]), pan[r, P_UB])
+    t, s, o = _partial(kind, par, tab, pan, r, x, beta2)
+    return pan[r, P_T] + t, pan[r, P_S] + s, pan[r, P_O] + o
+
+
+@njit(cache=True)
+def _leg_invert(kind, par, tab, pan, legrow, q, target):
+    """Height z where the cumulative integral q (0: T, 1: S, 2: O) from z_lo equals target.
+
+    Returns z and the cumulative (T, S, O) there.  Safeguarded Newton inside the panel.
+    """
+    p0, p1, beta2 = int(legrow[L_P0]), int(legrow[L_P1]), legrow[L_B2]
+    tot = legrow[L_T + q]
+    if p1 <= p0 or target <= 0.0:
+        return legrow[L_ZLO], 0.0, 0.0, 0.0
+    if target >= tot:
+        return legrow[L_ZHI], legrow[L_T], legrow[L_S], legrow[L_O]
+    col = P_T + q
+    lo, hi = p0, p1 - 1
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if pan[mid, col] <= target:
+            lo = mid
+        else:
+            hi = mid - 1
+    r = lo
+    za, sg, ua, ub = pan[r, P_ZA], pan[r, P_SG], pan[r, P_UA], pan[r, P_UB]
+    base = pan[r, col]
+    nxt = pan[r + 1, col] if r + 1 < p1 else tot
+    want = target - base
+    width = nxt - base
+    frac = want / width if width > 0.0 else 0.5
+    a, b = ua, ub                       # bracket in the panel variable
+    x = ua + frac * (ub - ua) if sg > 0 else ub - frac * (ub - ua)
+    cell = int(pan[r, P_CELL])
+    dsg = 1.0 if sg > 0 else -1.0       # d(partial)/dx = dsg * integrand
+    t = 0.0
+    s = 0.0
+    o = 0.0
+    done = False
+    for _ in range(60):
+        t, s, o = _partial(kind, par, tab, pan, r, x, beta2)
+        phi = (t if q == 0 else (s if q == 1 else o)) - want
+        if (phi > 0.0) == (sg > 0):
+            b = x
+        else:
+            a = x
+        ft, fs, fo = _integrand(kind, par, tab, za, sg, beta2, x, cell, pan[r, P_GA],
+                                pan[r, P_NA], int(pan[r, P_CA]))
+        f = ft if q == 0 else (fs if q == 1 else fo)
+        xn = x - phi / (dsg * f) if f > 0.0 else 0.5 * (a + b)
+        # Newton converges quadratically: a step of 1e-12 panel widths leaves an error far
+        # below it (z error < 1e-12 * dz); a stricter test only chases rounding noise.  The
+        # integrals at the final point follow to first order (the neglected term is ~1e-24).
+        if abs(xn - x) <= 1e-12 * (ub - ua):
+            if a <= xn <= b:
+                dx = dsg * (xn - x)
+                t += ft * dx
+                s += fs * dx
+                o += fo * dx
+                x = xn
+            done = True
+            break
+        if not (a < xn < b):
+            xn = 0.5 * (a + b)
+        x = xn
+    if not done:
+        t, s, o = _partial(kind, par, tab, pan, r, x, beta2)
+    return za + sg * x * x, pan[r, P_T] + t, pan[r, P_S] + s, pan[r, P_O] + o
+
+
+# --------------------------------------------------------------------------- Numba: turning points
+
+
+@njit(cache=True, inline="always")
+def _cub(d0, c1, c2, c3, w):
+    return d0 + w * (c1 + w * (c2 + w * c3))
+
+
+@njit(cache=True)
+def _cubic_root(d0, c1, c2, c3, wp, wq):
+    """Root of the cubic between wp (f > 0) and wq (f <= 0): Newton kept inside the bracket."""
+    pos, neg = wp, wq
+    fp, fq = _cub(d0, c1, c2, c3, wp), _cub(d0, c1, c2, c3, wq)
+    w = wp + (wq - wp) * (fp / (fp - fq)) if fp - fq > 0.0 else 0.5 * (wp + wq)
+    for _ in range(100):
+        f = _cub(d0, c1, c2, c3, w)
+        if f > 0.0:
+            pos = w
+        else:
+            neg = w
+        df = c1 + w * (2.0 * c2 + 3.0 * c3 * w)
+        lo, hi = min(pos, neg), max(pos, neg)
+        wn = w - f / df if df != 0.0 else 0.5 * (lo + hi)
+        if not (lo < wn < hi):
+            wn = 0.5 * (lo + hi)
+        if abs(wn - w) <= 1e-17 + 1e-15 * abs(w) or hi - lo <= 1e-17 + 1e-15 * abs(w):
+            return wn
+        w = wn
+    return w
+
+
+@njit(cache=True)
+def _cell_root(d0, c1, c2, c3, wa, wb, allow_start):
+    """First root of n - beta (the cubic) travelling from wa to wb, where n - beta > 0 just
+    before wa.  Returns (found, w).  ``allow_start`` False skips a root at wa itself (a leg that
+    starts at a turning point)."""
+    fa = _cub(d0, c1, c2, c3, wa)
+    if fa <= 0.0 and allow_start:
+        return True, wa
+    L = abs(wb - wa)
+    W = max(abs(wa), abs(wb))
+    V = (abs(c1) + 2.0 * abs(c2) * W + 3.0 * abs(c3) * W * W) * L
+    if fa - V > 0.0:
+        return False, 0.0
+    # split into monotone pieces at the critical points of the cubic
+    cr = np.empty(2)
+    nc = 0
+    A, B, C = 3.0 * c3, 2.0 * c2, c1
+    lo, hi = min(wa, wb), max(wa, wb)
+    if A != 0.0:
+        disc = B * B - 4.0 * A * C
+        if disc > 0.0:
+            sq = math.sqrt(disc)
+            qq = -0.5 * (B + math.copysign(sq, B))
+            r1 = qq / A
+            r2 = C / qq if qq != 0.0 else r1
+            for rr in (r1, r2):
+                if lo < rr < hi:
+                    cr[nc] = rr
+                    nc += 1
+    elif B != 0.0:
+        rr = -C / B
+        if lo < rr < hi:
+            cr[0] = rr
+            nc = 1
+    if nc == 2 and (cr[0] - cr[1]) * (wb - wa) > 0.0:
+        cr[0], cr[1] = cr[1], cr[0]
+    wp = wa
+    fp = fa if fa > 0.0 else 1.0   # the start counts as the positive side
+    for k in range(nc + 1):
+        wq = cr[k] if k < nc else wb
+        fq = _cub(d0, c1, c2, c3, wq)
+        if fp > 0.0 and fq <= 0.0:
+            if k == 0 and fa <= 0.0:
+                # started (numerically) at the root and the cubic never became positive on the
+                # first piece: the leg has zero length
+                return True, wa
+            return True, _cubic_root(d0, c1, c2, c3, wp, wq)
+        wp, fp = wq, fq
+    return False, 0.0
+
+
+@njit(cache=True)
+def _find_turn(kind, par, tab, beta2, z, sigma, zface, start_turn):
+    """Next height beyond z (direction sigma) where g = 0, before the face; else the face.
+
+    Returns (z_end, is_turn).
+    """
+    if beta2 <= 0.0:
+        return zface, False
+    if kind == _LIN:
+        A, B = par[0], par[1]
+        if start_turn or sigma * B >= 0.0:
+            return zface, False
+        zt = (beta2 - A) / B
+        if sigma * (zt - z) > 0.0 and sigma * (zt - zface) <= 0.0:
+            return zt, True
+        return zface, False
+    if kind == _SECH:
+        n0, al, zc = par[0], par[1], par[2]
+        beta = math.sqrt(beta2)
+        if beta >= n0:
+            return zface, False
+        d = math.acosh(n0 / beta) / al
+        zt = zc + d if sigma > 0 else zc - d
+        # polish on the evaluator itself, so g(zt) = 0 to rounding for the integrand
+        for _ in range(3):
+            g, _, dg = _g(kind, par, tab, zt, beta2)
+            if dg == 0.0:
+                break
+            zn = zt - g / dg
+            if abs(zn - zt) > 1e-3 * (d + 1e-300):
+                break
+            zt = zn
+        if start_turn and abs(zt - z) <= 1e-12 * (abs(d) + 1e-300):
+            return zface, False
+        if sigma * (zt - z) > 0.0 and sigma * (zt - zface) <= 0.0:
+            return zt, True
+        return zface, False
+    if kind == _STRAT:
+        beta = math.sqrt(beta2)
+        z0, dz, nseg = par[0], par[1], int(par[2])
+        k = int(math.floor((z - z0) / dz))
+        k = min(max(k, 0), nseg - 1)
+        first = True
+        skip_start = start_turn   # until the first non-empty stretch has been examined
+        while True:
+            zc = z0 + k * dz
+            cell_lo = zc if k > 0 else -np.inf
+            cell_hi = zc + dz if k < nseg - 1 else np.inf
+            if sigma > 0:
+                a = z if first else cell_lo
+                b = min(cell_hi, zface)
+            else:
+                a = z if first else cell_hi
+                b = max(cell_lo, zface)
+            c = 4 * k
+            if (b - a) * sigma > 0.0:
+                # (an empty stretch: the start lies on a knot and the cell behind it is skipped)
+                found, w = _cell_root(tab[c] - beta, tab[c + 1], tab[c + 2], tab[c + 3],
+                                      a - zc, b - zc, not skip_start)
+                skip_start = False
+                if found:
+                    zt = zc + w
+                    if sigma * (zt - z) < 0.0:
+                        zt = z
+                    return zt, True
+            if b == zface:
+                return zface, False
+            k += int(sigma)
+            if k < 0 or k > nseg - 1:
+                return zface, False
+            first = False
+            # Skip whole cells where n > beta provably: |n - c0| <= |c1| h + |c2| h^2 + |c3| h^3
+            # on an inner cell of width h, so c0 - beta above that bound excludes a root (three
+            # coefficient loads a cell; the exact test below runs only near a turning point).
+            while 0 < k < nseg - 1:
+                zc = z0 + k * dz
+                if sigma > 0:
+                    if zc + dz >= zface:
+                        break
+                elif zc <= zface:
+                    break
+                c = 4 * k
+                if tab[c] - beta <= (abs(tab[c + 1]) + (abs(tab[c + 2]) + abs(tab[c + 3]) * dz) * dz) * dz:
+                    break
+                k += int(sigma)
+    return zface, False
+
+
+# --------------------------------------------------------------------------- Numba: boxes
+
+
+@njit(cache=True)
+def _region_of(boxes, P):
+    for i in range(boxes.shape[0]):
+        b = boxes[i]
+        if b[0] <= P[0] <= b[1] and b[2] <= P[1] <= b[3] and b[4] <= P[2] <= b[5]:
+            return i
+    return -1
+
+
+@njit(cache=True)
+def _region_after(boxes, P, ax, side):
+    """First box containing P once it has crossed the face normal to axis ``ax`` going ``side``."""
+    for i in range(boxes.shape[0]):
+        b = boxes[i]
+        ok = True
+        for k in range(3):
+            lo, hi = b[2 * k], b[2 * k + 1]
+            if k == ax:
+                if side > 0:
+                    ok = lo <= P[k] < hi
+                else:
+                    ok = lo < P[k] <= hi
+            else:
+                ok = lo <= P[k] <= hi
+            if not ok:
+                break
+        if ok:
+            return i
+    return -1
+
+
+@njit(cache=True)
+def _n2_at(kinds, pars, tab, off, m, z):
+    n2, _, _ = _nz(kinds[m], pars[m], tab[off[m]:off[m + 1]], z)
+    return n2
+
+
+# --------------------------------------------------------------------------- Numba: the tracer
+
+
+@njit(cache=True)
+def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r0, w0, s0, opl0,
+                  frac_s, policy, max_events, max_length, nodes, du, want_err, max_legs):
+    pie = np.empty((32, NPIEC))
+    npie = 0
+    ev = np.empty((min(max_events, 64) + 1, NEVC))
+    nev = 0
+    leg = np.empty((8, NLEGC))
+    nleg = 0
+    pan = np.empty((1024, NPANC))
+    npan = 0
+    cache = np.empty((16, 7))   # z_start, sigma, beta2, region, start_turn, z_end / is_turn, leg
+    ncache = 0
+    P = origin.copy()
+    r = _region_of(boxes, P) if r0 < 0 else r0
+    s = s0
+    opl = opl0
+    w = w0
+    if r < 0:
+        return ST_STUCK, pie[:0], ev[:0], leg[:0], pan[:0], s, opl, w, 0
+    m = box_medium[r]
+    nd = math.sqrt(direction[0] ** 2 + direction[1] ** 2 + direction[2] ** 2)
+    n_or = math.sqrt(_n2_at(kinds, pars, tab, off, m, P[2]))
+    p = np.empty(3)
+    for i in range(3):
+        p[i] = n_or * direction[i] / nd
+    status = -1
+    nlegs_used = 0
+    while status < 0:
+        m = box_medium[r]
+        kind = kinds[m]
+        par = pars[m]
+        tb = tab[off[m]:off[m + 1]]
+        b = boxes[r]
+        ax = -1
+        side = 0
+        if kind == _HOM:
+            # ---------------------------------------------------------- straight segment
+            pm = math.sqrt(p[0] ** 2 + p[1] ** 2 + p[2] ** 2)
+            d0, d1, d2 = p[0] / pm, p[1] / pm, p[2] / pm
+            dd = (d0, d1, d2)
+            tmin = np.inf
+            face = 0.0
+            for i in range(3):
+                if dd[i] > 0.0:
+                    t = (b[2 * i + 1] - P[i]) / dd[i]
+                    fc = b[2 * i + 1]
+                elif dd[i] < 0.0:
+                    t = (b[2 * i] - P[i]) / dd[i]
+                    fc = b[2 * i]
+                else:
+                    continue
+                if t < tmin:
+                    tmin, ax, side, face = t, i, (1 if dd[i] > 0.0 else -1), fc
+            for j in range(r):
+                bj = boxes[j]
+                tn = -np.inf
+                tf = np.inf
+                axn = -1
+                fcn = 0.0
+                for i in range(3):
+                    if dd[i] != 0.0:
+                        t1 = (bj[2 * i] - P[i]) / dd[i]
+                        t2 = (bj[2 * i + 1] - P[i]) / dd[i]
+                        f1 = bj[2 * i]
+                        if t1 > t2:
+                            t1, t2 = t2, t1
+                            f1 = bj[2 * i + 1]
+                        if t1 > tn:
+                            tn, axn, fcn = t1, i, f1
+                        if t2 < tf:
+                            tf = t2
+                    elif P[i] < bj[2 * i] or P[i] > bj[2 * i + 1]:
+                        tn = np.inf
+                if 1e-15 < tn <= tf and tn < tmin:
+                    tmin, ax, face = tn, axn, fcn
+                    side = 1 if dd[axn] > 0.0 else -1
+            if ax < 0:
+                status = ST_STUCK
+                break
+            n = math.sqrt(_n2_at(kinds, pars, tab, off, m, P[2]))
+            L = tmin
+            trunc = s + L > max_length
+            if trunc:
+                L = max_length - s
+            pie = _grow(pie, npie + 1)
+            q = pie[npie]
+            q[Q_KIND] = 0.0
+            q[Q_REG] = r
+            q[Q_S0] = s
+            q[Q_S1] = s + L
+            q[Q_O0] = opl
+            q[Q_O1] = opl + n * L
+            q[Q_W] = w
+            q[Q_ERR] = 0.0
+            q[Q_MED] = m
+            q[Q_X], q[Q_Y], q[Q_Z] = P[0], P[1], P[2]
+            q[Q_DX], q[Q_DY], q[Q_DZ] = d0, d1, d2
+            q[Q_N] = n
+            npie += 1
+            P[0] += L * d0
+            P[1] += L * d1
+            P[2] += L * d2
+            s += L
+            opl += n * L
+            if trunc:
+                status = ST_MAX_LENGTH
+                break
+            P[ax] = face
+        else:
+            # ---------------------------------------------------------- curved segment
+            beta2 = p[0] * p[0] + p[1] * p[1]
+            beta = math.sqrt(beta2)
+            if beta > 0.0:
+                ex, ey = p[0] / beta, p[1] / beta
+            else:
+                ex, ey = 1.0, 0.0
+            hexit = np.inf
+            hax = -1
+            hside = 0
+            for i in range(2):
+                e = ex if i == 0 else ey
+                if beta == 0.0 or e == 0.0:
+                    continue
+                t = (b[2 * i + 1] - P[i]) / e if e > 0.0 else (b[2 * i] - P[i]) / e
+                if t < hexit:
+                    hexit, hax, hside = t, i, (1 if e > 0.0 else -1)
+            hx0, hy0 = P[0], P[1]
+            z = P[2]
+            h = 0.0
+            g0, _, dg0 = _g(kind, par, tb, z, beta2)
+            sigma = 1.0 if p[2] > 0.0 else (-1.0 if p[2] < 0.0 else 0.0)
+            start_turn = False
+            if g0 <= 0.0 or sigma == 0.0:
+                start_turn = True
+                sigma = 1.0 if dg0 > 0.0 else (-1.0 if dg0 < 0.0 else 0.0)
+            if sigma == 0.0:
+                # horizontal ray on an extremum of n (or a flat stretch): a straight line
+                n = math.sqrt(g0 + beta2)
+                L = hexit
+                trunc = s + L > max_length
+                if trunc:
+                    L = max_length - s
+                pie = _grow(pie, npie + 1)
+                q = pie[npie]
+                q[Q_KIND] = 0.0
+                q[Q_REG] = r
+                q[Q_S0] = s
+                q[Q_S1] = s + L
+                q[Q_O0] = opl
+                q[Q_O1] = opl + n * L
+                q[Q_W] = w
+                q[Q_ERR] = 0.0
+                q[Q_MED] = m
+                q[Q_X], q[Q_Y], q[Q_Z] = P[0], P[1], P[2]
+                q[Q_DX], q[Q_DY], q[Q_DZ] = ex, ey, 0.0
+                q[Q_N] = n
+                npie += 1
+                P[0] += L * ex
+                P[1] += L * ey
+                s += L
+                opl += n * L
+                if trunc or hax < 0:
+                    status = ST_MAX_LENGTH if trunc else ST_STUCK
+                    break
+                P[hax] = b[2 * hax + 1] if hside > 0 else b[2 * hax]
+                ax, side = hax, hside
+                p[2] = 0.0
+            else:
+                zero_legs = 0
+                while True:
+                    nlegs_used += 1
+                    if nlegs_used > max_legs:
+                        status = ST_MAX_LEGS
+                        break
+                    if zero_legs > 2:
+                        # turning back and forth on the spot: no direction lets the ray move
+                        status = ST_STUCK
+                        break
+                    zface = b[5] if sigma > 0 else b[4]
+                    # -- turning point (cached: legs of a bouncing beam repeat exactly)
+                    ze = 0.0
+                    is_turn = False
+                    lid = -1
+                    for c in range(ncache):
+                        cc = cache[c]
+                        if (cc[0] == z and cc[1] == sigma and cc[2] == beta2 and cc[3] == r
+                                and cc[4] == (1.0 if start_turn else 0.0)):
+                            ze = cc[5]
+                            is_turn = cc[6] >= 0.0
+                            lid = int(abs(cc[6])) - 1
+                            break
+                    if lid < 0:
+                        ze, is_turn = _find_turn(kind, par, tb, beta2, z, sigma, zface, start_turn)
+                        if is_turn:
+                            # The root of g is fixed only to rounding; a turning point met before
+                            # with this beta (e.g. the laser's own horizontal start) is the same
+                            # point, and snapping onto it lets the legs repeat bitwise (cache).
+                            tol = 64.0 * 2.2e-16 * max(abs(ze), b[5] - b[4])
+                            for c in range(ncache):
+                                cc = cache[c]
+                                if cc[2] == beta2 and cc[3] == r and cc[4] == 1.0 and abs(cc[0] - ze) <= tol:
+                                    ze = cc[0]
+                                    break
+                        zlo, zhi = min(z, ze), max(z, ze)
+                        lo_t = (start_turn if sigma > 0 else is_turn)
+                        hi_t = (is_turn if sigma > 0 else start_turn)
+                        for c in range(nleg):
+                            lr = leg[c]
+                            if (lr[L_ZLO] == zlo and lr[L_ZHI] == zhi and lr[L_B2] == beta2
+                                    and lr[L_REG] == r):
+                                lid = c
+                                break
+                        if lid < 0:
+                            pan, np1, T, S, O, eT, eS, eO = _build_leg(
+                                kind, par, tb, zlo, zhi, beta2, lo_t, hi_t, nodes, du, want_err,
+                                pan, npan)
+                            leg = _grow(leg, nleg + 1)
+                            lr = leg[nleg]
+                            lr[L_ZLO], lr[L_ZHI], lr[L_B2], lr[L_REG] = zlo, zhi, beta2, r
+                            lr[L_P0], lr[L_P1] = npan, np1
+                            lr[L_T], lr[L_S], lr[L_O] = T, S, O
+                            lr[L_ET], lr[L_ES], lr[L_EO] = eT, eS, eO
+                            gl, _, _ = _g(kind, par, tb, zlo, beta2)
+                            gm, _, _ = _g(kind, par, tb, 0.5 * (zlo + zhi), beta2)
+                            gh, _, _ = _g(kind, par, tb, zhi, beta2)
+                            lr[L_NMAX] = math.sqrt(beta2 + max(gl, gm, gh, 0.0))
+                            lr[L_LOT] = 1.0 if lo_t else 0.0
+                            lr[L_HIT] = 1.0 if hi_t else 0.0
+                            lid = nleg
+                            nleg += 1
+                            npan = np1
+                        cache = _grow(cache, ncache + 1)
+                        cc = cache[ncache]
+                        cc[0], cc[1], cc[2], cc[3] = z, sigma, beta2, r
+                        cc[4] = 1.0 if start_turn else 0.0
+                        cc[5] = ze
+                        cc[6] = (lid + 1.0) if is_turn else -(lid + 1.0)
+                        ncache += 1
+                    lr = leg[lid]
+                    T, S, O = lr[L_T], lr[L_S], lr[L_O]
+                    if sigma > 0:
+                        cT0, cS0, cO0 = 0.0, 0.0, 0.0
+                    else:
+                        cT0, cS0, cO0 = T, S, O
+                    legerr = lr[L_NMAX] * lr[L_ET] + lr[L_ES]
+                    # -- where does this leg end: vertical face, max length, or its end
+                    mode = 0  # 0 full leg, 1 vertical face, 2 truncated
+                    zend = ze
+                    # cumulative integrals (from z_lo) at the leg's far end
+                    if sigma > 0:
+                        cT, cS, cO = T, S, O
+                    else:
+                        cT, cS, cO = 0.0, 0.0, 0.0
+                    dT = abs(cT - cT0)
+                    dS = abs(cS - cS0)
+                    if beta > 0.0 and h + beta * dT >= hexit:
+                        mode = 1
+                        dT = (hexit - h) / beta
+                        zend, cT, cS, cO = _leg_invert(kind, par, tb, pan, lr, 0,
+                                                       cT0 + sigma * dT)
+                        dS = abs(cS - cS0)
+                    if s + dS > max_length:
+                        mode = 2
+                        dS = max_length - s
+                        zend, cT, cS, cO = _leg_invert(kind, par, tb, pan, lr, 1,
+                                                       cS0 + sigma * dS)
+                        dT = abs(cT - cT0)
+                    dO = abs(cO - cO0)
+                    if mode == 1:
+                        dS = abs(cS - cS0)
+                    if dS > 0.0 or mode != 0:
+                        pie = _grow(pie, npie + 1)
+                        q = pie[npie]
+                        q[Q_KIND] = 1.0
+                        q[Q_REG] = r
+                        q[Q_S0] = s
+                        q[Q_S1] = s + dS
+                        q[Q_O0] = opl
+                        q[Q_O1] = opl + dO
+                        q[Q_W] = w
+                        q[Q_ERR] = legerr
+                        q[Q_MED] = m
+                        q[Q_HX] = hx0 + ex * h
+                        q[Q_HY] = hy0 + ey * h
+                        q[Q_ZS] = z
+                        q[Q_EX], q[Q_EY], q[Q_BETA] = ex, ey, beta
+                        q[Q_LEG] = lid
+                        q[Q_SIG] = sigma
+                        q[Q_ZE] = zend
+                        q[Q_CT], q[Q_CS], q[Q_CO] = cT0, cS0, cO0
+                        npie += 1
+                    s += dS
+                    opl += dO
+                    h = hexit if mode == 1 else h + beta * dT
+                    if mode == 2:
+                        P[0], P[1], P[2] = hx0 + ex * h, hy0 + ey * h, zend
+                        status = ST_MAX_LENGTH
+                        break
+                    if mode == 1:
+                        P[0], P[1], P[2] = hx0 + ex * h, hy0 + ey * h, zend
+                        P[hax] = b[2 * hax + 1] if hside > 0 else b[2 * hax]
+                        ge, _, _ = _g(kind, par, tb, zend, beta2)
+                        p[0], p[1] = beta * ex, beta * ey
+                        p[2] = sigma * math.sqrt(max(ge, 0.0))
+                        ax, side = hax, hside
+                        break
+                    zero_legs = zero_legs + 1 if dS == 0.0 else 0
+                    z = ze
+                    if is_turn:
+                        sigma = -sigma
+                        start_turn = True
+                        continue
+                    P[0], P[1], P[2] = hx0 + ex * h, hy0 + ey * h, zface
+                    ge, _, _ = _g(kind, par, tb, zface, beta2)
+                    # keep the horizontal momentum bitwise: beta is invariant across z faces
+                    p[2] = sigma * math.sqrt(max(ge, 0.0))
+                    ax, side = 2, (1 if sigma > 0 else -1)
+                    break
+                if status >= 0:
+                    break
+        # ---------------------------------------------------------- the face
+        rt = _region_after(boxes, P, ax, side)
+        ev = _grow(ev, nev + 1)
+        if rt < 0:
+            e = ev[nev]
+            e[E_X], e[E_Y], e[E_Z] = P[0], P[1], P[2]
+            e[E_KIND] = EXIT
+            e[E_RF], e[E_RT] = r, -1
+            n1 = math.sqrt(_n2_at(kinds, pars, tab, off, box_medium[r], P[2]))
+            e[E_N1], e[E_N2] = n1, n1
+            e[E_R], e[E_T] = 0.0, 1.0
+            e[E_WIN], e[E_W] = w, w
+            e[E_S], e[E_OPL] = s, opl
+            e[E_AX], e[E_AY], e[E_AZ], e[E_AW] = 0.0, 0.0, 0.0, 0.0
+            e[E_AXIS], e[E_SIDE] = ax, side
+            nev += 1
+            status = ST_EXIT
+            break
+        m1, m2 = box_medium[r], box_medium[rt]
+        n1sq = _n2_at(kinds, pars, tab, off, m1, P[2])
+        n2sq = _n2_at(kinds, pars, tab, off, m2, P[2])
+        if n1sq == n2sq:
+            r = rt   # no optical interface (air to air)
+            continue
+        if nev >= max_events:
+            status = ST_MAX_EVENTS
+            break
+        n1, n2 = math.sqrt(n1sq), math.sqrt(n2sq)
+        pa = p[ax]
+        pt2 = 0.0
+        for i in range(3):
+            if i != ax:
+                pt2 += p[i] * p[i]
+        pm = math.sqrt(pt2 + pa * pa)
+        cos_i = abs(pa) / pm
+        R, cos_t = reflectance(n1, n2, cos_i, frac_s)
+        _, _, Ts, Tp, _ = fresnel(n1, n2, cos_i)
+        e = ev[nev]
+        e[E_X], e[E_Y], e[E_Z] = P[0], P[1], P[2]
+        e[E_RF], e[E_RT] = r, rt
+        e[E_N1], e[E_N2] = n1, n2
+        e[E_WIN] = w
+        e[E_S], e[E_OPL] = s, opl
+        e[E_AXIS], e[E_SIDE] = ax, side
+        if cos_t < 0.0:
+            e[E_KIND] = TIR
+            e[E_R], e[E_T] = 1.0, 0.0
+            e[E_AX], e[E_AY], e[E_AZ], e[E_AW] = 0.0, 0.0, 0.0, 0.0
+            p[ax] = -pa
+        else:
+            T = frac_s * Ts + (1.0 - frac_s) * Tp
+            pat = math.copysign(math.sqrt(max(n2sq - pt2, 0.0)), pa)
+            take_reflect = policy == 2 or (policy == 0 and R > T)
+            e[E_R], e[E_T] = R, T
+            if take_reflect:
+                e[E_KIND] = REFLECT
+                alt_w = w * T
+                w = w * R
+                alt_pm = math.sqrt(pt2 + pat * pat)
+                for i in range(3):
+                    e[E_AX + i] = (pat if i == ax else p[i]) / alt_pm
+                p[ax] = -pa
+            else:
+                e[E_KIND] = REFRACT
+                alt_w = w * R
+                w = w * T
+                for i in range(3):
+                    e[E_AX + i] = (-pa if i == ax else p[i]) / pm
+                p[ax] = pat
+                r = rt
+            e[E_AW] = alt_w
+        e[E_W] = w
+        nev += 1
+    return status, pie[:npie], ev[:nev], leg[:nleg], pan[:npan], s, opl, w, nlegs_used
+
+
+# --------------------------------------------------------------------------- Numba: evaluation
+
+
+@njit(cache=True)
+def _eval_kernel(pie, leg, pan, kinds, pars, tab, off, svals, pos, dirs, opls):
+    """Exact position, unit direction and OPL at arc lengths ``svals``."""
+    npie = pie.shape[0]
+    for k in range(svals.shape[0]):
+        sq = svals[k]
+        lo, hi = 0, npie - 1
+        while lo < hi:   # last piece starting at or before sq
+            mid = (lo + hi + 1) // 2
+            if pie[mid, Q_S0] <= sq:
+                lo = mid
+            else:
+                hi = mid - 1
+        q = pie[lo]
+        ds = sq - q[Q_S0]
+        if ds < 0.0:
+            ds = 0.0
+        if ds > q[Q_S1] - q[Q_S0]:
+            ds = q[Q_S1] - q[Q_S0]
+        if q[Q_KIND] == 0.0:
+            pos[k, 0] = q[Q_X] + ds * q[Q_DX]
+            pos[k, 1] = q[Q_Y] + ds * q[Q_DY]
+            pos[k, 2] = q[Q_Z] + ds * q[Q_DZ]
+            dirs[k, 0], dirs[k, 1], dirs[k, 2] = q[Q_DX], q[Q_DY], q[Q_DZ]
+            opls[k] = q[Q_O0] + q[Q_N] * ds
+            continue
+        m = int(q[Q_MED])
+        tb = tab[off[m]:off[m + 1]]
+        lr = leg[int(q[Q_LEG])]
+        sig = q[Q_SIG]
+        z, cT, cS, cO = _leg_invert(kinds[m], pars[m], tb, pan, lr, 1, q[Q_CS] + sig * ds)
+        hh = q[Q_BETA] * abs(cT - q[Q_CT])
+        pos[k, 0] = q[Q_HX] + q[Q_EX] * hh
+        pos[k, 1] = q[Q_HY] + q[Q_EY] * hh
+        pos[k, 2] = z
+        g, n2, dg = _g(kinds[m], pars[m], tb, z, lr[L_B2])
+        n = math.sqrt(n2)
+        pz = math.sqrt(max(g, 0.0))
+        if g <= 0.0 or (lr[L_HIT] == 1.0 and z == lr[L_ZHI]) or (lr[L_LOT] == 1.0 and z == lr[L_ZLO]):
+            pz = 0.0
+        dirs[k, 0] = q[Q_BETA] * q[Q_EX] / n
+        dirs[k, 1] = q[Q_BETA] * q[Q_EY] / n
+        dirs[k, 2] = sig * pz / n
+        opls[k] = q[Q_O0] + abs(cO - q[Q_CO])
+
+
+@njit(cache=True)
+def _xy_at_z_kernel(q, leg, pan, kinds, pars, tab, off, zs, out):
+    m = int(q[Q_MED])
+    tb = tab[off[m]:off[m + 1]]
+    lr = leg[int(q[Q_LEG])]
+    for k in range(zs.shape[0]):
+        cT, _, _ = _leg_at_z(kinds[m], pars[m], tb, pan, lr, zs[k])
+        hh = q[Q_BETA] * abs(cT - q[Q_CT])
+        out[k, 0] = q[Q_HX] + q[Q_EX] * hh
+        out[k, 1] = q[Q_HY] + q[Q_EY] * hh
+
+
+# --------------------------------------------------------------------------- Python API
+
+
+@dataclass
+class StratifiedPath:
+    """The exact laser path through a scene of z-only media (result of :func:`trace_stratified`).
+
+    Attributes
+    ----------
+    events : ndarray (structured, ``EVENT_DTYPE``; a property built on first use)
+        One row per interface event in path order: ``pos`` (3,), ``kind`` (``REFRACT``,
+        ``REFLECT``, ``TIR``, ``EXIT``; the branch followed), ``region_from``, ``region_to``
+        (box indices, -1 outside the world), ``n1``, ``n2``, ``R``, ``T``, ``weight_in``,
+        ``weight`` (after the event), ``s``, ``opl`` (arc length, optical path there), ``alt_dir``
+        (unit direction of the branch not followed, zeros for TIR), ``alt_weight``, ``axis`` and
+        ``side`` of the face (normal axis 0/1/2 and the crossing direction +-1).
+    length, opl, weight : float
+        Arc length (m) and optical path length (m) at the end, and the final Fresnel weight.
+    s_start : float
+        Arc length at the start (0 for a laser ray; the event's for a traced branch).
+    status : str
+        Why the path ended (``STATUS_NAMES``).
+    error_estimate : float
+        Bound on the quadrature's position error anywhere on the path, m (sum over the legs of
+        max|p| |dT| + |dS| from the N vs N-1 node comparison; 0 if not estimated).
+    nodes : int
+        Gauss-Legendre nodes per regular panel.
+    legs_evaluated : int
+        Distinct monotone legs integrated (repeated arches reuse them).
+    frac_s, policy : float, str
+        Polarisation split and branch policy the path was traced with.
+    """
+
+    length: float
+    opl: float
+    s_start: float
+    weight: float
+    status: str
+    error_estimate: float
+    nodes: int
+    legs_evaluated: int
+    frac_s: float
+    policy: str
+    _ev: np.ndarray = field(repr=False)
+    _pieces: np.ndarray = field(repr=False)
+    _legs: np.ndarray = field(repr=False)
+    _panels: np.ndarray = field(repr=False)
+    _media: tuple = field(repr=False)
+
+    # ------------------------------------------------------------------ structure
+    @cached_property
+    def events(self) -> np.ndarray:
+        """Interface events in path order (structured array, ``EVENT_DTYPE``)."""
+        ev = self._ev
+        events = np.empty(len(ev), EVENT_DTYPE)
+        events["pos"] = ev[:, E_X:E_Z + 1]
+        for name, col in (("kind", E_KIND), ("region_from", E_RF), ("region_to", E_RT),
+                          ("axis", E_AXIS), ("side", E_SIDE)):
+            events[name] = ev[:, col].astype(np.int64)
+        for name, col in (("n1", E_N1), ("n2", E_N2), ("R", E_R), ("T", E_T),
+                          ("weight_in", E_WIN), ("weight", E_W), ("s", E_S), ("opl", E_OPL),
+                          ("alt_weight", E_AW)):
+            events[name] = ev[:, col]
+        events["alt_dir"] = ev[:, E_AX:E_AZ + 1]
+        return events
+
+    @property
+    def event_positions(self) -> np.ndarray:
+        """(k, 3) positions of the events (cheap: no structured array)."""
+        return self._ev[:, E_X:E_Z + 1].copy()
+
+    @property
+    def pieces(self) -> np.ndarray:
+        """Straight segments and curved legs in path order (structured, ``PIECE_DTYPE``)."""
+        q = self._pieces
+        out = np.empty(len(q), PIECE_DTYPE)
+        out["curved"] = q[:, Q_KIND] == 1.0
+        out["region"] = q[:, Q_REG].astype(np.int64)
+        out["s0"], out["s1"] = q[:, Q_S0], q[:, Q_S1]
+        out["opl0"], out["opl1"] = q[:, Q_O0], q[:, Q_O1]
+        curved = out["curved"]
+        out["z0"] = np.where(curved, q[:, Q_ZS], q[:, Q_Z])
+        out["z1"] = np.where(curved, q[:, Q_ZE], q[:, Q_Z] + (q[:, Q_S1] - q[:, Q_S0]) * q[:, Q_DZ])
+        out["weight"] = q[:, Q_W]
+        out["error"] = q[:, Q_ERR]
+        return out
+
+    @property
+    def n_panels(self) -> int:
+        """Quadrature panels evaluated for the whole path."""
+        return len(self._panels)
+
+    def event_list(self) -> list[dict]:
+        """The events as a list of plain dicts (``kind`` as its name)."""
+        out = []
+        for e in self.events:
+            d = {k: (e[k].tolist() if np.ndim(e[k]) else e[k].item()) for k in EVENT_DTYPE.names}
+            d["kind"] = EVENT_NAMES[int(e["kind"])]
+            out.append(d)
+        return out
+
+    # ------------------------------------------------------------------ evaluation
+    def _eval(self, s: np.ndarray):
+        s = np.ascontiguousarray(np.asarray(s, float).ravel())
+        if np.any(~np.isfinite(s)):
+            raise InputError("StratifiedPath: arc lengths must be finite numbers.")
+        pos = np.empty((len(s), 3))
+        dirs = np.empty((len(s), 3))
+        opl = np.empty(len(s))
+        if len(self._pieces) == 0:
+            raise InputError("StratifiedPath: the path is empty (the ray started on the world's boundary).")
+        _eval_kernel(self._pieces, self._legs, self._panels, *self._media,
+                     np.clip(s, self.s_start, self.length), pos, dirs, opl)
+        return pos, dirs, opl
+
+    def point_at(self, s: float | np.ndarray) -> np.ndarray:
+        """Exact position(s) at arc length ``s`` (m, clipped to [s_start, length]): (3,) or (N, 3)."""
+        pos = self._eval(s)[0]
+        return pos[0] if np.ndim(s) == 0 else pos.reshape(np.shape(s) + (3,))
+
+    def direction_at(self, s: float | np.ndarray) -> np.ndarray:
+        """Unit direction(s) of the ray at arc length ``s``."""
+        d = self._eval(s)[1]
+        return d[0] if np.ndim(s) == 0 else d.reshape(np.shape(s) + (3,))
+
+    def opl_at(self, s: float | np.ndarray) -> np.ndarray | float:
+        """Optical path length at arc length ``s``."""
+        o = self._eval(s)[2]
+        return float(o[0]) if np.ndim(s) == 0 else o.reshape(np.shape(s))
+
+    def sample(self, ds_or_n: float | int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Points along the whole path, uniformly spaced in arc length.
+
+        Parameters
+        ----------
+        ds_or_n : int or float
+            An int is a number of points (first at the start, last at the end); a float a
+            spacing in metres (the end point is appended).
+
+        Returns
+        -------
+        positions : ndarray (N, 3)
+        s : ndarray (N,)
+            Arc length of each point, m.
+        opl : ndarray (N,)
+            Optical path length of each point, m.
+        """
+        if isinstance(ds_or_n, (int, np.integer)) and not isinstance(ds_or_n, bool):
+            if ds_or_n < 2:
+                raise InputError("StratifiedPath.sample: the number of points must be at least 2.")
+            s = np.linspace(self.s_start, self.length, int(ds_or_n))
+        else:
+            ds = float(ds_or_n)
+            if not ds > 0.0 or not math.isfinite(ds):
+                raise InputError("StratifiedPath.sample: the spacing must be a positive length in metres.")
+            s = np.arange(self.s_start, self.length, ds)
+            if len(s) == 0 or s[-1] < self.length:
+                s = np.append(s, self.length)
+        pos, _, opl = self._eval(s)
+        return pos, s, opl
+
+    def curved_pieces(self) -> np.ndarray:
+        """Indices (into :attr:`pieces`) of the curved legs; z is monotone on each."""
+        return np.flatnonzero(self._pieces[:, Q_KIND] == 1.0)
+
+    def xy_at_z(self, piece: int, z: float | np.ndarray) -> np.ndarray:
+        """Exact horizontal position (x, y) where curved leg ``piece`` is at height ``z``.
+
+        ``z`` is clipped to the leg's z range.  Returns (2,) or (N, 2).
+        """
+        q = self._pieces[piece]
+        if q[Q_KIND] != 1.0:
+            raise InputError(f"StratifiedPath.xy_at_z: piece {piece} is a straight segment, not a curved leg.")
+        zs = np.ascontiguousarray(np.atleast_1d(np.asarray(z, float)))
+        lo, hi = min(q[Q_ZS], q[Q_ZE]), max(q[Q_ZS], q[Q_ZE])
+        out = np.empty((len(zs), 2))
+        _xy_at_z_kernel(q, self._legs, self._panels, *self._media, np.clip(zs, lo, hi), out)
+        return out[0] if np.ndim(z) == 0 else out
+
+    def crossings_at_z(self, z: float) -> np.ndarray:
+        """All points (k, 3) where the curved legs of the path pass through height ``z``."""
+        pts = []
+        for k in self.curved_pieces():
+            q = self._pieces[k]
+            lo, hi = min(q[Q_ZS], q[Q_ZE]), max(q[Q_ZS], q[Q_ZE])
+            if lo <= z <= hi and hi > lo:
+                xy = self.xy_at_z(int(k), z)
+                pts.append([xy[0], xy[1], z])
+        return np.array(pts).reshape(-1, 3)
+
+
+def _pack(scene: Scene) -> tuple:
+    """``Scene.packed()`` less the scattering coefficients, built a few times faster (this is
+    on the forward model's path: every evaluation of a fit packs a new liquid)."""
+    media = scene.media
+    kind = np.array([m.kind for m in media], np.int64)
+    par = np.array([m.params for m in media], float)
+    tabs = [m.table for m in media]
+    off = np.empty(len(tabs) + 1, np.int64)
+    off[0] = 0
+    acc = 0
+    for i, t in enumerate(tabs):
+        acc += len(t)
+        off[i + 1] = acc
+    tab = np.concatenate(tabs).astype(float, copy=False)
+    return (np.ascontiguousarray(scene.boxes, float), np.asarray(scene.box_medium, np.int64),
+            kind, par, tab, off)
+
+
+def _check_scene(scene: Scene) -> None:
+    boxes = np.asarray(scene.boxes, float)
+    for i, mi in enumerate(scene.box_medium):
+        m = scene.media[int(mi)]
+        name = scene.names[i] if i < len(scene.names) else str(i)
+        if m.kind not in Z_ONLY_KINDS:
+            raise InputError(f"scene box '{name}': the stratified solver needs a medium whose index "
+                             f"depends on z only (homogeneous, stratified, linear_n2, sech), not kind {m.kind}.")
+        if m.kind != md.HOMOGENEOUS:
+            b = boxes[i]
+            for j in range(i):
+                c = boxes[j]
+                if (c[0] < b[1] and b[0] < c[1] and c[2] < b[3] and b[2] < c[3]
+                        and c[4] < b[5] and b[4] < c[5]):
+                    raise InputError(f"scene box '{name}': a graded box must not be overlapped by a "
+                                     f"box of higher priority ('{scene.names[j] if j < len(scene.names) else j}').")
+
+
+def trace_stratified(scene: Scene, origin: np.ndarray, direction: np.ndarray, *, frac_s: float = 0.5,
+                     policy: str = "dominant", max_events: int = 200, max_length: float = 3.0,
+                     nodes: int = DEFAULT_NODES, du: float = DEFAULT_DU, weight: float = 1.0,
+                     region: int | None = None, s0: float = 0.0, opl0: float = 0.0,
+                     error_estimate: bool = True, max_legs: int = 100000) -> StratifiedPath:
+    """Trace the exact path of a ray through a scene of z-only media.
+
+    Straight lines in homogeneous boxes, invariant quadrature in graded ones, Snell refraction and
+    Fresnel reflection at every face where the index jumps; at each split the branch chosen by
+    ``policy`` is followed and the other one recorded in the event list.
+
+    Parameters
+    ----------
+    scene : Scene
+        Boxes and media (:func:`pipeline.scene.tank_scene`).
+    origin, direction : array_like (3,)
+        Start point (inside the world box) and direction (any length > 0).
+    frac_s : float
+        Fraction of the beam power that is s-polarised (Fresnel weights).
+    policy : {'dominant', 'transmit', 'reflect'}
+        Branch followed at a split: the larger of R and T, always the transmitted one, or always
+        the reflected one.  Total internal reflection is R = 1 under every policy.
+    max_events : int
+        Interface events after which tracing stops.
+    max_length : float
+        Arc length (m) after which tracing stops (the last piece is cut there).
+    nodes : int
+        Gauss-Legendre nodes per regular quadrature panel (2..18); near-grazing ends use nodes + 6.
+    du : float
+        Panel width in u = sqrt|z - z_end| (m^0.5) for the analytic media.
+    weight : float
+        Initial weight of the ray.
+    region : int, optional
+        Box the ray starts in; default: the first box containing ``origin``.  Give it for a ray
+        that starts on a face (a recorded branch: see :func:`trace_alternative`).
+    s0, opl0 : float
+        Arc length and optical path already travelled (``max_length`` counts from 0).
+    error_estimate : bool
+        Also integrate every panel with nodes - 1 to bound the quadrature error.
+    max_legs : int
+        Safety limit on the number of monotone legs.
+
+    Returns
+    -------
+    StratifiedPath
+    """
+    o = np.asarray(origin, float).ravel()
+    d = np.asarray(direction, float).ravel()
+    # (x.x is finite exactly when every coordinate is, short of overflow: cheaper than isfinite)
+    if o.shape != (3,) or not math.isfinite(float(o @ o)):
+        raise InputError("trace_stratified: origin must be 3 finite coordinates.")
+    dd = float(d @ d) if d.shape == (3,) else math.nan
+    if not (math.isfinite(dd) and dd > 0.0):
+        raise InputError("trace_stratified: direction must be 3 finite numbers, not all zero.")
+    if policy not in POLICIES:
+        raise InputError(f"trace_stratified: policy must be one of {sorted(POLICIES)}, not {policy!r}.")
+    if not 0.0 <= frac_s <= 1.0:
+        raise InputError("trace_stratified: frac_s must lie in [0, 1].")
+    if not (isinstance(nodes, (int, np.integer)) and 2 <= nodes <= _MAXN - 6):
+        raise InputError(f"trace_stratified: nodes must be an integer in [2, {_MAXN - 6}].")
+    if not (max_length > 0.0 and math.isfinite(max_length)):
+        raise InputError("trace_stratified: max_length must be a positive length in metres.")
+    if not (int(max_events) >= 1):
+        raise InputError("trace_stratified: max_events must be at least 1.")
+    if not du > 0.0:
+        raise InputError("trace_stratified: du must be positive.")
+    _check_scene(scene)
+    boxes, box_medium, kind, par, tab, off = _pack(scene)
+    if region is None:
+        r0 = scene.region_of(o)
+        if r0 < 0:
+            raise InputError("trace_stratified: origin lies outside the scene's world box.")
+    else:
+        r0 = int(region)
+        b = boxes[r0] if 0 <= r0 < len(boxes) else None
+        if b is None or not (b[0] <= o[0] <= b[1] and b[2] <= o[1] <= b[3] and b[4] <= o[2] <= b[5]):
+            raise InputError(f"trace_stratified: region {region} is not a box that contains the origin.")
+    if not s0 < max_length:
+        raise InputError("trace_stratified: s0 must be shorter than max_length.")
+    st, pie, ev, leg, pan, s, opl, w, nlegs = _trace_kernel(
+        boxes, box_medium, kind, par, tab, off, o, d, r0, float(weight), float(s0), float(opl0),
+        float(frac_s), POLICIES[policy], int(max_events), float(max_length), int(nodes), float(du),
+        bool(error_estimate), int(max_legs))
+    return StratifiedPath(
+        length=float(s), opl=float(opl), s_start=float(s0), weight=float(w), status=STATUS_NAMES[st],
+        error_estimate=float(pie[:, Q_ERR].sum()) if error_estimate and len(pie) else 0.0,
+        nodes=int(nodes), legs_evaluated=len(leg), frac_s=float(frac_s), policy=policy, _ev=ev,
+        _pieces=pie, _legs=leg, _panels=pan,
+        _media=(kind, par, tab, off))
+
+
+def trace_alternative(scene: Scene, path: StratifiedPath, event: int, **kwargs) -> StratifiedPath:
+    """Trace the branch that ``path`` did not follow at event number ``event``.
+
+    It starts at the event's position with the recorded direction and weight, in the region on
+    the side it leaves into, with the arc length and optical path of the event; ``kwargs`` go to
+    :func:`trace_stratified` (same ``frac_s`` and policy as the parent by default).
+    """
+    e = path.events[event]
+    if not e["alt_weight"] > 0.0:
+        raise InputError(f"trace_alternative: event {event} ({EVENT_NAMES[int(e['kind'])]}) has no other branch.")
+    ax, side = int(e["axis"]), int(e["side"])
+    going = 1 if e["alt_dir"][ax] > 0 else -1
+    # the alternative of a refraction is the reflection (stays on the incoming side) and vice versa
+    region = int(e["region_to"]) if going == side else int(e["region_from"])
+    kwargs.setdefault("frac_s", path.frac_s)
+    kwargs.setdefault("policy", path.policy)
+    return trace_stratified(scene, e["pos"], e["alt_dir"], weight=float(e["alt_weight"]), region=region,
+                            s0=float(e["s"]), opl0=float(e["opl"]), **kwargs)
+
+
+# --------------------------------------------------------------------------- benchmark
+
+
+def _bench_scene():
+    """The paper's bouncing beam (configs/bouncing_330.yaml) with its sucrose profile."""
+    from pathlib import Path
+
+    from . import config
+    from . import scene as sc
+
+    cfg = config.load(Path(__file__).resolve().parent.parent / "configs" / "bouncing_330.yaml")
+    try:
+        liquid = md.liquid_from_config(cfg)
+        profile = cfg["medium"]["model"]
+    except ImportError:  # the diffusion module is not available: an erf-shaped stand-in
+        from scipy.special import erfc
+
+        H = cfg["tank"]["liquid_height"]
+        z = np.linspace(0.0, H, cfg["medium"]["grid_nodes"])
+        liquid = md.stratified(z, 1.333 + 0.109 * 0.5 * erfc((z - 0.03) / 0.0095), clamped=True)
+        profile = "erf-stand-in"
+    return cfg, sc.tank_scene(cfg, liquid=liquid), profile
+
+
+def bench_invariant(points: int = 500, repeats: int = 200) -> dict:
+    """Time the exact solver on the paper's bouncing beam (configs/bouncing_330.yaml): one trace
+    of the whole path through the tank plus ``points`` samples uniform in arc length.
+
+    The forward-model figure is without the quadrature error estimate (``error_estimate=False``,
+    what a fit calls); the traced path is the same to the last bit with it.
+
+    Returns
+    -------
+    dict
+        ``invariant_seconds_per_path`` (trace + sampling, best of ``repeats`` after JIT
+        warm-up), ``invariant_trace_seconds``, ``invariant_sample_seconds``,
+        ``invariant_seconds_per_path_with_error_estimate``, ``invariant_points``,
+        ``invariant_path_length_m``, ``invariant_events``, ``invariant_legs_evaluated``,
+        ``invariant_panels``, ``invariant_error_estimate_m``, ``invariant_profile``.
+    """
+    cfg, scene, profile = _bench_scene()
+    o = np.asarray(cfg["laser"]["position"], float)
+    d = np.asarray(cfg["laser"]["direction"], float)
+    fs = cfg["laser"]["polarization_s"]
+    path = trace_stratified(scene, o, d, frac_s=fs, error_estimate=False)
+    path.sample(points)
+    checked = trace_stratified(scene, o, d, frac_s=fs, error_estimate=True)
+    best = {"total": np.inf, "trace": np.inf, "sample": np.inf, "total_err": np.inf}
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        path = trace_stratified(scene, o, d, frac_s=fs, error_estimate=False)
+        t1 = time.perf_counter()
+        path.sample(points)
+        t2 = time.perf_counter()
+        trace_stratified(scene, o, d, frac_s=fs, error_estimate=True).sample(points)
+        t3 = time.perf_counter()
+        best["total"] = min(best["total"], t2 - t0)
+        best["trace"] = min(best["trace"], t1 - t0)
+        best["sample"] = min(best["sample"], t2 - t1)
+        best["total_err"] = min(best["total_err"], t3 - t2)
+    return {
+        "invariant_seconds_per_path": best["total"],
+        "invariant_trace_seconds": best["trace"],
+        "invariant_sample_seconds": best["sample"],
+        "invariant_seconds_per_path_with_error_estimate": best["total_err"],
+        "invariant_points": int(points),
+        "invariant_path_length_m": path.length,
+        "invariant_events": int(len(path.events)),
+        "invariant_legs_evaluated": int(path.legs_evaluated),
+        "invariant_panels": int(path.n_panels),
+        "invariant_error_estimate_m": checked.error_estimate,
+        "invariant_profile": profile,
+    }
