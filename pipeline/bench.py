@@ -89,10 +89,10 @@ def bench_tracer(config_path: str = DEFAULT_CONFIG, target_error: float = 1e-9) 
 
     # 2. same ray, same final-position error: ours vs solve_ivp(DOP853) on the seed's equations
     ray_scene = sc.single_medium_scene(liquid, 2.0)
-    x0 = np.array([0.0, 0.05, 0.045])
-    el = np.deg2rad(2.0)
-    d0 = np.array([np.cos(el), 0.0, np.sin(el)])
-    L = 0.15
+    # the laser's first leg: from the wall at 3.3 cm down through the steep part of the gradient
+    x0 = np.array([0.0, 0.05, 0.033])
+    d0 = np.array([1.0, 0.0, 0.0])
+    L = 0.12
     exact = tr.trace(ray_scene, x0, d0, tr.TraceSettings(max_length=L, rtol=1e-14, atol=1e-16)).points[-1]
 
     def ours(method, tol):
@@ -134,16 +134,18 @@ def bench_tracer(config_path: str = DEFAULT_CONFIG, target_error: float = 1e-9) 
         ratio_rk4_vs_solve_ivp=t_sp / t_rk,
     )
 
-    # 3. the exact invariant solver on the same ray
-    try:
-        from . import stratified
-        inv = stratified.bench_ray(ray_scene, x0, d0, L)
-        out["seconds_invariant"] = inv["seconds"]
-        out["invariant_error_m"] = float(np.linalg.norm(inv["end"] - exact))
-        out["invariant_ratio_vs_solve_ivp"] = t_sp / inv["seconds"]
-    except (ImportError, AttributeError) as exc:
-        out["invariant_ratio_vs_solve_ivp"] = None
-        out["invariant_note"] = f"invariant solver not available: {exc}"
+    # 3. the exact invariant solver on the same ray (quadrature of n cos(elevation) = const)
+    from . import stratified
+
+    def inv():
+        p = stratified.trace_stratified(ray_scene, x0, d0, max_length=L, error_estimate=False)
+        return p.point_at(p.length)
+
+    t_inv = _best_time(inv)
+    out["seconds_invariant"] = t_inv
+    out["invariant_error_m"] = float(np.linalg.norm(inv() - exact))
+    out["invariant_ratio_vs_solve_ivp"] = t_sp / t_inv
+    out["invariant_bouncing_path"] = stratified.bench_invariant()
 
     # 4. accuracy on a closed-form medium (n0 sech(alpha z), 0.5 m of path, tightest setting)
     n0, alpha, th = 1.45, 20.0, 0.3

@@ -53,6 +53,9 @@ FIT_SCHEMA: dict = {
     "required": ["parameters"],
     "properties": {
         "parameters": {"type": "object", "minProperties": 1, "additionalProperties": PARAMETER_SCHEMA},
+        "times": {"type": "array", "minItems": 1, "items": {"type": "number", "minimum": 0, "maximum": 1e9},
+                  "description": "elapsed diffusion time of each photo, s, in the order of the centerline "
+                                 "files (default: [medium.time])"},
         "likelihood": {
             "type": "object", "additionalProperties": False,
             "properties": {

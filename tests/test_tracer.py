@@ -230,3 +230,24 @@ def test_brewster_and_total_internal_reflection():
     assert fresnel.fresnel(n2, n1, np.cos(tc - 1e-6))[0] < 1.0
     # normal incidence closed form ((n1-n2)/(n1+n2))^2
     assert fresnel.fresnel(n1, n2, 1.0)[0] == pytest.approx(((n1 - n2) / (n1 + n2)) ** 2, rel=1e-14)
+
+
+def test_ode_tracer_agrees_with_the_exact_invariant_solver_over_the_bouncing_path():
+    from pipeline import config, stratified
+
+    from conftest import CONFIGS
+    cfg = config.load(CONFIGS / "bouncing_330.yaml")
+    S = sc.tank_scene(cfg)
+    o, d = cfg["laser"]["position"], cfg["laser"]["direction"]
+    ode = tr.trace(S, o, d, tr.TraceSettings(max_length=1.5, rtol=1e-12, atol=1e-14, step=1e-3))
+    exact = stratified.trace_stratified(S, o, d, max_length=1.5)
+    kinds = [e["type"] for e in ode.event_table()]
+    assert kinds.count("tir") >= 1  # the path includes a bounce through the bottom glass
+    # every recorded point against the exact point at the same arc length
+    dev = np.linalg.norm(ode.points - exact.point_at(ode.s), axis=1)
+    assert dev.max() < 1e-8, dev.max()
+    # and the interface events land in the same places
+    ev_exact = exact.event_positions
+    ev_ode = np.array([e["position"] for e in ode.event_table() if e["type"] != "exit"])
+    n = min(len(ev_exact), len(ev_ode))
+    assert n >= 6 and np.abs(ev_exact[:n] - ev_ode[:n]).max() < 1e-8

@@ -1,0 +1,70 @@
+"""The fit's forward model against the renderer's independent ground truth."""
+
+import numpy as np
+import pytest
+
+from pipeline import camera as cammod, config, fit, forward, scene as sc, truth
+from pipeline.errors import InputError
+from pipeline.likelihood import CenterlineData, Likelihood, LogPosterior
+from pipeline.priors import ParameterSet
+
+from conftest import CONFIGS
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return config.load(CONFIGS / "bouncing_330.yaml")
+
+
+def test_projection_matches_newton_on_full_3d_camera_rays(cfg):
+    fm = forward.build_forward_model(cfg)
+    X, liquid = fm.beam_points({}, 0)
+    px = fm.project(X, liquid)
+    scene = sc.tank_scene(cfg, liquid=liquid, extra_points=np.array([fm.cam.center]))
+    idx = np.linspace(0, len(X) - 1, 7).astype(int)
+    for i in idx:
+        u, miss, _ = truth.project_refracted(scene, fm.cam, X[i])
+        # two independent solvers (1D height ODE + closed-form glass vs the 3D DP45 tracer)
+        assert miss < 1e-9 and np.abs(px[i] - u).max() < 1e-3
+    # and refraction in the liquid matters: the pinhole projection is pixels away
+    assert np.abs(fm.cam.project(X[idx]) - px[idx]).max() > 3.0
+
+
+def test_polyline_starts_and_ends_on_the_liquid_faces(cfg):
+    fm = forward.build_forward_model(cfg)
+    X, _ = fm.beam_points({}, 0)
+    assert X[0, 0] == pytest.approx(0.0, abs=1e-12)  # enters through the side wall at x = 0
+    assert np.min(X[:, 2]) == pytest.approx(0.0, abs=1e-12)  # touches the bottom at the bounce
+
+
+def test_recovers_D_from_the_renderers_ground_truth(cfg):
+    """Observations = the renderer's truth projection (3D ODE tracer + Newton on camera rays)
+    plus noise; the fit (exact stratified solver + fast projection) must find D."""
+    cam = cammod.camera_from_config(cfg["camera"])
+    scene = sc.tank_scene(cfg, extra_points=np.array([cam.center]))
+    gt = truth.ground_truth(cfg, scene, cam, spacing=2e-3)
+    vis = np.array(gt["visible"])
+    px = np.array(gt["beam_px"])[vis]
+    X = np.array(gt["beam_xyz_m"])[vis]
+    px = px[X[:, 2] > 0.002]
+    sig = 0.05
+    obs = px + np.random.default_rng(1).normal(0, sig, px.shape)
+    s = np.r_[0, np.cumsum(np.hypot(*np.diff(obs, axis=0).T))]
+    data = CenterlineData(obs, np.full(len(obs), sig), s, "truth")
+    params = ParameterSet.from_config({
+        "D": {"prior": "loguniform", "lower": 1e-10, "upper": 2e-9, "scale": "log"},
+        "laser_dz": {"prior": "normal", "mu": 0.0, "sigma": 5e-4, "lower": -3e-3, "upper": 3e-3},
+        "s_extra_px": {"prior": "loguniform", "lower": 1e-3, "upper": 2.0, "scale": "log"}})
+    like = Likelihood([data], forward.build_forward_model(cfg), correlation="none")
+    res = fit.fit_map(LogPosterior(params, like), params, n_starts=2, maxeval=1500, seed=0)
+    assert res.converged
+    D = res.estimates["D"]
+    # with 0.05 px noise on ~200 points the Laplace sd of D is ~1e-4 relative; 1e-3 is the
+    # issue's 1 % target with a margin for the two solvers' ~1e-4 px disagreement
+    assert D == pytest.approx(4.6e-10, rel=1e-3)
+
+
+def test_non_sucrose_models_are_refused(cfg):
+    bad = dict(cfg, medium=dict(cfg["medium"], model="sech"))
+    with pytest.raises(InputError, match="sucrose profile"):
+        forward.build_forward_model(bad)
