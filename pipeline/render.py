@@ -162,10 +162,19 @@ def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, o
                     t = y0 / (y0 - y1)
                     x = P[j, 0] + t * (P[j + 1, 0] - P[j, 0])
                     z = P[j, 2] + t * (P[j + 1, 2] - P[j, 2])
-                    a = int(math.floor((x - bg[2]) / bg[4]))
-                    b = int(math.floor((z - bg[3]) / bg[4]))
-                    inside = 0 <= a < int(bg[7]) and 0 <= b < int(bg[8])
-                    lum = bg[9] if not inside else (bg[5] if (a + b) % 2 == 0 else bg[6])
+                    fa, fb = (x - bg[2]) / bg[4], (z - bg[3]) / bg[4]
+                    inside = 0.0 <= fa < bg[7] and 0.0 <= fb < bg[8]
+                    if not inside:
+                        lum = bg[9]
+                    elif bg[10] > 0.0:
+                        # band-limited edges (a print seen through real optics): a smooth square
+                        # wave per axis, so point samples locate edges and corners without bias
+                        sa = math.tanh(math.sin(math.pi * fa) / bg[10])
+                        sb = math.tanh(math.sin(math.pi * fb) / bg[10])
+                        lum = bg[6] + (bg[5] - bg[6]) * 0.5 * (1.0 + sa * sb)
+                    else:
+                        a, b = int(math.floor(fa)), int(math.floor(fb))
+                        lum = bg[5] if (a + b) % 2 == 0 else bg[6]
                     out[i, 1] = lum * w[j + 1] * math.exp(-ta[j + 1])
                     break
             # basic radiance L/n^2 arrives at the camera; a camera under water sees n^2 times it
@@ -346,10 +355,10 @@ def render(cfg: dict, progress: bool = True) -> dict:
 
 def _background_params(cfg: dict) -> np.ndarray:
     bg = cfg["render"]["background"]
-    p = np.zeros(10)
+    p = np.zeros(11)
     if bg["type"] == "checkerboard":
-        p[:10] = [1.0, bg["plane_y"], bg["origin"][0], bg["origin"][1], bg["square"], bg["white"], bg["black"],
-                  bg["squares"][0], bg["squares"][1], bg["wall"]]
+        p[:11] = [1.0, bg["plane_y"], bg["origin"][0], bg["origin"][1], bg["square"], bg["white"], bg["black"],
+                  bg["squares"][0], bg["squares"][1], bg["wall"], bg["edge_softness"]]
     elif bg["type"] == "wall":
         p[:10] = [1.0, bg["plane_y"], 0, 0, 1.0, 0, 0, 0, 0, bg["wall"]]
     return p

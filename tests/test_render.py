@@ -227,3 +227,67 @@ def test_photo_like_keeps_colours_and_clips_the_core():
     rgb = np.zeros((40, 40, 3))
     rgb[..., 1] = 1.0
     assert photo.photo_like(rgb, cfg)[20, 20, 1] == 255
+
+
+def _board_hit(scene, cam, uv, plane_y):
+    from scipy.optimize import brentq
+
+    from pipeline import stratified
+    o, d = cam.pixel_rays(np.asarray(uv, float)[None])
+    p = stratified.trace_stratified(scene, o[0], d[0], max_length=3.0, error_estimate=False)
+    pos, s, _ = p.sample(2e-3)
+    g = pos[:, 1] - plane_y
+    j = np.flatnonzero((g[:-1] < 0) & (g[1:] >= 0))
+    if len(j) == 0:
+        return None
+    sj = brentq(lambda ss: p.point_at(ss)[1] - plane_y, s[j[0]], s[j[0] + 1], xtol=1e-14)
+    q = p.point_at(sj)
+    return np.array([q[0], q[2]])
+
+
+def _predict_corner(scene, cam, xz, plane_y):
+    """Pixel whose ray, traced by the exact stratified solver, hits board point xz (Newton)."""
+    u = cam.project(np.array([[xz[0], plane_y, xz[1]]]))[0]
+    for _ in range(20):
+        r = _board_hit(scene, cam, u, plane_y)
+        if r is None:
+            return None
+        r = r - xz
+        if np.hypot(*r) < 1e-10:
+            return u
+        h = 1e-3
+        ra, rb = _board_hit(scene, cam, u + [h, 0], plane_y), _board_hit(scene, cam, u + [0, h], plane_y)
+        if ra is None or rb is None:
+            return None
+        J = np.column_stack([(ra - xz - r) / h, (rb - xz - r) / h])
+        u = u - np.linalg.solve(J, r)
+    return None
+
+
+def test_checkerboard_corners_land_where_the_stratified_solver_predicts():
+    import cv2
+
+    from pipeline import medium as md
+    cfg = config.load(CONFIGS / "checkerboard.yaml")
+    cfg["camera"].update(width=320, height=200, fx=1500.0, cx=159.5, cy=199.5, target=[0.2, 0.05, 0.03])
+    cfg["render"]["supersample"] = 2
+    res = render.render(cfg, progress=False)
+    img = res["rgb"][..., 1].astype(np.float32)
+    cam = res["camera"]
+    bg = cfg["render"]["background"]
+    graded = sc.tank_scene(cfg, liquid=md.liquid_from_config(cfg), extra_points=np.array([cam.center]))
+    flat = sc.tank_scene(cfg, liquid=md.homogeneous(1.333), extra_points=np.array([cam.center]))
+    errs, shifts = [], []
+    for zi in range(6, 11):  # rows seen through the graded liquid, below the surface line
+        for xi in range(14, 27, 3):
+            xz = np.array([bg["origin"][0] + xi * bg["square"], bg["origin"][1] + zi * bg["square"]])
+            u = _predict_corner(graded, cam, xz, bg["plane_y"])
+            assert u is not None and 8 < u[0] < 312 and 8 < u[1] < 192
+            det = cv2.cornerSubPix(img, np.array([[u]], np.float32), (3, 3), (-1, -1),
+                                   (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4))[0, 0]
+            errs.append(np.hypot(*(det - u)))
+            u_flat = _predict_corner(flat, cam, xz, bg["plane_y"])
+            shifts.append(np.hypot(*(u_flat - u)))
+    assert max(errs) < 0.1, errs
+    # the test can tell: ignoring the gradient would misplace these corners by pixels
+    assert max(shifts) > 2.0
