@@ -101,8 +101,8 @@ def _gather_segment(A, B, s_a, s_b, trans_a, sig_t, grid_o, cell, gshape, gstart
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box,
-                   tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, out,
-                   out_steps):
+                   tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex,
+                   out, out_steps):
     n = origins.shape[0]
     chunk = 256
     nchunks = (n + chunk - 1) // chunk
@@ -180,6 +180,24 @@ def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, o
             # basic radiance L/n^2 arrives at the camera; a camera under water sees n^2 times it
             out[i, 0] *= n2cam
             out[i, 1] *= n2cam
+            # ArUco markers printed on white paper, stuck on the outer face of the front glass:
+            # opaque, so a ray that first meets the glass inside one sees only the print
+            if npts > 1:
+                for q in range(mk.shape[0]):
+                    if abs(P[1, 1] - mk[q, 0]) > 1e-9:
+                        continue
+                    uu = (P[1, 0] - mk[q, 1]) / mk[q, 3]
+                    vv = (mk[q, 2] - P[1, 2]) / mk[q, 4]
+                    mg = mk[q, 7]
+                    if -mg <= uu < 1.0 + mg and -mg <= vv < 1.0 + mg:
+                        lum = bg[5] if bg[5] > 0.0 else 0.05
+                        if 0.0 <= uu < 1.0 and 0.0 <= vv < 1.0:
+                            S = int(mk[q, 6])
+                            if mtex[int(mk[q, 5]) + int(vv * S) * S + int(uu * S)] < 128:
+                                lum = bg[6] if bg[6] > 0.0 else 0.003
+                        out[i, 0] = 0.0
+                        out[i, 1] = lum
+                        break
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -312,6 +330,7 @@ def render(cfg: dict, progress: bool = True) -> dict:
     opts = _camera_settings().options(True)
     boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
     bg = _background_params(cfg)
+    mk, mtex = _marker_params(cfg)
     reg = scene.region_of(cam.center)
     n2cam = float(scene.media[scene.box_medium[reg]].index(cam.center[None])[0] ** 2)
     t0 = time.perf_counter()
@@ -327,7 +346,7 @@ def render(cfg: dict, progress: bool = True) -> dict:
         _render_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab,
                        off, sigt, opts, boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), n2cam, grid.origin,
                        grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
-                       r["kernel_radius"], liquid.hg_g, bg, res, st)
+                       r["kernel_radius"], liquid.hg_g, bg, mk, mtex, res, st)
         out[r0 * W:r1 * W] = res.reshape(-1, k * k, 2).mean(axis=1)
         steps += int(st.sum())
         bar.update(r1 - r0)
@@ -351,6 +370,28 @@ def render(cfg: dict, progress: bool = True) -> dict:
     stats["seconds_truth"] = time.perf_counter() - t0
     return dict(rgb=rgb.astype(np.float32), beam=beam, background=background, truth_dist_px=dist,
                 truth_depth_m=depth, truth=gt, stats=stats, camera=cam, scene=scene)
+
+
+def _marker_params(cfg: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Marker placements (plane y, top-left x and z, width, height, texture offset, texture
+    size, white margin) and their bit images from cv2.aruco, for the kernel."""
+    import cv2
+
+    from .calibration import markers_from_config
+
+    sec = cfg.get("markers") or {}
+    if not sec.get("items"):
+        return np.zeros((0, 8)), np.zeros(1, np.uint8)
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, sec["dictionary"]))
+    rows, texs, off = [], [], 0
+    for m in markers_from_config(sec):
+        c = m["corners_world"]
+        tex = cv2.aruco.generateImageMarker(dictionary, m["id"], 120)
+        S = tex.shape[0]
+        rows.append([c[0, 1], c[0, 0], c[0, 2], c[1, 0] - c[0, 0], c[0, 2] - c[3, 2], off, S, 0.25])
+        texs.append(tex.ravel())
+        off += tex.size
+    return np.array(rows, float), np.concatenate(texs).astype(np.uint8)
 
 
 def _background_params(cfg: dict) -> np.ndarray:
@@ -493,7 +534,7 @@ def bench_render(config_path: str | None = None) -> dict:
     args = (np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab, off, sigt,
             _camera_settings().options(True), boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), 1.0, grid.origin,
             grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
-            cfg["render"]["kernel_radius"], liquid.hg_g, _background_params(cfg), res, st)
+            cfg["render"]["kernel_radius"], liquid.hg_g, _background_params(cfg), *_marker_params(cfg), res, st)
     t0 = time.perf_counter()
     _render_kernel(*args)
     t_ours = time.perf_counter() - t0

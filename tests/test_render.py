@@ -291,3 +291,24 @@ def test_checkerboard_corners_land_where_the_stratified_solver_predicts():
     assert max(errs) < 0.1, errs
     # the test can tell: ignoring the gradient would misplace these corners by pixels
     assert max(shifts) > 2.0
+
+
+def test_rendered_aruco_markers_give_back_the_camera_pose():
+    from pipeline import calibration, photo
+    cfg = _cfg()
+    cfg["render"].update(laser=False, supersample=1)
+    cfg["markers"] = {"dictionary": "DICT_4X4_50", "size": 0.02, "items": [
+        {"id": k, "center": [x, -cfg["tank"]["wall_thickness"], z]}
+        for k, (x, z) in enumerate([(0.03, 0.10), (0.37, 0.10), (0.03, 0.012), (0.37, 0.012)])]}
+    res = render.render(cfg, progress=False)
+    cam = res["camera"]
+    img8 = photo.to_srgb8(res["rgb"], exposure=10)
+    rvec, tvec, rms = calibration.pose_from_markers(img8, cam, calibration.markers_from_config(cfg["markers"]),
+                                                    "DICT_4X4_50")
+    found = cam.with_pose(rvec, tvec)
+    # corners located to ~0.3 px; the pitch is set by the 88 mm (~220 px) vertical spread of
+    # 8 + 8 corners: sd ~ 0.3/220 * sqrt(2/8) = 7e-4 rad, so 3e-3 rad is ~4 sd; the centre
+    # moves with the pitch by ~0.6 m * 7e-4 = 0.4 mm (sd), bound 2 mm
+    assert np.linalg.norm(found.center - cam.center) < 2e-3
+    assert np.abs(found.R - cam.R).max() < 3e-3
+    assert rms < 0.5
