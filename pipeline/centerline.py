@@ -599,7 +599,16 @@ def _ridge_points(sig: np.ndarray, s: float, min_snr: float, exclude: np.ndarray
     return cand, dict(G=G, l1=l1, nx=nx, ny=ny, ox=ox, oy=oy, R=R, noise_r=noise_r, threshold=thr)
 
 
-def _remove_straight_lines(cand: np.ndarray, rd: dict, L_min: float, tol: float):
+def _is_beam_start(a: np.ndarray, d: np.ndarray, keep) -> bool:
+    """Whether the line through ``a`` along ``d`` leaves the entry point along the laser."""
+    if keep is None:
+        return False
+    e, de, dist = keep
+    off = abs(float((e - a) @ np.array([-d[1], d[0]])))
+    return off <= dist and abs(float(d @ de)) >= math.cos(math.radians(10.0))
+
+
+def _remove_straight_lines(cand: np.ndarray, rd: dict, L_min: float, tol: float, keep=None):
     """Find long straight lines among the ridge pixels (Hough, then a least-squares check of their
     sub-pixel support) and remove their pixels; returns the mask and the lines' end points.
 
@@ -658,7 +667,11 @@ def _remove_straight_lines(cand: np.ndarray, rd: dict, L_min: float, tol: float)
             q2 = np.polyfit(us - 0.5 * (lo + hi), vs_, 2) if sel.sum() >= 10 else np.array([np.inf, 0, 0])
             sagitta = abs(q2[0]) * (0.5 * (hi - lo)) ** 2
             res = vs_ - np.polyval(q2, us - 0.5 * (lo + hi)) if np.isfinite(q2[0]) else vs_
-            if hi - lo >= L_min and sagitta <= tol and np.sqrt(np.mean(res ** 2)) <= 0.6 and sel.sum() >= 0.5 * (hi - lo):
+            # an inflection of the beam has no quadratic bow but a cubic one
+            q3 = np.polyfit((us - 0.5 * (lo + hi)) / max(0.5 * (hi - lo), 1e-9), vs_, 3) if sel.sum() >= 10 else np.array([np.inf, 0, 0, 0])
+            bow3 = abs(q3[0]) * 0.4  # max |u^3 - 3u/5| on [-1, 1]: u^3 less its least-squares line
+            if hi - lo >= L_min and sagitta <= tol and bow3 <= tol and np.sqrt(np.mean(res ** 2)) <= 0.6 \
+                    and sel.sum() >= 0.5 * (hi - lo) and not _is_beam_start(a, d, keep):
                 near = (~removed) & (np.abs(v) <= band + 1.0)
                 drop = near & (u >= lo - 3) & (u <= hi + 3)
                 # collinear pieces elsewhere on the same line (broken by a marker, a glow, a
@@ -765,6 +778,102 @@ def _sample(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 # =================================================================================================
+# the entry point predicted from the config
+# =================================================================================================
+def predict_entry(config: dict, camera: Camera | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """Entry pixel and image direction of the beam; see :func:`predict_beam_geometry`."""
+    g = predict_beam_geometry(config, camera)
+    return None if g is None else (g["entry_px"], g["entry_dir"])
+
+
+def predict_beam_geometry(config: dict, camera: Camera | None = None, n_edge: int = 12) -> dict | None:
+    """Pixel where the laser enters the liquid, and the beam's unit direction there, in the image.
+
+    The laser ray is taken straight up to the inner face of the tank (the glass wall shifts an
+    oblique ray by less than a millimetre; the liquid's gradient only starts bending it inside),
+    and the point just inside the liquid is projected through the front glass and the liquid
+    with the refracting projection of :func:`pipeline.truth.project_refracted` (a pinhole
+    projection ignores that the camera looks through ~5 cm of liquid and misses by ~10 px on the
+    shipped scenes); the pinhole projection is the fallback when that fails.
+
+    Parameters
+    ----------
+    config : dict
+        A full validated config (``laser``, ``tank``, ``camera``; ``medium`` for the refraction).
+    camera : Camera, optional
+        The camera to use instead of ``camera_from_config(config['camera'])`` (e.g. a marker pose).
+
+    The beam stays in the vertical plane through the laser ray (the liquid is stratified in
+    height, so its index gradient is vertical), inside the liquid: the image of that plane's
+    liquid rectangle is where the main beam can be; reflections of it in the end walls and the
+    surface lie outside.
+
+    Returns
+    -------
+    dict or None
+        ``entry_px``, ``entry_dir`` (unit) and ``region`` ((k, 2) polygon, px, the image of the
+        laser plane's liquid rectangle); None when the config lacks a laser, a tank or a camera,
+        or the laser misses the tank.
+    """
+    try:
+        las, tank = config["laser"], config["tank"]
+        cam = camera if camera is not None else camera_from_config(config["camera"])
+        o = np.asarray(las["position"], float)
+        d = np.asarray(las["direction"], float)
+        d = d / np.linalg.norm(d)
+        lo = np.zeros(3)
+        hi = np.array([tank["inner_length"], tank["inner_width"], tank["liquid_height"]], float)
+    except (KeyError, TypeError, ValueError, InputError):
+        return None
+    # slab intersection of the straight laser ray with the liquid box
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - o) / d, (hi - o) / d
+    tmin = np.nanmax(np.minimum(t1, t2))
+    tmax = np.nanmin(np.maximum(t1, t2))
+    if not (np.isfinite(tmin) and tmax > max(tmin, 0.0)):
+        return None
+    t_in = max(tmin, 0.0)
+    step = min(2e-3, 0.25 * (tmax - t_in))
+    X = [o + (t_in + 1e-5) * d, o + (t_in + step) * d]
+    # the laser plane's liquid rectangle, 0.1 mm inside, its outline sampled along each edge
+    region_pts = []
+    dh = np.array([d[0], d[1], 0.0])
+    if np.hypot(dh[0], dh[1]) > 1e-9:
+        dh /= np.linalg.norm(dh)
+        o2, lo2, hi2 = o[:2], lo[:2], hi[:2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a1, a2 = (lo2 - o2) / dh[:2], (hi2 - o2) / dh[:2]
+        s0, s1 = np.nanmax(np.minimum(a1, a2)) + 1e-4, np.nanmin(np.maximum(a1, a2)) - 1e-4
+        z0, z1 = 1e-4, hi[2] - 1e-4
+        if np.isfinite(s0) and np.isfinite(s1) and s1 > s0:
+            u = np.linspace(0.0, 1.0, n_edge, endpoint=False)
+            for (sa, za), (sb, zb) in (((s0, z0), (s1, z0)), ((s1, z0), (s1, z1)), ((s1, z1), (s0, z1)),
+                                       ((s0, z1), (s0, z0))):
+                for w in u:
+                    sv, zv = sa + w * (sb - sa), za + w * (zb - za)
+                    region_pts.append(np.array([o[0] + sv * dh[0], o[1] + sv * dh[1], zv]))
+    pts = np.array(X + region_pts)
+    px = None
+    try:
+        from . import medium as md, scene as sc, truth
+        scene = sc.tank_scene(config, liquid=md.liquid_from_config(config), extra_points=np.array([cam.center, o]))
+        q = np.array([truth.project_refracted(scene, cam, x)[0] for x in pts], float)
+        if np.all(np.isfinite(q[:2])):
+            px = q
+    except Exception:  # noqa: BLE001 - any failure of the refracting model: use the pinhole projection
+        px = None
+    if px is None:
+        px = cam.project(pts)
+    v = px[1] - px[0]
+    nv = float(np.hypot(*v))
+    if not np.all(np.isfinite(px[:2])) or nv <= 0:
+        return None
+    region = px[2:]
+    region = region[np.all(np.isfinite(region), axis=1)]
+    return {"entry_px": px[0], "entry_dir": v / nv, "region": region if len(region) >= 3 else None}
+
+
+# =================================================================================================
 # the extraction
 # =================================================================================================
 def detect_markers(gray8: np.ndarray, dictionary: str = "DICT_4X4_50") -> tuple[np.ndarray, list[np.ndarray]]:
@@ -786,7 +895,8 @@ def _to_gray8(img: np.ndarray) -> np.ndarray:
 
 
 def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None, camera: Camera | None = None,
-            marker_dictionary: str = "DICT_4X4_50", source: str = "<image>") -> Centerline:
+            marker_dictionary: str = "DICT_4X4_50", source: str = "<image>",
+            entry: tuple[np.ndarray, np.ndarray] | None = None, region: np.ndarray | None = None) -> Centerline:
     """Extract the laser beam's centerline from a linear image.
 
     Parameters
@@ -803,6 +913,13 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
         ArUco dictionary of the markers to mask.
     source : str
         File name for messages.
+    entry : (entry_px, direction_px), optional
+        The predicted entry pixel and the beam's image direction there (:func:`predict_entry`);
+        orders the curve when ``extract.entry_pixel`` is null, and a straight run of ridge leaving
+        it along that direction is the beam's start, not a glass edge.
+    region : ndarray (k, 2), optional
+        Polygon (px) the beam lies in (:func:`predict_beam_geometry`); ridges farther outside
+        than two beam widths are not searched.
 
     Returns
     -------
@@ -818,6 +935,9 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     """
     t_start = time.perf_counter()
     cfg = extract_config(cfg)
+    if cfg["entry_pixel"] is None and entry is not None:
+        cfg["entry_pixel"] = [float(entry[0][0]), float(entry[0][1])]
+    entry_dir = None if entry is None else np.asarray(entry[1], float)
     meta = dict(meta or {})
     img = np.asarray(image, dtype=np.float32)
     H, W = img.shape[:2]
@@ -900,15 +1020,31 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
         roi = np.ones((H, W), np.uint8)
         roi[max(0, y0):max(0, y1), max(0, x0):max(0, x1)] = 0
         excl_full |= roi
+    if region is not None:
+        inside = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(inside, [np.round(np.asarray(region, float)).astype(np.int32)], 1)
+        grow = int(math.ceil(2.0 * float(cfg["beam_sigma_px"]) + 2.0))
+        inside = cv2.dilate(inside, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+        excl_full |= (1 - inside).astype(np.uint8)
+        masks.append(("outside the laser plane's liquid", np.asarray(region, float)))
     excl_w = cv2.resize(excl_full, (ww, wh), interpolation=cv2.INTER_NEAREST) > 0 if f > 1 else excl_full > 0
 
     # -- ridges and segments ---------------------------------------------------------------------
     cand, rd = _ridge_points(sig, s_r, float(cfg["min_snr"]), excl_w, float(cfg["min_relative_strength"]))
     diag = math.hypot(W, H)
-    L_line = float(cfg["straight_line_min_length_px"]) or 0.1 * diag
+    # glass edges and the liquid surface span much of the tank; a quarter of the diagonal keeps the
+    # nearly straight stretches of a beam (its horizontal entry, an inflection) out of the test
+    L_line = float(cfg["straight_line_min_length_px"]) or 0.25 * diag
+    keep = None
+    if cfg["entry_pixel"] is not None and entry_dir is not None:
+        # a line through the entry along the laser is the beam's start (the wall edge through the
+        # entry runs across it); tolerance: a few beam widths and the predicted entry's error
+        keep = ((np.asarray(cfg["entry_pixel"], float) + 0.5) / f - 0.5, entry_dir,
+                (4.0 * float(cfg["beam_sigma_px"]) + 6.0) / f)
     line_cands = []
     if L_line > 0:
-        cand, line_cands = _remove_straight_lines(cand, rd, L_line / f, max(0.3, float(cfg["straight_line_tolerance_px"]) / f))
+        cand, line_cands = _remove_straight_lines(cand, rd, L_line / f, max(0.3, float(cfg["straight_line_tolerance_px"]) / f),
+                                                  keep=keep)
     grown = cv2.dilate(cand.astype(np.uint8), np.ones((3, 3), np.uint8))
     skel = skeletonize(grown > 0)
     segs_px = _trace_segments(skel)
@@ -938,7 +1074,8 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
         seg_data.append(pts)
 
     # -- reject distractors ----------------------------------------------------------------------
-    _classify(candidates, seg_data, cfg, f, s_r, L_line)
+    keep_full = None if keep is None else (np.asarray(cfg["entry_pixel"], float), entry_dir, keep[2] * f)
+    _classify(candidates, seg_data, cfg, f, s_r, L_line, keep_full)
     # leftovers of a removed line (pieces the Hough pass did not reach): collinear with it
     for c in candidates:
         if c.reason or len(c.points) < 3:
@@ -966,14 +1103,14 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     for i in live:
         if i not in chain:
             candidates[i].reason = "not on the beam path"
-    poly, bridge = _chain_polyline(candidates, chain, links)
-    poly, bridge = _orient(poly, bridge, cfg, W, H)
+    poly, bridge, piece = _chain_polyline(candidates, chain, links)
+    poly, bridge, piece = _orient(poly, bridge, piece, cfg, W, H)
 
     # -- sub-pixel refinement at full resolution -------------------------------------------------
     usable = (~cv2.dilate(sat_loc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)) & (excl_full == 0)
     distractors = [c.points for c in candidates if c.reason and c.reason != "short"
                    and not c.reason.startswith("straight")]
-    cl = _refine(loc, usable, sat_loc, excl_full > 0, poly, bridge, cfg, distractors)
+    cl = _refine(loc, usable, sat_loc, excl_full > 0, poly, bridge, piece, cfg, distractors)
     cl.candidates = candidates
     cl.masks = masks
     cl.info.update(info)
@@ -983,7 +1120,8 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     return cl
 
 
-def _classify(cands: list[Candidate], pts_w: list, cfg: dict, f: int, s_r: float, L_straight: float) -> None:
+def _classify(cands: list[Candidate], pts_w: list, cfg: dict, f: int, s_r: float, L_straight: float,
+              keep=None) -> None:
     """Set ``reason`` on candidates that are not the beam: short, straight lines, wide, rims, ghosts."""
     # shorter pieces are noise or debris of the skeleton at junctions; gaps are bridged instead
     min_seg = max(8.0, 4.0 * s_r) * f
@@ -1000,7 +1138,7 @@ def _classify(cands: list[Candidate], pts_w: list, cfg: dict, f: int, s_r: float
         if c.reason or c.length < 15.0:
             continue
         ctr, d, dev = _line_fit(c.points)
-        if dev <= tol:
+        if dev <= tol and not _is_beam_start(ctr, d, keep):
             straight.append((i, ctr, d))
     used = set()
     for a, (i, ci, di) in enumerate(straight):
@@ -1075,24 +1213,47 @@ def _link(cands: list[Candidate], live: list[int], cfg: dict) -> tuple[list[int]
     if not live:
         return [], []
     max_gap = float(cfg["max_gap_px"])
+    ghost_ratio = float(cfg["ghost_max_intensity_ratio"])
     ends = {}
     for i in live:
         p = cands[i].points
         ends[(i, 0)] = (p[0], _end_dir(p, False))
         ends[(i, 1)] = (p[-1], _end_dir(p, True))
 
+    # a bounce through the bottom glass: the beam refracts into the glass, is totally reflected
+    # at its underside and re-enters the liquid displaced along the tank by 2 t tan(theta_glass),
+    # t the glass thickness (~2 cm for 5 mm glass at grazing incidence: 40-60 px on the shipped
+    # scenes); the two legs are mirror images about the bottom, joined by no visible ridge
+    max_jump = 2.5 * max_gap
+
+    def glass_bounce(p, t, q, tq, g):
+        u = (q - p) / g
+        after = -tq
+        b = t + after
+        nb = float(np.hypot(*b))
+        if nb < 1e-6:
+            return None
+        b = b / nb
+        if (float(t @ u) <= 0.2 or float(after @ u) <= 0.2 or abs(float(u @ b)) < math.cos(math.radians(12))
+                or abs(float(t @ b) - float(after @ b)) > 0.08 or float(t @ after) > math.cos(math.radians(10))):
+            return None
+        return g + 2.0, 0.5 * (p + q)
+
     def link_cost(e_from, e_to):
         p, t = ends[e_from]
         q, tq = ends[e_to]
         g = float(np.hypot(*(q - p)))
-        if g > max_gap:
+        if g > max_jump:
             return None
+        if g > max_gap:
+            r = glass_bounce(p, t, q, tq, g)
+            return None if r is None else (r[0], r[1], True)
         if g < 2.0:
-            return g, None
+            return g, None, False
         u = (q - p) / g
         turn = float(t @ (-tq))
         if float(t @ u) > math.cos(math.radians(35)) and turn > math.cos(math.radians(35)):
-            return g * (1.0 + 2.0 * (1.0 - turn)), None
+            return g * (1.0 + 2.0 * (1.0 - turn)), None, False
         # bounce: the two ends' tangent lines meet ahead of both ends
         M = np.column_stack([t, -tq])
         if abs(np.linalg.det(M)) < 0.2:
@@ -1101,8 +1262,8 @@ def _link(cands: list[Candidate], live: list[int], cfg: dict) -> tuple[list[int]
         # a piece may reach a few px past the corner (the skeleton runs into the glow at a bounce)
         back = -max(3.0, 0.75 * g)
         if back <= a <= 0.6 * max_gap and back <= b <= 0.6 * max_gap and turn < math.cos(math.radians(30)):
-            return 1.5 * (max(a, 0) + max(b, 0)) + 2.0, p + a * t
-        return None
+            return 1.5 * (max(a, 0) + max(b, 0)) + 2.0, p + a * t, False
+        return glass_bounce(p, t, q, tq, g) and (*glass_bounce(p, t, q, tq, g), True)
 
     def extend(chain, links, at_front):
         while True:
@@ -1118,6 +1279,11 @@ def _link(cands: list[Candidate], live: list[int], cfg: dict) -> tuple[list[int]
             for j in live:
                 if j in chain:
                     continue
+                # the beam is the brightest curve: a Fresnel branch leaving it (a few % at the bottom
+                # or a far wall) is never its continuation; half the ghost ratio leaves room for
+                # the beam's own attenuation and phase-function changes between pieces
+                if cands[j].intensity < 0.5 * ghost_ratio * cands[cur].intensity:
+                    continue
                 for side in (0, 1):
                     r = link_cost(e_from, (j, side))
                     if r is None:
@@ -1125,16 +1291,16 @@ def _link(cands: list[Candidate], live: list[int], cfg: dict) -> tuple[list[int]
                     # prefer long pieces: a short stray piece near a gap is a dead end more often
                     cost = r[0] - 0.3 * min(cands[j].length, 100.0)
                     if best is None or cost < best[0]:
-                        best = (cost, j, side, r[1])
+                        best = (cost, j, side, r[1], r[2])
             if best is None:
                 return
-            _, j, side, corner = best
+            _, j, side, corner, jump = best
             if at_front:
                 chain.insert(0, j)
-                links.insert(0, {"ends": ((j, side), e_from), "corner": corner})
+                links.insert(0, {"ends": ((j, side), e_from), "corner": corner, "jump": jump})
             else:
                 chain.append(j)
-                links.append({"ends": (e_from, (j, side)), "corner": corner})
+                links.append({"ends": (e_from, (j, side)), "corner": corner, "jump": jump})
 
     # the beam is the brightest long ridge: a ghost can be as long, never as bright
     start = max(live, key=lambda i: cands[i].length * max(cands[i].intensity, 1e-12))
@@ -1145,8 +1311,13 @@ def _link(cands: list[Candidate], live: list[int], cfg: dict) -> tuple[list[int]
 
 
 def _chain_polyline(cands, chain, links):
-    """Concatenate the chained segments (oriented) and the bridges between them."""
-    pieces, bridge = [], []
+    """Concatenate the chained segments (oriented) and the bridges between them.
+
+    Returns the polyline, its bridged points and a piece number per point: a jump through the
+    bottom glass is not bridged (nothing is visible there); the piece number changes instead.
+    """
+    pieces, bridge, piece = [], [], []
+    pid = 0
     for k, i in enumerate(chain):
         p = cands[i].points
         if k == 0:
@@ -1161,15 +1332,20 @@ def _chain_polyline(cands, chain, links):
                 p = p[::-1]
             prev_end = pieces[-1][-1]
             corner = links[k - 1]["corner"]
-            br = [prev_end] + ([corner] if corner is not None else []) + [p[0]]
-            br = np.array(br)
-            dense = _densify(br, 0.5)[1:-1]
-            if len(dense):
-                pieces.append(dense)
-                bridge.append(np.ones(len(dense), bool))
+            if links[k - 1].get("jump"):
+                pid += 1
+            else:
+                br = [prev_end] + ([corner] if corner is not None else []) + [p[0]]
+                br = np.array(br)
+                dense = _densify(br, 0.5)[1:-1]
+                if len(dense):
+                    pieces.append(dense)
+                    bridge.append(np.ones(len(dense), bool))
+                    piece.append(np.full(len(dense), pid))
         pieces.append(p)
         bridge.append(np.zeros(len(p), bool))
-    return np.vstack(pieces), np.concatenate(bridge)
+        piece.append(np.full(len(p), pid))
+    return np.vstack(pieces), np.concatenate(bridge), np.concatenate(piece)
 
 
 def _densify(poly: np.ndarray, ds: float) -> np.ndarray:
@@ -1180,7 +1356,7 @@ def _densify(poly: np.ndarray, ds: float) -> np.ndarray:
     return np.column_stack([np.interp(t, s, poly[:, 0]), np.interp(t, s, poly[:, 1])])
 
 
-def _orient(poly, bridge, cfg, W, H):
+def _orient(poly, bridge, piece, cfg, W, H):
     """Put the end nearer the entry first."""
     if cfg["entry_pixel"] is not None:
         e = np.asarray(cfg["entry_pixel"], float)
@@ -1191,17 +1367,38 @@ def _orient(poly, bridge, cfg, W, H):
                "bottom": lambda p: H - p[1]}[side]
         first_is_entry = key(poly[0]) <= key(poly[-1])
     if not first_is_entry:
-        poly, bridge = poly[::-1].copy(), bridge[::-1].copy()
-    return (poly, bridge)
+        poly, bridge, piece = poly[::-1].copy(), bridge[::-1].copy(), piece.max() - piece[::-1]
+    return poly, bridge, piece
 
 
-def _resample_chain(poly, bridge, step):
-    s = _arc(poly)
-    t = np.arange(0.0, s[-1] + 1e-9, step)
-    x = np.interp(t, s, poly[:, 0])
-    y = np.interp(t, s, poly[:, 1])
-    br = np.interp(t, s, bridge.astype(float)) > 0.5
-    return np.column_stack([x, y]), br
+def _resample_chain(poly, bridge, piece, step):
+    """Resample each piece at ``step`` px of arc length (a glass jump is not resampled)."""
+    out, brs, ids = [], [], []
+    for k in np.unique(piece):
+        m = piece == k
+        pp = poly[m]
+        s = _arc(pp)
+        t = np.arange(0.0, s[-1] + 1e-9, step)
+        out.append(np.column_stack([np.interp(t, s, pp[:, 0]), np.interp(t, s, pp[:, 1])]))
+        brs.append(np.interp(t, s, bridge[m].astype(float)) > 0.5)
+        ids.append(np.full(len(t), k))
+    return np.vstack(out), np.concatenate(brs), np.concatenate(ids)
+
+
+def _smooth_pieces(pts: np.ndarray, piece: np.ndarray, sigma: float) -> np.ndarray:
+    out = pts.copy()
+    for k in np.unique(piece):
+        m = piece == k
+        out[m] = gaussian_filter1d(pts[m], sigma, axis=0, mode="nearest")
+    return out
+
+
+def _normals_pieces(pts: np.ndarray, piece: np.ndarray, span: int) -> np.ndarray:
+    out = np.empty_like(pts)
+    for k in np.unique(piece):
+        m = piece == k
+        out[m] = _normals(pts[m], span)
+    return out
 
 
 def _normals(pts: np.ndarray, span: int) -> np.ndarray:
@@ -1212,7 +1409,7 @@ def _normals(pts: np.ndarray, span: int) -> np.ndarray:
     return np.column_stack([-a[:, 1], a[:, 0]])
 
 
-def _refine(loc, usable, sat_loc, excluded, poly, bridge, cfg, distractors=()) -> Centerline:
+def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=()) -> Centerline:
     from scipy.spatial import cKDTree
     dtree = None
     if distractors:
@@ -1228,9 +1425,9 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, cfg, distractors=()) -
     sig0 = float(cfg["beam_sigma_px"])
     half_len = 0.5 * float(cfg["window_length_px"])
     hw_sig = float(cfg["profile_halfwidth_sigma"])
-    pts, br = _resample_chain(poly, bridge, step)
+    pts, br, piece = _resample_chain(poly, bridge, piece, step)
     # light smoothing of the detected polyline (not across sharp bounce corners: span is short)
-    pts = gaussian_filter1d(pts, max(1.0, 2.0 / step), axis=0, mode="nearest")
+    pts = _smooth_pieces(pts, piece, max(1.0, 2.0 / step))
     H, W = loc.shape
     loc64 = np.ascontiguousarray(loc, dtype=np.float64)
     usable_c = np.ascontiguousarray(usable)
@@ -1240,7 +1437,7 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, cfg, distractors=()) -
     result = None
     for it in range(2):
         span = max(1, int(round(3.0 / step)))
-        nrm = _normals(pts, span)
+        nrm = _normals_pieces(pts, piece, span)
         # saturated half-width along the normal, for the flank window
         sat_half = _saturated_halfwidth(sat_loc, pts, nrm, 6.0 * sig0 + 10)
         half_w = hw_sig * sigma_est + sat_half
@@ -1305,12 +1502,14 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, cfg, distractors=()) -
         fl[excluded[iy, ix]] |= FLAG_MASKED
         ok = (fl & FLAG_INVALID) == 0
         new = pts + mu0[:, None] * nrm
+        # a failed or implausible fit is no position: keep the point where the ridge put it
+        new[~ok] = pts[~ok]
         result = (pts.copy(), nrm, params, stats, acf, acfn, vm, vr, fl, args, max_pix, new, ok, sat_half)
         if it == 0:
             # second pass: re-centre on the measured points, re-estimate tangents and widths
             upd = pts.copy()
             upd[ok] = new[ok]
-            pts = gaussian_filter1d(upd, max(1.0, 1.5 / step), axis=0, mode="nearest")
+            pts = _smooth_pieces(upd, piece, max(1.0, 1.5 / step))
             if ok.any():
                 sigma_est = np.where(ok, np.clip(sg, 0.5 * sig0, 3 * sig0), float(np.median(sg[ok])))
                 sigma_est = np.clip(gaussian_filter1d(sigma_est, 5.0, mode="nearest"), 0.5, None)
@@ -1322,6 +1521,9 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, cfg, distractors=()) -
     floor = _scatter_floor(new, sigma_perp, (fl & FLAG_INVALID) == 0, nrm)
     sigma_perp = np.sqrt(sigma_perp ** 2 + floor ** 2)
     fl[~np.isfinite(sigma_perp) & ((fl & FLAG_INVALID) == 0)] |= FLAG_FIT_FAILED
+    # never report a point outside the image (a centre fitted past the border of a cut-off beam)
+    inside = (new[:, 0] >= -0.5) & (new[:, 0] <= W - 0.5) & (new[:, 1] >= -0.5) & (new[:, 1] <= H - 0.5)
+    new, sigma_perp, nrm, params, fl = new[inside], sigma_perp[inside], nrm[inside], params[inside], fl[inside]
     x, y = new[:, 0], new[:, 1]
     xy = np.column_stack([x, y])
     sarc = _arc(xy)
@@ -1331,7 +1533,7 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, cfg, distractors=()) -
                     nx=nrm[:, 0], ny=nrm[:, 1], width=params[:, 3], intensity=params[:, 0], flags=fl)
     cl.info.update({"unmodelled_error_floor_px": float(floor), "noise_autocorrelation": rho.tolist(), "noise_variance_model": list(map(float, vcoef)),
                     "n_points": int(len(x)), "n_valid": int(((fl & FLAG_INVALID) == 0).sum()),
-                    "median_width_px": float(np.median(params[ok, 3])) if ok.any() else float("nan")})
+                    "median_width_px": float(np.median(params[ok[inside], 3])) if ok[inside].any() else float("nan")})
     return cl
 
 
@@ -1587,8 +1789,14 @@ def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.
             rvec, tvec, rms = pose_from_markers(img, cam, mk, dictionary=dictionary, source=str(image_path))
             cam = cam.with_pose(rvec, tvec)
             pose_info = {"rvec": rvec.tolist(), "tvec": tvec.tolist(), "reprojection_rms_px": rms}
+    entry, region = None, None
+    if cam is not None:
+        geo = predict_beam_geometry(config, cam)
+        if geo is not None:
+            entry, region = (geo["entry_px"], geo["entry_dir"]), geo["region"]
     try:
-        cl = extract(img, meta, cfg, cam, marker_dictionary=dictionary, source=str(image_path))
+        cl = extract(img, meta, cfg, cam, marker_dictionary=dictionary, source=str(image_path), entry=entry,
+                     region=region)
     except NoBeamError as err:
         if overlay is not None:
             write_overlay(overlay, img, getattr(err, "centerline", None))
@@ -1654,7 +1862,11 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
         ``rms_px_clean``, ``rms_px_photo`` (RMS perpendicular distance to the true centerline over
         valid points), ``completeness`` (photo: fraction of the true length recovered),
         ``completeness_clean``, ``max_false_segment_px`` (photo), ``normalised_residual_std``
-        (photo), ``seconds_1600x1000`` and ``seconds_24mp`` (wall time of :func:`extract` on the
+        (photo); ``rms_px_render_clean``, ``rms_px_render_photo``, ``completeness_render`` (photo),
+        ``completeness_render_clean``, ``max_false_segment_px_render``,
+        ``normalised_residual_std_render`` on a reduced render of configs/bouncing_330.yaml
+        (:func:`bench_render_case`; absent when the repository's configs are not at hand);
+        ``seconds_1600x1000`` and ``seconds_24mp`` (wall time of :func:`extract` on the
         decoded photo, this machine), and ``threads``.
     """
     from numba import get_num_threads
@@ -1697,7 +1909,158 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
         r = sb.compare_to_truth(cl.xy(), truth)
         out["rms_px_24mp"] = r["rms_px"]
         out["completeness_24mp"] = r["completeness"]
+    # a physically based render of the shipped bouncing-beam scene (reduced size), if the repository's
+    # configs are at hand
+    cfg_path = Path(__file__).resolve().parents[1] / "configs" / "bouncing_330.yaml"
+    if cfg_path.is_file():
+        import tempfile
+        with tempfile.TemporaryDirectory() as td:
+            rr = bench_render_case(cfg_path, td)
+        out["rms_px_render_clean"] = rr["clean"]["rms_px"]
+        out["rms_px_render_photo"] = rr["photo"]["rms_px"]
+        out["completeness_render"] = rr["photo"]["completeness"]
+        out["completeness_render_clean"] = rr["clean"]["completeness"]
+        out["max_false_segment_px_render"] = max(rr["clean"]["max_false_segment_px"], rr["photo"]["max_false_segment_px"])
+        out["normalised_residual_std_render"] = rr["photo"]["normalised_residual_std"]
     out["threads"] = int(get_num_threads())
+    return out
+
+
+def render_truth(exr_path: str | os.PathLike, config: dict) -> dict[str, Any]:
+    """Ground truth of a render for :func:`compare_to_render_truth`.
+
+    Returns
+    -------
+    dict
+        ``pieces``: the visible true main-branch centerline (``truth.beam_px`` of the EXR header)
+        split where it leaves the liquid (bottom glass, image border); ``others``: the projected
+        centerlines of the render's other Fresnel branches (traced here from the central laser
+        ray with the config's tracer settings, projected as :func:`pipeline.truth.ground_truth`
+        projects the main one).
+    """
+    from . import camera as cm, medium as md, scene as sc, tracer as tr, truth as tru
+    from .imageio import header_json, read_exr
+    _, attrs = read_exr(exr_path)
+    t = header_json(attrs, "truth")
+    px = np.asarray(t["beam_px"], float).reshape(-1, 2)
+    vis = np.asarray(t["visible"], bool)
+    pieces = _split_visible(px, vis)
+    cam = cm.camera_from_config(config["camera"])
+    scene = sc.tank_scene(config, liquid=md.liquid_from_config(config), extra_points=np.array([cam.center]))
+    paths = tr.trace_branches(scene, np.asarray(config["laser"]["position"], float),
+                              np.asarray(config["laser"]["direction"], float), tr.settings_from_config(config))
+    others = []
+    for path in paths[1:]:
+        g = tru.ground_truth(config, scene, cam, main=path)
+        others += _split_visible(np.asarray(g["beam_px"], float).reshape(-1, 2), np.asarray(g["visible"], bool))
+    return {"pieces": pieces, "others": others}
+
+
+def _split_visible(px: np.ndarray, vis: np.ndarray, jump: float = 3.0) -> list[np.ndarray]:
+    out = []
+    ok = vis & np.all(np.isfinite(px), axis=1)
+    idx = np.nonzero(ok)[0]
+    if len(idx) < 2:
+        return out
+    # truth points are ~1 px apart: a longer step is a crossing of the glass or the image border
+    brk = np.nonzero((np.diff(idx) > 1) | (np.hypot(*np.diff(px[idx], axis=0).T) > jump))[0]
+    for run in np.split(idx, brk + 1):
+        if len(run) >= 2:
+            out.append(px[run])
+    return out
+
+
+def compare_to_render_truth(cl: Centerline, truth: dict, overlap_px: float, match_px: float = 1.0) -> dict[str, Any]:
+    """Figures of merit of an extracted centerline against a render's truth (:func:`render_truth`).
+
+    ``rms_px``: RMS perpendicular distance of the valid points within ``match_px`` of a true
+    piece; ``completeness``: fraction of the true visible length, less the stretches within
+    ``overlap_px`` of another branch, that has a valid point within ``match_px``;
+    ``max_false_segment_px``: longest run of valid points farther than ``match_px`` from the truth
+    (arc length, runs broken by gaps over 2 px); ``normalised_residual_std``: sd of the signed
+    residuals over ``sigma_perp``; ``outside_image``: points outside the image.
+    """
+    from scipy.spatial import cKDTree
+
+    from . import synthetic_beam as sb
+    pieces = truth["pieces"]
+    m = cl.valid
+    xy = np.column_stack([cl.x[m], cl.y[m]])
+    nrm = np.column_stack([cl.nx[m], cl.ny[m]])
+    d = np.full(len(xy), np.inf)
+    res = np.full(len(xy), np.nan)
+    for pc in pieces:
+        dd, ss = sb.distance_to_polyline(xy, pc)
+        st = _arc(pc)
+        foot = np.column_stack([np.interp(ss, st, pc[:, 0]), np.interp(ss, st, pc[:, 1])])
+        better = dd < d
+        d[better] = dd[better]
+        res[better] = np.einsum("ij,ij->i", xy[better] - foot[better], nrm[better])
+    ok = d <= match_px
+    run, worst = 0.0, 0.0
+    for i in range(len(xy)):
+        if ok[i]:
+            run = 0.0
+            continue
+        step = float(np.hypot(*(xy[i] - xy[i - 1]))) if i > 0 else 0.0
+        run = run + step if i > 0 and not ok[i - 1] and step <= 2.0 else 1.0
+        worst = max(worst, run)
+    tree = cKDTree(xy) if len(xy) else None
+    others = [o for o in truth["others"] if len(o) >= 2]
+    total = covered = 0.0
+    for pc in pieces:
+        mid = 0.5 * (pc[1:] + pc[:-1])
+        seg = np.hypot(*np.diff(pc, axis=0).T)
+        free = np.ones(len(mid), bool)
+        for o in others:
+            free &= sb.distance_to_polyline(mid, o)[0] > overlap_px
+        hit = tree.query(mid)[0] <= match_px if tree is not None else np.zeros(len(mid), bool)
+        total += float(seg[free].sum())
+        covered += float(seg[free & hit].sum())
+    z = res[ok] / cl.sigma_perp[m][ok]
+    return {"rms_px": float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan"),
+            "completeness": covered / total if total > 0 else 0.0, "max_false_segment_px": worst,
+            "normalised_residual_std": float(np.std(z)) if len(z) > 2 else float("nan"),
+            "true_length_px": total, "n_valid": int(m.sum()), "n_false": int((~ok).sum())}
+
+
+def bench_render_case(config_path: str | os.PathLike, workdir: str | os.PathLike, width: int = 800,
+                      height: int = 500, fx: float = 1500.0, sub_rays: int = 48) -> dict[str, Any]:
+    """Render a smaller version of a scene config with ``rrte simulate`` and extract from it.
+
+    Returns a dict with the figures of :func:`compare_to_render_truth` for the clean EXR
+    (``clean``) and the photo-like JPEG (``photo``), and the paths used.
+    """
+    import yaml
+
+    from . import cli, config as config_mod
+    workdir = Path(workdir)
+    raw = yaml.safe_load(Path(config_path).read_text())
+    raw.setdefault("camera", {}).update({"width": int(width), "height": int(height), "fx": float(fx)})
+    raw.setdefault("render", {})["sub_rays"] = int(sub_rays)
+    cfg_path = workdir / "render_case.yaml"
+    cfg_path.write_text(yaml.safe_dump(raw))
+    exr, jpg = workdir / "render_case.exr", workdir / "render_case.jpg"
+    import contextlib
+    import sys
+    with contextlib.redirect_stdout(sys.stderr):  # keep a JSON-printing caller's stdout clean
+        rc = cli.main(["simulate", str(cfg_path), "-o", str(exr), "--photo", str(jpg), "--quiet"])
+    if rc:
+        raise RuntimeError(f"rrte simulate {cfg_path} exited {rc}")
+    cfg = config_mod.load(cfg_path)
+    truth = render_truth(exr, cfg)
+    overlap = 2.0 * 2.3548 * float(extract_config(cfg.get("extract"))["beam_sigma_px"])  # two FWHM
+    out: dict[str, Any] = {"config": str(cfg_path), "exr": str(exr), "jpg": str(jpg), "truth": truth,
+                           "overlap_px": overlap}
+    for name, img_path in (("clean", exr), ("photo", jpg)):
+        t0 = time.perf_counter()
+        cl = extract_file(img_path, cfg, workdir / f"{name}.csv", overlay=workdir / f"{name}.png",
+                          config_source=str(cfg_path))
+        r = compare_to_render_truth(cl, truth, overlap)
+        r["seconds"] = time.perf_counter() - t0
+        r["outside_image"] = int(np.sum((cl.x < -0.5) | (cl.x > width - 0.5) | (cl.y < -0.5) | (cl.y > height - 0.5)))
+        out[name] = r
+        out[name + "_centerline"] = cl
     return out
 
 
