@@ -45,6 +45,9 @@ RESULT_NAMES = {**TOLERANCE_CODES, nlopt.MAXEVAL_REACHED: "MAXEVAL_REACHED", nlo
 
 #: Centerline CSV columns the extraction stage writes (DESIGN.md, "Contracts between stages").
 CSV_COLUMNS = ("s_px", "x_px", "y_px", "x_undist_px", "y_undist_px", "sx_px", "sy_px", "width_px", "intensity", "flags")
+#: flag bits of pipeline.centerline that mark a row as not a measurement (FIT_FAILED, OUTLIER,
+#: MASKED, OVERLAP); kept here as numbers so reading a CSV needs no image libraries
+FLAG_INVALID = 8 | 16 | 32 | 64
 
 #: JSON Schema of the config's ``fit`` section (for the lead to merge into configs/schema.json).
 FIT_SCHEMA: dict = {
@@ -534,6 +537,10 @@ def read_centerline_csv(path: str | Path, coordinates: str = "seen") -> Centerli
         raise InputError(f"{path}: empty centerline file (no header, no points).")
     hline, header = rows[0]
     cols = [c.strip() for c in next(csv.reader([header]))]
+    # the extraction stage names its standard errors sigma_x_px / sigma_y_px (DESIGN.md contract)
+    for short, long_ in (("sx_px", "sigma_x_px"), ("sy_px", "sigma_y_px")):
+        if short not in cols and long_ in cols:
+            cols[cols.index(long_)] = short
     missing = [c for c in CSV_COLUMNS if c not in cols]
     if missing:
         raise InputError(f"{path}:{hline}: header lacks column '{missing[0]}'; expected at least {', '.join(CSV_COLUMNS)}.")
@@ -541,6 +548,8 @@ def read_centerline_csv(path: str | Path, coordinates: str = "seen") -> Centerli
     if len(rows) < 2:
         raise InputError(f"{path}: centerline file has a header but no points.")
     data = np.empty((len(rows) - 1, len(CSV_COLUMNS)))
+    keep = np.ones(len(rows) - 1, bool)
+    jf = CSV_COLUMNS.index("flags")
     for k, (lineno, line) in enumerate(rows[1:]):
         fields = next(csv.reader([line]))
         if len(fields) != len(cols):
@@ -548,12 +557,19 @@ def read_centerline_csv(path: str | Path, coordinates: str = "seen") -> Centerli
         for j, c in enumerate(CSV_COLUMNS):
             raw = fields[idx[c]].strip()
             try:
-                val = float(raw)
+                data[k, j] = float(raw)
             except ValueError:
                 raise InputError(f"{path}:{lineno}: column {c} = {raw!r} is not a number.") from None
-            if not math.isfinite(val):
-                raise InputError(f"{path}:{lineno}: column {c} = {raw!r} is not finite.")
-            data[k, j] = val
+        # rows the extraction flagged as not measurements (fit failed, outlier, masked,
+        # overlapping branches) are skipped; any other non-finite value is an error
+        if math.isfinite(data[k, jf]) and int(data[k, jf]) & FLAG_INVALID:
+            keep[k] = False
+            continue
+        bad = [c for j, c in enumerate(CSV_COLUMNS) if not math.isfinite(data[k, j])]
+        if bad:
+            raise InputError(f"{path}:{lineno}: column {bad[0]} = {fields[idx[bad[0]]].strip()!r} is not finite.")
+    rows = [rows[0]] + [r for r, ok in zip(rows[1:], keep) if ok]
+    data = data[keep]
     col = {c: data[:, j] for j, c in enumerate(CSV_COLUMNS)}
     if len(data) < 3:
         raise InputError(f"{path}: a centerline needs at least 3 points, got {len(data)}.")

@@ -1,0 +1,49 @@
+"""Parameter recovery through the whole chain: rrte simulate -> rrte extract -> rrte fit."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from conftest import CONFIGS
+
+TRUE_D = 4.6e-10
+
+
+def _rrte(*args, cwd):
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=cwd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return r
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    d = tmp_path_factory.mktemp("chain")
+    cfg, _ = __import__("pipeline.config", fromlist=["read_yaml"]).read_yaml(CONFIGS / "bouncing_330.yaml")
+    cfg["fit"] = {"parameters": {
+        "D": {"prior": "loguniform", "lower": 1e-10, "upper": 2e-9, "scale": "log", "unit": "m^2/s"},
+        "laser_dz": {"prior": "normal", "mu": 0.0, "sigma": 5e-4, "lower": -3e-3, "upper": 3e-3, "unit": "m"},
+        "laser_tilt": {"prior": "normal", "mu": 0.0, "sigma": 2e-3, "lower": -1e-2, "upper": 1e-2, "unit": "rad"},
+        "s_extra_px": {"prior": "loguniform", "lower": 1e-3, "upper": 2.0, "scale": "log", "unit": "px"}},
+        "times": [cfg["medium"]["time"]]}
+    (d / "exp.yaml").write_text(yaml.safe_dump(cfg))
+    _rrte("simulate", "exp.yaml", "-o", "img.exr", "--photo", "photo.jpg", "--quiet", cwd=d)
+    return d
+
+
+@pytest.mark.parametrize("image", ["img.exr", "photo.jpg"])
+def test_D_recovered_within_one_percent(experiment, image):
+    d = experiment
+    _rrte("extract", image, "-c", "exp.yaml", "-o", f"{image}.csv", cwd=d)
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "fit", f"{image}.csv", "-c", "exp.yaml", "-o",
+                        f"{image}.fit.json"], cwd=d, capture_output=True, text=True)
+    fit = json.loads((d / f"{image}.fit.json").read_text())
+    assert r.returncode == 0 and fit["converged"], fit.get("reason")
+    D = fit["estimates"]["D"]
+    assert abs(D / TRUE_D - 1) < 0.01
+    # and the truth lies inside the (Laplace) 95 % interval of ln D
+    sd = fit["laplace_sd"]["D"]
+    assert abs(math.log(D / TRUE_D)) < 1.96 * sd, (D, sd)
