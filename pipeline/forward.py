@@ -242,10 +242,10 @@ def build_forward_model(config: dict) -> ForwardModel:
 
 
 def derived_quantities(values: Mapping[str, float], cfg: dict) -> dict:
-    """Quantities derived from a posterior sample: the diffusion length sqrt(2 D t) of each photo."""
+    """Derived quantities of posterior samples (arrays): the diffusion length sqrt(2 D t) of each photo."""
     out = {}
     times = (cfg.get("fit") or {}).get("times") or [cfg["medium"]["time"]]
     if "D" in values:
         for k, t in enumerate(times):
-            out[f"diffusion_length_m_{k}"] = math.sqrt(2.0 * values["D"] * t)
+            out[f"diffusion_length_m_{k}"] = np.sqrt(2.0 * np.asarray(values["D"]) * t)
     return out

@@ -226,15 +226,3 @@ def test_time_series_of_different_experiments(tmp_path):
         paths.append(p)
     with pytest.raises(InputError, match="belongs to experiment 'tank_b'.*one experiment"):
         build_problem(paths, make_config(tmp_path, TOY_FIT_SECTION), forward=m)
-
-
-@pytest.mark.skipif(importlib.util.find_spec("pipeline.forward") is not None, reason="pipeline.forward exists now")
-def test_missing_forward_model_is_not_built(tmp_path):
-    p = tmp_path / "c.csv"
-    write_csv(p, simulate_observation(ToyBounce(), TRUTH, 0))
-    args = argparse.Namespace(centerlines=[str(p)], config=str(make_config(tmp_path, TOY_FIT_SECTION)),
-                              output=str(tmp_path / "fit.json"), global_alg=None, local_alg=None, n_starts=None,
-                              maxeval=None, seed=None)
-    with pytest.raises(NotBuiltError):
-        command(args)
-    assert not (tmp_path / "fit.json").exists()
