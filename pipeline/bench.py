@@ -170,7 +170,7 @@ def bench_tracer(config_path: str = DEFAULT_CONFIG, target_error: float = 1e-9) 
 BENCHES: dict[str, tuple[str, str]] = {
     "tracer": ("pipeline.bench", "bench_tracer"),
     "extract": ("pipeline.centerline", "bench_extract"),
-    "infer": ("pipeline.sample", "bench_infer"),
+    "infer": ("pipeline.bench", "bench_infer"),
     "render": ("pipeline.render", "bench_render"),
 }
 
@@ -196,3 +196,74 @@ def command(args: argparse.Namespace) -> int:
         from .atomic import write_text
         write_text(args.output, text + "\n")
     return 0
+
+
+def _sbc_one(args) -> tuple[float, float, float, float, int]:
+    """One simulation-based-calibration draw with the physical forward model: (true ln D,
+    MAP ln D, Laplace sd of ln D, seconds, evaluations)."""
+    seed, config_path, sigma_px = args
+    from . import fit as fitmod, forward
+    from .likelihood import CenterlineData, Likelihood, LogPosterior
+    from .priors import ParameterSet
+
+    cfg = config.load(config_path)
+    fm = forward.build_forward_model(cfg)
+    params = ParameterSet.from_config(_SBC_PRIORS)
+    rng = np.random.default_rng(seed)
+    x_true = params.sample_prior(1, rng)[0]
+    truth = params.to_dict(x_true)
+    curve = fm(truth, 0)
+    obs = curve + rng.normal(0.0, sigma_px, curve.shape)
+    s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(obs, axis=0).T))]
+    data = CenterlineData(obs, np.full(len(obs), sigma_px), s, f"sbc{seed}")
+    like = Likelihood([data], fm, correlation="none")
+    t0 = time.perf_counter()
+    res = fitmod.fit_map(LogPosterior(params, like), params, n_starts=1, maxeval=1500, seed=seed)
+    dt = time.perf_counter() - t0
+    if not res.converged or res.laplace_sd is None:
+        return float(np.log(truth["D"])), np.nan, np.nan, dt, res.evaluations["total"]
+    return (float(np.log(truth["D"])), float(np.log(res.estimates["D"])), float(res.laplace_sd["D"]), dt,
+            res.evaluations["total"])
+
+
+# priors of the simulation-based calibration; s_extra is fixed so the likelihood is the model
+_SBC_PRIORS = {
+    "D": {"prior": "loguniform", "lower": 2e-10, "upper": 1e-9, "scale": "log", "unit": "m^2/s"},
+    "laser_dz": {"prior": "normal", "mu": 0.0, "sigma": 5e-4, "lower": -3e-3, "upper": 3e-3, "unit": "m"},
+    "laser_tilt": {"prior": "normal", "mu": 0.0, "sigma": 2e-3, "lower": -1e-2, "upper": 1e-2, "unit": "rad"},
+    "s_extra_px": {"prior": "uniform", "lower": 0.0, "upper": 1.0, "fixed": 0.0},
+}
+
+
+def bench_infer(config_path: str = DEFAULT_CONFIG, n_sbc: int = 100, sigma_px: float = 0.3,
+                toy: bool = True) -> dict:
+    """Inference figures with the physical forward model (forward evaluation, MAP fit, a
+    simulation-based calibration of the MAP + Laplace intervals of D over ``n_sbc`` prior draws),
+    beside the toy-model posterior calibration of ``pipeline.sample.bench_infer``."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from scipy.stats import norm as _norm
+
+    from . import forward
+    from .sample import bench_infer as toy_bench
+
+    cfg = config.load(config_path)
+    fm = forward.build_forward_model(cfg)
+    fm({}, 0)
+    out: dict = {"forward_model": "physical (stratified solver + refracted projection)",
+                 "forward_eval_us": _best_time(lambda: fm({}, 0)) * 1e6}
+    with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as ex:
+        rows = list(ex.map(_sbc_one, [(s, config_path, sigma_px) for s in range(n_sbc)]))
+    r = np.array(rows)
+    ok = np.isfinite(r[:, 1])
+    z = (r[ok, 1] - r[ok, 0]) / r[ok, 2]
+    out.update(
+        sbc_datasets=int(n_sbc), sbc_converged=int(ok.sum()), sbc_noise_px=sigma_px,
+        map_fit_s=float(np.median(r[:, 3])), map_fit_evaluations=float(np.median(r[:, 4])),
+        d_rel_error=float(np.median(np.abs(np.expm1(r[ok, 1] - r[ok, 0])))),
+        coverage_68=float(np.mean(np.abs(z) < _norm.ppf(0.84))),
+        coverage_95=float(np.mean(np.abs(z) < _norm.ppf(0.975))),
+        interval="MAP +- Laplace sd of ln D (posterior sampling per dataset is too slow for 100 draws)")
+    if toy:
+        out["toy"] = toy_bench()
+    return out

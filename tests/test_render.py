@@ -312,3 +312,24 @@ def test_rendered_aruco_markers_give_back_the_camera_pose():
     assert np.linalg.norm(found.center - cam.center) < 2e-3
     assert np.abs(found.R - cam.R).max() < 3e-3
     assert rms < 0.5
+
+
+@pytest.mark.parametrize("z_cam", [0.01, 0.03, 0.06])
+def test_a_uniform_wall_seen_from_inside_the_graded_liquid_obeys_the_n2_law(z_cam):
+    """A submerged camera looking out through the front glass at a uniform diffuse wall sees
+    n(z_cam)^2 T_liquid->glass T_glass->air L_wall: basic radiance L/n^2 is what crosses the
+    interfaces and the curved path unchanged (Fresnel aside)."""
+    from pipeline import medium as md
+    cfg = _cfg(width=9, height=9, fx=4000.0, position=[0.2, 0.01, z_cam], target=[0.2, -1.0, z_cam])
+    cfg["render"].update(laser=False)
+    cfg["render"]["background"].update(type="wall", plane_y=-0.3, wall=0.01)
+    res = render.render(cfg, progress=False)
+    L = res["background"][4, 4]
+    n_cam = md.liquid_from_config(cfg).index(np.array([[0.2, 0.01, z_cam]]))[0]
+    ng = cfg["tank"]["glass_index"]
+    # near-normal incidence (the ray sags by < 0.1 mm over 1 cm, so n at the face is n_cam to
+    # ~1e-3 and the face Fresnel factors change by < 1e-6)
+    T1 = 1 - 0.5 * sum(fresnel.fresnel(n_cam, ng, 1.0)[:2])
+    T2 = 1 - 0.5 * sum(fresnel.fresnel(ng, 1.0, 1.0)[:2])
+    attenuation = np.exp(-(cfg["medium"]["sigma_s"] + cfg["medium"]["sigma_a"]) * 0.01)  # 1 cm of liquid
+    assert L == pytest.approx(n_cam**2 * T1 * T2 * attenuation * 0.01, rel=5e-3)
