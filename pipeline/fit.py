@@ -56,6 +56,12 @@ FIT_SCHEMA: dict = {
     "required": ["parameters"],
     "properties": {
         "parameters": {"type": "object", "minProperties": 1, "additionalProperties": PARAMETER_SCHEMA},
+        "profile": {"enum": ["physical", "spline"], "default": "physical",
+                    "description": "physical: the medium's diffusion model (series, erf, fick); spline: a "
+                                   "free-form monotone n(z) through spline_knots heights (model checking), "
+                                   "parameters spline_n_top and spline_dn_0..K-2 (index steps, >= 0)"},
+        "spline_knots": {"type": "integer", "minimum": 3, "maximum": 64, "default": 8,
+                         "description": "knots of the free-form profile, evenly spaced from bottom to surface"},
         "times": {"type": "array", "minItems": 1, "items": {"type": "number", "minimum": 0, "maximum": 1e9},
                   "description": "elapsed diffusion time of each photo, s, in the order of the centerline "
                                  "files (default: [medium.time])"},

@@ -146,7 +146,9 @@ class ForwardModel:
                              f"(y < -{t['wall_thickness']} m).")
         self.H = t["liquid_height"]
         self.z = np.linspace(0.0, self.H, nodes)
-        if cfg["medium"]["model"] not in {"series", "erf", "fick"}:
+        self.free_form = fit.get("profile", "physical") == "spline"
+        self.knots = int(fit.get("spline_knots", 8))
+        if not self.free_form and cfg["medium"]["model"] not in {"series", "erf", "fick"}:
             raise InputError(f"medium.model = {cfg['medium']['model']!r}: fitting needs a sucrose profile "
                              "model (series, erf or fick).")
 
@@ -158,16 +160,31 @@ class ForwardModel:
 
     def profile(self, theta: Mapping[str, float], k: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(z, n(z)) of photo k."""
+        if self.free_form:
+            return self.z, self.spline_profile(theta, k)
         med = dict(self.cfg["medium"])
         for p in PHYSICAL:
             med[p] = self._value(theta, p, k, med[p])
         med["time"] = self.times[k]
         return self.z, diffusion.index_profile(self.z, med, self.H)
 
+    def spline_profile(self, theta: Mapping[str, float], k: int = 0) -> np.ndarray:
+        """Free-form monotone n(z) for model checking: n at the surface knot plus non-negative
+        steps downward, joined by PCHIP (monotone, no overshoot)."""
+        from scipy.interpolate import PchipInterpolator
+
+        zk = np.linspace(0.0, self.H, self.knots)
+        steps = np.array([self._value(theta, f"spline_dn_{j}", k, 0.0) for j in range(self.knots - 1)])
+        if np.any(steps < 0):
+            raise InputError("fit.parameters.spline_dn_*: index steps must be >= 0 (n falls with height).")
+        n_top = self._value(theta, "spline_n_top", k, 1.333)
+        nk = n_top + np.r_[np.cumsum(steps[::-1])[::-1], 0.0]
+        return PchipInterpolator(zk, nk)(self.z)
+
     def laser_path(self, theta: Mapping[str, float], k: int = 0):
         """The exact stratified laser path of photo k and the liquid it crossed."""
         z, n = self.profile(theta, k)
-        liquid = md.stratified(z, n, clamped=self.cfg["medium"]["model"] != "erf")
+        liquid = md.stratified(z, n, clamped=not self.free_form and self.cfg["medium"]["model"] != "erf")
         scene = sc.tank_scene(self.cfg, liquid=liquid, extra_points=np.array([self.cam.center]))
         las = self.cfg["laser"]
         o = np.array(las["position"], float)

@@ -68,3 +68,32 @@ def test_non_sucrose_models_are_refused(cfg):
     bad = dict(cfg, medium=dict(cfg["medium"], model="sech"))
     with pytest.raises(InputError, match="sucrose profile"):
         forward.build_forward_model(bad)
+
+
+def test_free_form_spline_profile_reproduces_a_physical_profile(cfg):
+    """Model checking: the monotone free-form n(z), with its knots set from the physical profile,
+    predicts the physical beam to within the PCHIP interpolation error."""
+    import copy
+
+    phys = forward.build_forward_model(cfg)
+    z, n = phys.profile({}, 0)
+    c2 = copy.deepcopy(cfg)
+    c2["fit"] = {"profile": "spline", "spline_knots": 33, "parameters": {}}
+    free = forward.build_forward_model(c2)
+    zk = np.linspace(0, cfg["tank"]["liquid_height"], 33)
+    nk = np.interp(zk, z, n)
+    theta = {"spline_n_top": nk[-1], **{f"spline_dn_{j}": nk[j] - nk[j + 1] for j in range(32)}}
+    n_free = free.profile(theta, 0)[1]
+    assert np.all(np.diff(n_free) <= 1e-15)  # monotone
+    assert np.abs(n_free - n).max() < 5e-5  # PCHIP of the ~9 mm-wide profile at 2.5 mm knots: 2.4e-5
+    p_phys, p_free = phys({}, 0), free(theta, 0)
+    assert len(p_free) > 100
+    a, e = p_phys[:-1], np.diff(p_phys, axis=0)
+    L2 = np.maximum((e**2).sum(1), 1e-12)
+    t = np.clip(((p_free[:, None, :] - a) * e).sum(2) / L2, 0, 1)
+    d = np.linalg.norm(p_free[:, None, :] - (a + t[..., None] * e), axis=2).min(1)
+    # a 2.4e-5 index error moves the beam by a fraction of a pixel over the tank (measured 0.07 px
+    # median, 0.20 px max); a wrong profile (e.g. D off by 1 %) moves it by pixels
+    assert np.median(d) < 0.15 and d.max() < 0.5
+    with pytest.raises(InputError, match=">= 0"):
+        free({"spline_dn_0": -1e-3}, 0)
