@@ -93,7 +93,7 @@ def test_free_form_spline_profile_reproduces_a_physical_profile(cfg):
     t = np.clip(((p_free[:, None, :] - a) * e).sum(2) / L2, 0, 1)
     d = np.linalg.norm(p_free[:, None, :] - (a + t[..., None] * e), axis=2).min(1)
     # a 2.4e-5 index error moves the beam by a fraction of a pixel over the tank (measured 0.07 px
-    # median, 0.20 px max); a wrong profile (e.g. D off by 1 %) moves it by pixels
+    # median, 0.20 px max)
     assert np.median(d) < 0.15 and d.max() < 0.5
     with pytest.raises(InputError, match=">= 0"):
         free({"spline_dn_0": -1e-3}, 0)
