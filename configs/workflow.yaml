@@ -1,6 +1,29 @@
-# What `snakemake --cores 2` runs. Each experiment is a scene config in configs/<name>.yaml,
-# validated against configs/schema.json at start-up.
-experiments:
+# What `snakemake --cores 2` runs (validated against configs/workflow.schema.json at start-up).
+results: results
+
+# The paper's scenes (configs/<name>.yaml): laser path (rrte trace), render + preview PNG (rrte simulate).
+scenes:
   - bouncing_330
   - bouncing_258
   - bending
+
+# Photo series: <dir>/experiment.yaml (scene as measured + fit section), the photos in the order
+# of fit.times, and the truth where known. Each: extract every photo -> fit -> sample -> report.
+experiments:
+  - name: bouncing_series
+    dir: data_synthetic/bouncing_series
+    photos: [photo_0.jpg, photo_1.jpg, photo_2.jpg]
+    truth: truth.json
+
+# Sampling of the default run. The chain is capped at max_steps (the posterior summary says when
+# the cap, not convergence, stopped it); null uses the experiment's fit.sampler.max_steps.
+sample:
+  max_steps: 1000
+  threads: 2
+
+# HTML beam-fit report per experiment (rrte report). false: stop after sampling.
+report: true
+report_options: "--quiet"
+
+# Parameter sweeps to run: names of configs/sweeps/<name>.yaml (e.g. `--config sweeps='[d_three]'`).
+sweeps: []

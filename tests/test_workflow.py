@@ -1,0 +1,224 @@
+"""The Snakefile, run for real (subprocess snakemake from this venv, in temporary folders):
+
+- a three-point D sweep plus one deliberately bad point, with --keep-going, through the
+  cluster-generic executor and a local submit script when that plugin is installed (else the
+  local executor): the good points finish, the summary puts each recovered D beside its truth and
+  marks the bad point failed;
+- resuming: a removed output and an interrupted run recompute only what is missing, and an
+  interrupted emcee chain is continued, not restarted.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+SNAKEFILE = ROOT / "Snakefile"
+HAVE_CLUSTER_GENERIC = importlib.util.find_spec("snakemake_executor_plugin_cluster_generic") is not None
+
+SUBMIT = """#!/bin/bash
+# a local stand-in for a batch system: run the job script in the background, print a job id
+echo "$$ $(date +%s.%N) $1" >> "{log}"
+nohup bash "$1" > "$1.out" 2>&1 &
+echo $!
+"""
+
+
+def snakemake(workdir: Path, *args: str, config: dict, timeout: float = 300, check: bool = False,
+              background: bool = False):
+    cfg = [f"{k}={json.dumps(v)}" for k, v in config.items()]
+    cmd = [sys.executable, "-m", "snakemake", "-s", str(SNAKEFILE), "--directory", str(workdir), *args, "--config", *cfg]
+    env = {**os.environ, "NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR", str(ROOT / ".numba_cache"))}
+    if background:
+        return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                                start_new_session=True)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    if check and r.returncode != 0:
+        raise AssertionError(f"snakemake failed ({r.returncode}):\n{r.stdout[-3000:]}\n{r.stderr[-5000:]}")
+    return r
+
+
+def make_sweep(folder: Path, name: str, bad_point: bool = True, **changes) -> Path:
+    """The shipped d_three sweep, its base made absolute, plus (optionally) one point that cannot work."""
+    s = yaml.safe_load((ROOT / "configs" / "sweeps" / "d_three.yaml").read_text())
+    s["name"] = name
+    s["base"] = str(ROOT / "configs" / "bouncing_330.yaml")
+    if bad_point:
+        # no beam can be 1e6 px long: extract exits 3 ("no laser beam found")
+        s["points"] = [{"medium.D": 4.6e-10, "extract.min_length_px": 1.0e6}]
+    s.update(changes)
+    folder.mkdir(parents=True, exist_ok=True)
+    p = folder / f"{name}.yaml"
+    p.write_text(yaml.safe_dump(s, sort_keys=False))
+    return p
+
+
+def base_config(tmp: Path, sweep: str) -> dict:
+    return {"results": "res", "scenes": [], "experiments": [], "sweeps": [sweep], "sweep_dir": str(tmp / "sweeps")}
+
+
+@pytest.fixture(scope="module")
+def sweep_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("wf")
+    make_sweep(tmp / "sweeps", "t3")
+    cfg = base_config(tmp, "t3")
+    if HAVE_CLUSTER_GENERIC:
+        log = tmp / "submitted.txt"
+        submit = tmp / "submit.sh"
+        submit.write_text(SUBMIT.format(log=log))
+        submit.chmod(0o755)
+        args = ["--executor", "cluster-generic", "--cluster-generic-submit-cmd", str(submit), "--jobs", "2",
+                "--latency-wait", "5"]
+    else:
+        log, args = None, ["--cores", "2"]
+    t0 = time.perf_counter()
+    r = snakemake(tmp, *args, "--keep-going", config=cfg)
+    return {"tmp": tmp, "cfg": cfg, "result": r, "submit_log": log, "seconds": time.perf_counter() - t0,
+            "res": tmp / "res" / "sweeps" / "t3"}
+
+
+def rows_of(path: Path) -> dict[str, dict]:
+    return {r["point"]: r for r in csv.DictReader(path.open())}
+
+
+def test_good_points_finish_bad_point_fails_and_is_marked(sweep_run):
+    r, res = sweep_run["result"], sweep_run["res"]
+    out = r.stdout + r.stderr
+    assert r.returncode != 0, "the bad point must fail the run"
+    assert "Error in rule sweep_extract" in out and "p003" in out
+    for p in ("p000", "p001", "p002"):
+        assert (res / p / "fit.json").is_file(), out[-4000:]
+    assert not (res / "p003" / "centerline.csv").exists() and (res / "p003" / "photo.jpg").exists()
+    rows = rows_of(res / "summary.csv")
+    assert list(rows) == ["p000", "p001", "p002", "p003"]
+    assert [rows[p]["status"] for p in ("p000", "p001", "p002")] == ["ok"] * 3
+    assert rows["p003"]["status"].startswith("failed at extract") and "no laser beam found" in rows["p003"]["status"]
+    page = (res / "report.html").read_text()
+    assert 'class="failed"' in page and page.count("data:image/png;base64,") >= 2
+
+
+def test_summary_shows_recovered_D_beside_truth(sweep_run):
+    rows = rows_of(sweep_run["res"] / "summary.csv")
+    for p, truth in zip(("p000", "p001", "p002"), (3.0e-10, 4.6e-10, 7.0e-10)):
+        r = rows[p]
+        assert float(r["medium.D"]) == truth and float(r["D_true"]) == truth
+        D, sd = float(r["D_fit"]), float(r["D_fit_sd"])
+        # the MAP within 5 of its own Laplace standard deviations of the truth (these renders
+        # have no model error beyond the extractor's; a bias above that is a finding, not noise)
+        assert abs(D - truth) < 5 * sd, (p, D, truth, sd)
+        assert r["fit_converged"] == "true"
+        for stage in ("simulate", "extract", "fit"):
+            assert float(r[f"time_{stage}_s"]) > 0  # from the Snakemake benchmark files
+
+
+@pytest.mark.skipif(not HAVE_CLUSTER_GENERIC, reason="snakemake-executor-plugin-cluster-generic is not installed")
+def test_jobs_ran_as_independent_submitted_scripts(sweep_run):
+    lines = sweep_run["submit_log"].read_text().splitlines()
+    # one submission per job: 4 configs, 4 renders, 4 extractions, 3 fits (p003 stops at extract)
+    assert len(lines) == 15, lines
+    scripts = [ln.split()[2] for ln in lines]
+    assert len(set(scripts)) == len(scripts)  # every job its own script, own process, sharing only files
+
+
+def test_removed_output_recomputes_only_its_stage(sweep_run):
+    tmp, cfg, res = sweep_run["tmp"], sweep_run["cfg"], sweep_run["res"]
+    keep = {p: {f: (res / p / f).stat().st_mtime_ns for f in ("config.yaml", "photo.jpg", "centerline.csv")}
+            for p in ("p000", "p001", "p002")}
+    fit0 = (res / "p000" / "fit.json").stat().st_mtime_ns
+    (res / "p001" / "fit.json").unlink()
+    r = snakemake(tmp, "--cores", "2", "--dry-run", config=cfg, check=True)
+    dry = r.stdout + r.stderr
+    planned = {ln.split(":", 1)[1].strip() for ln in dry.splitlines() if ln.strip().startswith("output:")}
+    planned = {q.strip() for s in planned for q in s.split(",")}
+    assert "res/sweeps/t3/p001/fit.json" in planned
+    assert not any(("/p000/" in q or "/p002/" in q) for q in planned), planned
+    assert not any(q.endswith(("photo.jpg", "centerline.csv", "config.yaml")) and "/p001/" in q for q in planned), planned
+    r = snakemake(tmp, "--cores", "2", "--keep-going", config=cfg)
+    assert (res / "p001" / "fit.json").is_file(), r.stdout[-3000:]
+    for p, files in keep.items():
+        for f, m in files.items():
+            assert (res / p / f).stat().st_mtime_ns == m, (p, f)
+    assert (res / "p000" / "fit.json").stat().st_mtime_ns == fit0
+
+
+def test_interrupted_run_resumes_without_recomputing(sweep_run):
+    tmp, cfg, res = sweep_run["tmp"], sweep_run["cfg"], sweep_run["res"]
+    (res / "p002" / "fit.json").unlink()
+    log = res / "p002" / "logs" / "fit.log"
+    log.unlink()
+    photo = (res / "p002" / "photo.jpg").stat().st_mtime_ns
+    proc = snakemake(tmp, "--cores", "1", "--keep-going", config=cfg, background=True)
+    t0 = time.time()
+    # the fit job has started once its shell opened the log; interrupt the run right then
+    while not log.exists():
+        assert proc.poll() is None and time.time() - t0 < 60, "the fit job never started"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGTERM)
+    proc.wait(timeout=60)
+    assert not (res / "p002" / "fit.json").exists()  # nothing half-written
+    assert not list((res / "p002").glob(".fit.json*"))
+    r = snakemake(tmp, "--cores", "2", "--dry-run", "--rerun-incomplete", config=cfg, check=True)
+    dry = r.stdout + r.stderr
+    planned = [q.strip() for ln in dry.splitlines() if ln.strip().startswith("output:") for q in ln.split(":", 1)[1].split(",")]
+    assert any(q == "res/sweeps/t3/p002/fit.json" for q in planned), dry[-3000:]
+    # the bad point p003 is retried (its extraction never finished); nothing finished is redone
+    assert not any(q.endswith(("photo.jpg", "render.exr", "centerline.csv", "config.yaml")) and "/p003/" not in q
+                   for q in planned), planned
+    snakemake(tmp, "--cores", "2", "--keep-going", "--rerun-incomplete", config=cfg)
+    assert (res / "p002" / "fit.json").is_file()
+    assert (res / "p002" / "photo.jpg").stat().st_mtime_ns == photo
+
+
+def test_interrupted_chain_is_continued(tmp_path):
+    # one point sampled with a tiny chain; a partial chain left by a killed job sits at the
+    # workflow's chain path: the rerun must continue it (same first steps), not start over
+    fit = yaml.safe_load((ROOT / "configs" / "sweeps" / "d_three.yaml").read_text())["set"]["fit"]
+    fit["sampler"] = {"nwalkers": 4, "max_steps": 40, "check_every": 20, "target_tau": 50, "seed": 1}
+    make_sweep(tmp_path / "sweeps", "t1", bad_point=False, grid={"medium.D": [4.6e-10]}, stages="sample",
+               set={**yaml.safe_load((ROOT / "configs" / "sweeps" / "d_three.yaml").read_text())["set"], "fit": fit})
+    cfg = base_config(tmp_path, "t1")
+    res = tmp_path / "res" / "sweeps" / "t1" / "p000"
+    snakemake(tmp_path, "--cores", "2", f"res/sweeps/t1/p000/fit.json", config=cfg, check=True)
+    # the partial chain a killed `rrte sample` leaves behind (20 of 40 steps)
+    chain = res / "chain" / "posterior.h5"
+    chain.parent.mkdir()
+    env = {**os.environ}
+    subprocess.run(["rrte", "sample", str(res / "centerline.csv"), "-c", str(res / "config.yaml"), "--fit",
+                    str(res / "fit.json"), "-o", str(chain), "--summary", str(tmp_path / "partial.json"),
+                    "--max-steps", "20", "--workers", "1", "--no-progress"], env=env, capture_output=True, text=True)
+    with h5py.File(chain, "r") as f:
+        first = np.array(f["mcmc"]["chain"][:20])
+    r = snakemake(tmp_path, "--cores", "2", config=cfg)
+    summ = json.loads((res / "posterior.json").read_text())
+    assert summ["resumed"] is True and summ["n_steps"] == 40, (summ, r.stdout[-2000:])
+    assert not chain.exists()  # moved onto the declared output
+    with h5py.File(res / "posterior.h5", "r") as f:
+        assert np.array_equal(np.array(f["mcmc"]["chain"][:20]), first)
+    rows = rows_of(tmp_path / "res" / "sweeps" / "t1" / "summary.csv")
+    lo, hi = float(rows["p000"]["D_ci95_lo"]), float(rows["p000"]["D_ci95_hi"])
+    assert lo < float(rows["p000"]["D_median"]) < hi and rows["p000"]["D_in_ci95"] in ("true", "false")
+
+
+def test_bad_workflow_config_is_refused_at_start_up(tmp_path):
+    r = snakemake(tmp_path, "--cores", "1", "--dry-run", config={"results": "res", "scenes": ["no_such_scene"], "experiments": []})
+    assert r.returncode != 0 and "configs/no_such_scene.yaml: config file not found" in r.stdout + r.stderr
+    r = snakemake(tmp_path, "--cores", "1", "--dry-run", config={"results": "res", "sampel": {}})
+    assert r.returncode != 0 and "sampel" in r.stdout + r.stderr
+    (tmp_path / "sweeps").mkdir()
+    (tmp_path / "sweeps" / "bad.yaml").write_text(f"base: {ROOT / 'configs' / 'bouncing_330.yaml'}\ngrid:\n  medium.Dx: [1.0e-10]\n")
+    r = snakemake(tmp_path, "--cores", "1", "--dry-run", config={**base_config(tmp_path, "bad")})
+    assert r.returncode != 0 and "unknown key 'Dx' in medium" in r.stdout + r.stderr
