@@ -543,14 +543,16 @@ def read_centerline_csv(path: str | Path, coordinates: str = "seen") -> Centerli
         raise InputError(f"{path}: empty centerline file (no header, no points).")
     hline, header = rows[0]
     cols = [c.strip() for c in next(csv.reader([header]))]
-    # the extraction stage names its standard errors sigma_x_px / sigma_y_px (DESIGN.md contract)
-    for short, long_ in (("sx_px", "sigma_x_px"), ("sy_px", "sigma_y_px")):
-        if short not in cols and long_ in cols:
-            cols[cols.index(long_)] = short
-    missing = [c for c in CSV_COLUMNS if c not in cols]
+    # The extraction stage writes sigma_perp_px, the standard error across the beam, which is what
+    # the perpendicular-distance likelihood needs; its sigma_x/sigma_y are that error's components
+    # (~0 along a horizontal beam), so both standard errors are taken from sigma_perp.
+    alias = {}
+    if "sx_px" not in cols and "sigma_perp_px" in cols:
+        alias = {"sx_px": "sigma_perp_px", "sy_px": "sigma_perp_px"}
+    missing = [c for c in CSV_COLUMNS if c not in cols and c not in alias]
     if missing:
         raise InputError(f"{path}:{hline}: header lacks column '{missing[0]}'; expected at least {', '.join(CSV_COLUMNS)}.")
-    idx = {c: cols.index(c) for c in CSV_COLUMNS}
+    idx = {c: cols.index(alias.get(c, c)) for c in CSV_COLUMNS}
     if len(rows) < 2:
         raise InputError(f"{path}: centerline file has a header but no points.")
     data = np.empty((len(rows) - 1, len(CSV_COLUMNS)))
