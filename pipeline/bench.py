@@ -21,7 +21,7 @@ from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicSpline
 
 from . import __version__, config, medium as md, scene as sc, tracer as tr
-from .errors import InputError, NotBuiltError
+from .errors import NotBuiltError
 
 DEFAULT_CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bouncing_330.yaml")
 

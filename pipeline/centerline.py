@@ -166,14 +166,10 @@ def _fit_one(ds, ts, vs, n, sigma0, max_iter, p, m, J):
     """Levenberg-Marquardt; returns (status, rss). status 0 ok, 1 too few pixels, 2 singular."""
     if n < 12:
         return 1, 0.0
-    vmin, vmax, dmin_abs = 1e300, -1e300, 1e300
-    vcen = 0.0
+    vmin, vmax = 1e300, -1e300
     for i in range(n):
         vmin = min(vmin, vs[i])
         vmax = max(vmax, vs[i])
-        if abs(ds[i]) < dmin_abs:
-            dmin_abs = abs(ds[i])
-            vcen = vs[i]
     p[0] = max(vmax - vmin, 1e-12)
     p[1] = 0.0
     p[2] = 0.0
@@ -1490,7 +1486,6 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
         A, mu0, sg = params[:, 0], params[:, 1], params[:, 3]
         good = ~fail
         med_sig = float(np.median(sg[good])) if good.any() else sig0
-        naive = np.sqrt(np.maximum(stats[:, 3], 0))
         bad = good & ((np.abs(mu0) > np.maximum(1.5, 0.75 * med_sig)) | (sg < 0.4 * med_sig) | (sg > 2.5 * med_sig)
                       | (A < 5.0 * np.sqrt(np.maximum(stats[:, 1] / np.maximum(stats[:, 2] - 6, 1), 0))))
         fl[bad] |= FLAG_OUTLIER

@@ -13,7 +13,7 @@ import sys
 import traceback
 
 from . import __version__
-from .errors import InputError, NotBuiltError, RrteError
+from .errors import NotBuiltError, RrteError
 
 # subcommand -> (module, one-line help). Each module provides add_arguments(parser) and
 # command(args) -> int; a module that does not exist yet makes its subcommand say so.

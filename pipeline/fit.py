@@ -23,7 +23,6 @@ from typing import Any, Callable, Mapping, Sequence
 import jsonschema
 import nlopt
 import numpy as np
-import yaml
 
 from .atomic import atomic_path, check_writable
 from .errors import InputError, NotBuiltError
@@ -635,35 +634,18 @@ def check_same_experiment(paths: Sequence[str | Path]) -> None:
 def load_inference_config(path: str | Path) -> tuple[dict, dict]:
     """Load a config with a ``fit`` section; return ``(full config, fit section with defaults)``.
 
-    The scene part is validated by :mod:`pipeline.config`. If the shared schema does not (yet)
-    know the ``fit`` key, that section is validated here against :data:`FIT_SCHEMA`.
+    The whole file is validated by :mod:`pipeline.config` (configs/schema.json includes
+    :data:`FIT_SCHEMA`); the fit section's defaults are then filled by :func:`validate_fit_section`.
     """
     from . import config as cfgmod
 
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"{path}: config file not found.") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read config ({exc.__class__.__name__}).") from None
-    try:
-        root = yaml.compose(text, Loader=cfgmod._Loader)
-        data = yaml.load(text, Loader=cfgmod._Loader)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"{path}:{mark.line + 1}" if mark else str(path)
-        raise InputError(f"{where}: malformed YAML ({getattr(exc, 'problem', None) or exc}).") from None
+    data, root = cfgmod.read_yaml(path)
     if not isinstance(data, dict):
         raise InputError(f"{path}: a config must be a YAML mapping of keys to values.")
     if "fit" not in data:
         raise InputError(f"{path}: missing the 'fit' section (fit.parameters with a prior and bounds per parameter).")
-    if "fit" in cfgmod.schema().get("properties", {}):
-        cfg = cfgmod.validate(data, str(path), root)
-    else:
-        rest = {k: v for k, v in data.items() if k != "fit"}
-        cfg = cfgmod.validate(rest, str(path), root)
-        cfg["fit"] = data["fit"]
+    cfg = cfgmod.validate(data, str(path), root)
     fit_section = validate_fit_section(cfg["fit"], str(path), root)
     cfg["fit"] = fit_section
     return cfg, fit_section

@@ -23,7 +23,6 @@ offsets). Anything not in ``theta`` takes the config's value.
 
 from __future__ import annotations
 
-import copy
 import math
 from typing import Mapping
 

@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from . import __version__, camera as cammod, config, medium as md, photons as ph, scene as sc, tracer as tr
-from .atomic import atomic_path, check_writable
+from .atomic import check_writable
 from .errors import InputError
 
 _INV_4PI = 1.0 / (4.0 * math.pi)

@@ -525,7 +525,7 @@ def _figures(sweep: Sweep, rows: list[dict], params: list[str]) -> list[tuple[st
         rel = (f - t) / np.where(t != 0, t, np.nan)
         a2.bar([r["point"] for r in pts], 100 * rel)
         a2.axhline(0, color="k", lw=0.8)
-        a2.set_ylabel(f"(MAP - true) / true, %")
+        a2.set_ylabel("(MAP - true) / true, %")
         a2.set_title(name, fontsize=9)
         a2.tick_params(axis="x", labelrotation=60, labelsize=7)
         figs.append((f"Recovered vs true: {name}", _png(fig)))

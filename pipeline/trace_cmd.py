@@ -7,7 +7,6 @@ import csv
 import json
 from pathlib import Path
 
-import numpy as np
 
 from . import __version__, config, scene, tracer
 from .atomic import atomic_path, check_writable
