@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -12,8 +10,8 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.errors import InputError, NotBuiltError
-from pipeline.fit import (GLOBAL_ALGS, build_problem, command, fit_map, fit_with_correlation, read_centerline_csv,
+from pipeline.errors import InputError
+from pipeline.fit import (GLOBAL_ALGS, build_problem, fit_map, fit_with_correlation, read_centerline_csv,
                           write_centerline_csv)
 from pipeline.likelihood import CenterlineData, Likelihood, LogPosterior
 from pipeline.priors import Parameter, ParameterSet

@@ -13,7 +13,6 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
-import math
 import os
 import signal
 import subprocess
@@ -192,7 +191,7 @@ def test_interrupted_chain_is_continued(tmp_path):
                set={**yaml.safe_load((ROOT / "configs" / "sweeps" / "d_three.yaml").read_text())["set"], "fit": fit})
     cfg = base_config(tmp_path, "t1")
     res = tmp_path / "res" / "sweeps" / "t1" / "p000"
-    snakemake(tmp_path, "--cores", "2", f"res/sweeps/t1/p000/fit.json", config=cfg, check=True)
+    snakemake(tmp_path, "--cores", "2", "res/sweeps/t1/p000/fit.json", config=cfg, check=True)
     # the partial chain a killed `rrte sample` leaves behind (20 of 40 steps)
     chain = res / "chain" / "posterior.h5"
     chain.parent.mkdir()
