@@ -96,6 +96,9 @@ FIT_SCHEMA: dict = {
                 "max_steps": {"type": "integer", "minimum": 1, "default": 20000},
                 "check_every": {"type": "integer", "minimum": 1, "default": 100},
                 "target_tau": {"type": "number", "exclusiveMinimum": 0, "default": 50},
+                "tau_rtol": {"type": "number", "exclusiveMinimum": 0, "maximum": 1, "default": 0.01,
+                             "description": "converged when tau changed by less than this fraction between "
+                                            "two checks (emcee's monitoring tutorial uses 0.01)"},
                 "seed": {"type": "integer", "minimum": 0, "default": 0},
                 "workers": {"type": ["integer", "null"], "minimum": 1, "default": None},
             },

@@ -226,6 +226,10 @@ def _summarise(sampler: emcee.EnsembleSampler, params: ParameterSet, converged: 
     if converged:
         reason = (f"chain of {n_steps} steps ({n_steps - burn} after burn-in) is {(n_steps - burn) / tau_max:.0f} x tau_max = {tau_max:.1f} long "
                   f"(target {target_tau:g}) and tau changed by < {100 * tau_rtol:g} %")
+    elif cap_hit and finite and (n_steps - burn) > target_tau * tau_max:
+        reason = (f"stopped at the cap max_steps = {max_steps}: the chain is {(n_steps - burn) / tau_max:.1f} x "
+                  f"tau_max = {tau_max:.1f} long (target {target_tau:g}) but tau still changed by more than "
+                  f"{100 * tau_rtol:g} % between the last two checks")
     elif cap_hit:
         reason = (f"stopped at the cap max_steps = {max_steps} before reaching {target_tau:g} tau "
                   f"(chain is {(n_steps - burn) / tau_max:.1f} x tau_max = {tau_max:.1f} after burn-in)" if finite else
@@ -333,7 +337,7 @@ def command(args: argparse.Namespace) -> int:
     post = sample_posterior(LogPosterior(params, like), params, start,
                             nwalkers=args.nwalkers or sm["nwalkers"], backend_path=out,
                             max_steps=args.max_steps or sm["max_steps"], check_every=sm["check_every"],
-                            target_tau=sm["target_tau"], progress=not args.no_progress,
+                            target_tau=sm["target_tau"], tau_rtol=sm["tau_rtol"], progress=not args.no_progress,
                             pool=workers if workers > 1 else None,
                             seed=args.seed if args.seed is not None else sm["seed"], start_sd=start_sd,
                             derived=_config_derived(cfg))

@@ -102,7 +102,9 @@ def fit_section(spec: dict = SERIES) -> dict:
         "times": [float(t) for t in spec["times_s"]],
         "likelihood": {"correlation": "ar1"},
         "optimizer": {"n_starts": 2, "maxeval": 1500, "seed": 0},
-        "sampler": {"max_steps": 2000, "check_every": 50, "target_tau": 50, "seed": 0},
+        # tau estimated from chains 50 steps apart fluctuates by a few % by itself, so a 1 % rule
+        # stretches chains to ~150 tau; 5 % still requires 50 tau
+        "sampler": {"max_steps": 2000, "check_every": 50, "target_tau": 50, "tau_rtol": 0.05, "seed": 0},
     }
 
 

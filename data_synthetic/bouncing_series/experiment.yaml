@@ -26,4 +26,4 @@ fit:
   times: [86400.0, 129600.0, 172800.0]
   likelihood: {correlation: ar1}
   optimizer: {n_starts: 2, maxeval: 1500, seed: 0}
-  sampler: {max_steps: 2000, check_every: 50, target_tau: 50, seed: 0}
+  sampler: {max_steps: 2000, check_every: 50, target_tau: 50, tau_rtol: 0.05, seed: 0}
