@@ -61,6 +61,8 @@ FIT_SCHEMA: dict = {
                                    "parameters spline_n_top and spline_dn_0..K-2 (index steps, >= 0)"},
         "spline_knots": {"type": "integer", "minimum": 3, "maximum": 64, "default": 8,
                          "description": "knots of the free-form profile, evenly spaced from bottom to surface"},
+        "start_time": {"type": "string", "description": "ISO 8601 time the layer was poured; with no "
+                       "fit.times, each photo's elapsed time is its EXIF capture time minus this"},
         "times": {"type": "array", "minItems": 1, "items": {"type": "number", "minimum": 0, "maximum": 1e9},
                   "description": "elapsed diffusion time of each photo, s, in the order of the centerline "
                                  "files (default: [medium.time])"},
@@ -606,6 +608,33 @@ def write_centerline_csv(path: str | Path, columns: Mapping[str, np.ndarray]) ->
                 w.writerow([int(columns[c][i]) if c == "flags" else repr(float(columns[c][i])) for c in names])
 
 
+def elapsed_times(csv_paths: Sequence[str | Path], start_time: str) -> list[float]:
+    """Elapsed diffusion time of each photo, s: its EXIF capture time (recorded by ``rrte extract``
+    in the centerline's JSON sidecar) minus ``start_time`` (ISO 8601, when the layer was poured)."""
+    import datetime as _dt
+
+    try:
+        t0 = _dt.datetime.fromisoformat(start_time)
+    except ValueError:
+        raise InputError(f"fit.start_time = {start_time!r} is not an ISO 8601 date-time (e.g. 2024-03-01T09:00:00).") from None
+    out = []
+    for p in map(Path, csv_paths):
+        side = next((q for q in (p.with_name(p.name + ".json"), p.with_suffix(".json")) if q.is_file()), None)
+        stamp = None
+        if side is not None:
+            try:
+                stamp = (json.loads(side.read_text()).get("image") or {}).get("capture_time")
+            except (OSError, ValueError):
+                raise InputError(f"{side}: sidecar is not valid JSON.") from None
+        if not stamp:
+            raise InputError(f"{p}: no capture time in its sidecar (the photo had no EXIF time); give fit.times instead.")
+        dt = (_dt.datetime.fromisoformat(stamp) - t0).total_seconds()
+        if dt < 0:
+            raise InputError(f"{p}: captured at {stamp}, before fit.start_time = {start_time}.")
+        out.append(dt)
+    return out
+
+
 def _experiment_of(csv_path: Path) -> str | None:
     """Experiment name from the centerline's JSON sidecar (``X.csv.json`` or ``X.json``), if any."""
     for side in (csv_path.with_name(csv_path.name + ".json"), csv_path.with_suffix(".json")):
@@ -706,6 +735,12 @@ def build_problem(csv_paths: Sequence[str | Path], config_path: str | Path,
     lk = fs["likelihood"]
     check_same_experiment(csv_paths)
     datasets = [read_centerline_csv(p, lk["coordinates"]) for p in csv_paths]
+    if fs.get("times") is None and fs.get("start_time"):
+        fs["times"] = elapsed_times(csv_paths, fs["start_time"])
+        cfg["fit"] = fs
+    if fs.get("times") is not None and len(fs["times"]) != len(csv_paths):
+        raise InputError(f"{config_path}: fit.times has {len(fs['times'])} entries but {len(csv_paths)} "
+                         "centerline files were given (one elapsed time per photo, in the same order).")
     if forward is None:
         forward = get_forward_model(cfg)
     like = Likelihood(datasets, forward, noise=lk["noise"], nu=lk["nu"], correlation=lk["correlation"],

@@ -224,3 +224,19 @@ def test_time_series_of_different_experiments(tmp_path):
         paths.append(p)
     with pytest.raises(InputError, match="belongs to experiment 'tank_b'.*one experiment"):
         build_problem(paths, make_config(tmp_path, TOY_FIT_SECTION), forward=m)
+
+
+def test_elapsed_times_from_exif_in_the_sidecars(tmp_path):
+    from pipeline.fit import elapsed_times
+    paths = []
+    for k, stamp in enumerate(["2024-03-02T09:00:00", "2024-03-02T21:00:00"]):
+        p = tmp_path / f"c{k}.csv"
+        p.write_text("s_px\n")
+        (tmp_path / f"c{k}.json").write_text(json.dumps({"image": {"capture_time": stamp}}))
+        paths.append(p)
+    assert elapsed_times(paths, "2024-03-01T09:00:00") == [86400.0, 129600.0]
+    with pytest.raises(InputError, match="before fit.start_time"):
+        elapsed_times(paths, "2024-03-02T10:00:00")
+    (tmp_path / "c1.json").write_text(json.dumps({"image": {"capture_time": None}}))
+    with pytest.raises(InputError, match="no capture time"):
+        elapsed_times(paths, "2024-03-01T09:00:00")
