@@ -378,6 +378,26 @@ def _grow(a, need):
 
 
 @njit(cache=True)
+def _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, dx, dy, dz):
+    """Record a straight piece of length L from P along (dx, dy, dz) as row npie; returns pie."""
+    pie = _grow(pie, npie + 1)
+    q = pie[npie]
+    q[Q_KIND] = 0.0
+    q[Q_REG] = r
+    q[Q_S0] = s
+    q[Q_S1] = s + L
+    q[Q_O0] = opl
+    q[Q_O1] = opl + n * L
+    q[Q_W] = w
+    q[Q_ERR] = 0.0
+    q[Q_MED] = m
+    q[Q_X], q[Q_Y], q[Q_Z] = P[0], P[1], P[2]
+    q[Q_DX], q[Q_DY], q[Q_DZ] = dx, dy, dz
+    q[Q_N] = n
+    return pie
+
+
+@njit(cache=True)
 def _build_leg(kind, par, tab, z_lo, z_hi, beta2, lo_turn, hi_turn, nodes, du, want_err, pan, npan):
     """Panels and cumulative integrals of the leg [z_lo, z_hi]; returns (pan, new npan, totals, errors)."""
     zm = 0.5 * (z_lo + z_hi)
@@ -809,20 +829,7 @@ def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r
             trunc = s + L > max_length
             if trunc:
                 L = max_length - s
-            pie = _grow(pie, npie + 1)
-            q = pie[npie]
-            q[Q_KIND] = 0.0
-            q[Q_REG] = r
-            q[Q_S0] = s
-            q[Q_S1] = s + L
-            q[Q_O0] = opl
-            q[Q_O1] = opl + n * L
-            q[Q_W] = w
-            q[Q_ERR] = 0.0
-            q[Q_MED] = m
-            q[Q_X], q[Q_Y], q[Q_Z] = P[0], P[1], P[2]
-            q[Q_DX], q[Q_DY], q[Q_DZ] = d0, d1, d2
-            q[Q_N] = n
+            pie = _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, d0, d1, d2)
             npie += 1
             P[0] += L * d0
             P[1] += L * d1
@@ -867,20 +874,7 @@ def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r
                 trunc = s + L > max_length
                 if trunc:
                     L = max_length - s
-                pie = _grow(pie, npie + 1)
-                q = pie[npie]
-                q[Q_KIND] = 0.0
-                q[Q_REG] = r
-                q[Q_S0] = s
-                q[Q_S1] = s + L
-                q[Q_O0] = opl
-                q[Q_O1] = opl + n * L
-                q[Q_W] = w
-                q[Q_ERR] = 0.0
-                q[Q_MED] = m
-                q[Q_X], q[Q_Y], q[Q_Z] = P[0], P[1], P[2]
-                q[Q_DX], q[Q_DY], q[Q_DZ] = ex, ey, 0.0
-                q[Q_N] = n
+                pie = _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, ex, ey, 0.0)
                 npie += 1
                 P[0] += L * ex
                 P[1] += L * ey
