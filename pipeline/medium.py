@@ -142,11 +142,42 @@ def stratified(z: np.ndarray, n: np.ndarray, *, clamped: bool = False, **optics:
     dz = np.diff(z)
     if len(z) < 4 or np.any(dz <= 0) or np.ptp(dz) > 1e-9 * dz.mean():
         raise ValueError("stratified() needs at least 4 uniformly spaced, increasing heights")
-    spline = CubicSpline(z, n, bc_type="clamped" if clamped else "not-a-knot")
-    # scipy's PPoly stores the highest power first; reorder to c0 + c1 u + c2 u^2 + c3 u^3.
-    coef = np.ascontiguousarray(spline.c[::-1].T).ravel()
     h = (z[-1] - z[0]) / (len(z) - 1)
+    if clamped:  # the fit builds one of these per evaluation: solved in Numba, not by scipy
+        coef = np.empty(4 * (len(z) - 1))
+        _clamped_spline(n, h, coef)
+    else:
+        spline = CubicSpline(z, n, bc_type="not-a-knot")
+        # scipy's PPoly stores the highest power first; reorder to c0 + c1 u + c2 u^2 + c3 u^3.
+        coef = np.ascontiguousarray(spline.c[::-1].T).ravel()
     return Medium(STRATIFIED, _params(z[0], h, len(z) - 1, 1.0 / h), coef, **optics)
+
+
+@njit(cache=True, error_model="numpy")
+def _clamped_spline(y, h, coef):
+    """Coefficients (c0, c1, c2, c3 per cell) of the C2 cubic spline through y on a uniform grid of
+    spacing h with zero end slopes.
+
+    The node slopes m solve m_{i-1} + 4 m_i + m_{i+1} = 3 (y_{i+1} - y_{i-1}) / h, m_0 = m_N = 0
+    (C2 continuity; de Boor, *A Practical Guide to Splines*, ch. IV), a strictly diagonally
+    dominant tridiagonal system, so the Thomas algorithm is stable without pivoting; each cell is
+    then the cubic Hermite piece of its end values and slopes."""
+    N = y.size - 1
+    m = np.zeros(N + 1)
+    cp = np.zeros(N + 1)
+    for i in range(1, N):  # forward sweep
+        rhs = 3.0 * (y[i + 1] - y[i - 1]) / h
+        denom = 4.0 - cp[i - 1]
+        cp[i] = 1.0 / denom
+        m[i] = (rhs - m[i - 1]) / denom
+    for i in range(N - 2, 0, -1):  # back substitution (m_N = 0)
+        m[i] -= cp[i] * m[i + 1]
+    for i in range(N):
+        d = (y[i + 1] - y[i]) / h
+        coef[4 * i] = y[i]
+        coef[4 * i + 1] = m[i]
+        coef[4 * i + 2] = (3.0 * d - 2.0 * m[i] - m[i + 1]) / h
+        coef[4 * i + 3] = (m[i] + m[i + 1] - 2.0 * d) / (h * h)
 
 
 def voxel_grid(values: np.ndarray, origin: np.ndarray, spacing: np.ndarray, *,

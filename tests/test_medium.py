@@ -68,6 +68,21 @@ def test_stratified_spline_interpolates_and_is_c2():
     assert err[inner].max() < bound
 
 
+def test_clamped_spline_equals_scipy():
+    # the Numba tridiagonal solve is the same interpolant as scipy's CubicSpline(bc_type='clamped'):
+    # the spline is unique, so the two differ by round-off only (values ~1.4, gradients ~10/m)
+    from scipy.interpolate import CubicSpline
+
+    z = np.linspace(0.0, 0.08, 257)
+    n = 1.333 + 0.1 * np.tanh((0.03 - z) / 0.004) + 1e-3 * np.sin(300 * z)
+    m = md.stratified(z, n, clamped=True)
+    ref = CubicSpline(z, n, bc_type="clamped")
+    zz = np.linspace(0.0, 0.08, 5001)
+    pts = np.c_[0 * zz, 0 * zz, zz]
+    np.testing.assert_allclose(m.index(pts), ref(zz), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(m.half_grad_n2(pts)[:, 2], ref(zz) * ref(zz, 1), rtol=0, atol=1e-11)
+
+
 def test_voxel_cubic_matches_scipy_ndimage():
     v = 1.3 + 0.1 * RNG.random((6, 7, 8))  # index-like values: the media report n = sqrt(n^2) >= 0
     m = md.voxel_grid(v, [0, 0, 0], [1, 1, 1])
