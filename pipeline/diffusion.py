@@ -25,6 +25,7 @@ import math
 from typing import Callable
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike
 from scipy.interpolate import PchipInterpolator
 from scipy.linalg import solve_banded
@@ -113,6 +114,34 @@ def _cosine_terms_needed(H: float, tau: float, dW: float, tol: float) -> int:
     return hi
 
 
+@njit(cache=True, error_model="numpy")
+def _cosine_sum_points(x, tau, q, a, out):
+    """Σ_k a_k e^{−q_k² τ_i} cos(q_k x_i) for every point i (q_k = kπ/H).
+
+    cos(k θ) by the rotation e^{i(k+1)θ} = e^{ikθ} e^{iθ} (one complex multiply a term instead of
+    a cosine; its round-off grows like k ε, so it is re-anchored with an exact cos/sin every 64
+    terms); the damping row is recomputed only when τ changes from one point to the next (one
+    photo: one τ for every height)."""
+    K = q.size
+    damp = np.empty(K)
+    last = np.nan
+    for i in range(x.size):
+        if tau[i] != last:
+            last = tau[i]
+            for k in range(K):
+                damp[k] = a[k] * math.exp(-q[k] * q[k] * last)
+        th = q[0] * x[i]
+        c1, s1 = math.cos(th), math.sin(th)
+        acc = 0.0
+        c, sn = c1, s1
+        for k in range(K):
+            if k % 64 == 63:
+                c, sn = math.cos((k + 1) * th), math.sin((k + 1) * th)
+            acc += damp[k] * c
+            c, sn = c * c1 - sn * s1, sn * c1 + c * s1
+        out[i] = acc
+
+
 def _cosine_sum(x: np.ndarray, tau: np.ndarray, H: float, h0: float, dW: float, K: int,
                 xb: np.ndarray | None = None) -> np.ndarray:
     """Σ_k a_k e^{−(kπ/H)² τ} c_k, with c_k = cos(kπx/H), or its average over [x, xb] if xb given."""
@@ -122,15 +151,15 @@ def _cosine_sum(x: np.ndarray, tau: np.ndarray, H: float, h0: float, dW: float, 
     k = np.arange(1, K + 1, dtype=float)
     q = k * math.pi / H
     a = 2.0 * dW * np.sin(q * h0) / (k * math.pi)
+    if xb is None:
+        _cosine_sum_points(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(tau, dtype=float), q, a, out)
+        return out
     rows = max(1, _CHUNK // K)
     for i in range(0, x.size, rows):
         sl = slice(i, i + rows)
         damp = np.exp(-np.outer(tau[sl], q * q))
-        if xb is None:
-            basis = np.cos(np.outer(x[sl], q))
-        else:
-            width = (xb[sl] - x[sl])[:, None]
-            basis = (np.sin(np.outer(xb[sl], q)) - np.sin(np.outer(x[sl], q))) / (q * width)
+        width = (xb[sl] - x[sl])[:, None]
+        basis = (np.sin(np.outer(xb[sl], q)) - np.sin(np.outer(x[sl], q))) / (q * width)
         out[sl] = (damp * basis) @ a
     return out
 
