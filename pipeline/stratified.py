@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from . import medium as md
 from .errors import InputError
@@ -172,13 +172,17 @@ def _g(kind, par, tab, z, beta2):
 
 
 @njit(cache=True, inline="always")
-def _integrand(kind, par, tab, za, sg, beta2, u, cell, ga, na, ca):
-    """Integrands of t, s, OPL in the variable u (z = za + sg u^2).
+def _integrand(kind, par, tab, za, sg, beta, u, cell, ga, na, ca):
+    """Integrands of t, s, OPL in the variable u (z = za + sg u^2); ``beta = sqrt(beta2)``.
 
     g is evaluated as g(za) + [g(z) - g(za)] with the bracket in a form free of cancellation
     (divided differences), with g(za) = 0 at a turning point: near the anchor g ~ |g'| u^2 is
     tiny, and n(z)^2 - beta^2 computed directly would lose ~1e-16 / g of it, enough to put a
-    1e-12 m noise floor on a path with a few turning points.
+    1e-12 m noise floor on a path with a few turning points.  In the other spline cells
+    g = (n - beta)(n + beta) with n - beta = (c0 - beta) + w (c1 + ...): c0 - beta is exact
+    (Sterbenz), so g keeps its relative precision up to the ratio of |n - beta| at the cell's
+    knot to its value at z, ~1 outside the turning point's own cell.  ``cell`` < 0: look the
+    cell up per node (a panel over several cells).
     """
     du2 = sg * u * u
     z = za + du2
@@ -194,8 +198,20 @@ def _integrand(kind, par, tab, za, sg, beta2, u, cell, ga, na, ca):
             g = ga + dn * (n + na)
             n2 = n * n
         else:
-            n2, n = _nz_cell(kind, par, tab, cell, z)
-            g = n2 - beta2
+            k = cell
+            if k < 0:
+                k = int(math.floor((z - par[0]) * par[3]))
+                nseg = int(par[2])
+                if k < 0:
+                    k = 0
+                elif k >= nseg:
+                    k = nseg - 1
+            w = z - (par[0] + k * par[1])
+            c = 4 * k
+            pw = w * (tab[c + 1] + w * (tab[c + 2] + w * tab[c + 3]))
+            n = tab[c] + pw
+            g = ((tab[c] - beta) + pw) * (n + beta)
+            n2 = n * n
     elif kind == _LIN:
         n2 = par[0] + par[1] * z
         n = math.sqrt(n2)
@@ -221,13 +237,14 @@ def _integrand(kind, par, tab, za, sg, beta2, u, cell, ga, na, ca):
 @njit(cache=True)
 def _gauss(kind, par, tab, za, sg, beta2, a, b, nn, cell, ga, na, ca):
     """Gauss-Legendre (nn nodes) of the three integrands over u in [a, b]."""
+    beta = math.sqrt(beta2)
     c = 0.5 * (a + b)
     h = 0.5 * (b - a)
     t = 0.0
     s = 0.0
     o = 0.0
     for i in range(nn):
-        ft, fs, fo = _integrand(kind, par, tab, za, sg, beta2, c + h * _GLX[nn, i], cell, ga, na, ca)
+        ft, fs, fo = _integrand(kind, par, tab, za, sg, beta, c + h * _GLX[nn, i], cell, ga, na, ca)
         w = _GLW[nn, i]
         t += w * ft
         s += w * fs
@@ -295,15 +312,223 @@ def _integrate_rows(kind, par, tab, beta2, want_err, pan, i0, i1, err):
             err[2] += abs(o - o1)
 
 
+#: A merged spline panel is accepted when the rule over the whole panel and the sum over its two
+#: halves agree to MERGE_RTOL, relative, in each of T, S, O (all three integrands are positive).
+MERGE_RTOL = 1e-12
+#: Gauss-Legendre nodes of the merged spline panels (``trace_stratified(merge_nodes=...)``).
+DEFAULT_MERGE_NODES = 0
+_MERGE_KMAX = 1 << 16
+_MERGE_K0 = 8
+
+
 @njit(cache=True)
-def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0, err):
+def _n_breaks(par, za, sg, um, kfirst):
+    """M: the knots beyond the anchor's cell short of ``um`` are ``_breakpoint(j)``, j = 1..M."""
+    nseg = int(par[2])
+    zm = za + sg * um * um
+    if sg > 0:
+        M = min(int(math.ceil((zm - par[0]) / par[1])) - 1, nseg - 1) - kfirst + 1
+    else:
+        M = kfirst - max(int(math.floor((zm - par[0]) / par[1])) + 1, 1) + 1
+    M = max(M, 0)
+    # the closed form can be off by one through rounding: settle it on _breakpoint itself
+    while M > 0 and _breakpoint(_STRAT, par, za, sg, um, 0.0, kfirst, M) >= um:
+        M -= 1
+    while _breakpoint(_STRAT, par, za, sg, um, 0.0, kfirst, M + 1) < um:
+        M += 1
+    return M
+
+
+@njit(cache=True, error_model="numpy")
+def _cell_rules(par, tab, za, sg, beta, kfirst, M, U, xs, ws, F, out):
+    """Gauss rule (nodes ``xs``, weights ``ws`` on [-1, 1]) over the spline cells of a half leg
+    beyond the anchor's cell: row j (0-based) spans [U[j], U[j + 1]] in u (the knots, then
+    um).  Sums into out[j] = (T, S, O).
+
+    The same integrand as :func:`_integrand` off the anchor's cell, written as a branch-free
+    loop over (cell, node) into the scratch ``F`` and summed afterwards: the compiler then
+    issues the square roots and divisions of many nodes at once (SIMD), ~2.5 ns a node
+    against ~10 ns through the general per-panel path (measured on the bench ray).
+    """
+    z0, dz = par[0], par[1]
+    nn = xs.shape[0]
+    isg = 1 if sg > 0 else -1
+    for j in range(M):
+        ua = U[j]
+        ub = U[j + 1]
+        k = kfirst + isg * j
+        if isg < 0:
+            k -= 1
+        k = min(max(k, 0), int(par[2]) - 1)
+        c = 0.5 * (ua + ub)
+        h = 0.5 * (ub - ua)
+        zk = z0 + k * dz
+        c4 = 4 * k
+        cc0, c1, c2, c3 = tab[c4], tab[c4 + 1], tab[c4 + 2], tab[c4 + 3]
+        d0 = cc0 - beta
+        for i in range(nn):
+            u = c + h * xs[i]
+            w = (za + sg * (u * u)) - zk
+            pw = w * (c1 + w * (c2 + w * c3))
+            n = cc0 + pw
+            g = max((d0 + pw) * (n + beta), 1e-300)
+            f = (h * ws[i]) * (2.0 * u / math.sqrt(g))
+            F[0, j * nn + i] = f
+            F[1, j * nn + i] = f * n
+            F[2, j * nn + i] = f * (n * n)
+    for j in range(M):
+        t = 0.0
+        s = 0.0
+        o = 0.0
+        for i in range(nn):
+            t += F[0, j * nn + i]
+            s += F[1, j * nn + i]
+            o += F[2, j * nn + i]
+        out[j, 0] = t
+        out[j, 1] = s
+        out[j, 2] = o
+
+
+@njit(cache=True)
+def _cell_rows(par, tab, za, sg, beta2, um, kfirst, nodes, ga, na, ca, want_err, pan, i, err):
+    """One panel a spline cell (``nodes`` nodes) from the first knot out to ``um``, through the
+    SIMD-friendly :func:`_cell_rules`.  Returns (pan, next free row)."""
+    M = _n_breaks(par, za, sg, um, kfirst)
+    if M <= 0:
+        return pan, i
+    beta = math.sqrt(beta2)
+    pan = _grow(pan, i + M)
+    isg = 1 if sg > 0 else -1
+    nseg = int(par[2])
+    # the knots in u, as _breakpoint computes them (same expression, same bits)
+    U = np.empty(M + 1)
+    for j in range(M):
+        U[j] = math.sqrt(sg * (par[0] + (kfirst + isg * j) * par[1] - za))
+    U[M] = um
+    F = np.empty((3, M * nodes))
+    out = np.empty((M, 3))
+    _cell_rules(par, tab, za, sg, beta, kfirst, M, U, _GLX[nodes, :nodes], _GLW[nodes, :nodes], F, out)
+    for j in range(M):
+        ua = U[j]
+        ub = U[j + 1]
+        k = kfirst + isg * j
+        if isg < 0:
+            k -= 1
+        q = i + j
+        pan[q, P_UA], pan[q, P_UB], pan[q, P_ZA], pan[q, P_SG], pan[q, P_NN] = ua, ub, za, sg, nodes
+        pan[q, P_T], pan[q, P_S], pan[q, P_O] = out[j, 0], out[j, 1], out[j, 2]
+        pan[q, P_ZL] = za + ua * ua if sg > 0 else za - ub * ub
+        pan[q, P_CELL] = min(max(k, 0), nseg - 1)
+        pan[q, P_GA], pan[q, P_NA], pan[q, P_CA] = ga, na, ca
+    if want_err:
+        m1 = nodes - 1
+        _cell_rules(par, tab, za, sg, beta, kfirst, M, U, _GLX[m1, :m1], _GLW[m1, :m1], F, out)
+        for j in range(M):
+            q = i + j
+            err[0] += abs(pan[q, P_T] - out[j, 0])
+            err[1] += abs(pan[q, P_S] - out[j, 1])
+            err[2] += abs(pan[q, P_O] - out[j, 2])
+    return pan, i + M
+
+
+@njit(cache=True)
+def _merged_rows(par, tab, za, sg, beta2, um, kfirst, nn, ga, na, ca, want_err, pan, i, err):
+    """Error-controlled panels over several spline cells, from the first knot out to ``um``.
+
+    A C2 cubic spline's integrand is C2 across a knot, its third derivative jumping by about
+    dz |n''''| for the spline of a smooth profile.  Gauss-Legendre over K cells then converges
+    geometrically in N down to an algebraic floor ~ (jumps) h^4 set by those knots (and by any
+    kink the tabulated profile itself has), so the N- vs (N-1)-node difference no longer
+    bounds the error.  The test is therefore the one that holds for both regimes: a panel of K
+    cells is integrated whole and as its two halves (split at the middle knot); it is accepted
+    when they agree to ``MERGE_RTOL`` and the halves are kept (two rows).  An h^4 error falls
+    16-fold from whole to halves, a geometric one faster, so the kept value's error is below
+    the difference by >= 15x; that difference is the panels' error estimate.  Otherwise K
+    shrinks (step-size control on the h^4 law) down to one cell, where the integrand is
+    analytic; a cell that still fails (only the end polynomial extrapolated beyond the grid
+    is long enough) is bisected in u.  Panel ends are knots, so no node sits on a knot.
+
+    Returns (pan, next free row).
+    """
+    M = _n_breaks(par, za, sg, um, kfirst)
+    c = 1                                            # first cell of the next panel
+    ua = _breakpoint(_STRAT, par, za, sg, um, 0.0, kfirst, 1)
+    K = _MERGE_K0
+    sub_b = -1.0                                     # > 0: bisecting inside cell c, trial end
+    depth = 0
+    have = False                                     # a rule over [ua, cub] known from a split
+    cub, ct, cs, co = 0.0, 0.0, 0.0, 0.0
+    while c <= M:
+        if sub_b > 0.0:
+            ub = sub_b
+            um_ = 0.5 * (ua + ub)
+        else:
+            K = min(K, M - c + 1)
+            ub = _breakpoint(_STRAT, par, za, sg, um, 0.0, kfirst, c + K) if c + K <= M else um
+            if K >= 2:
+                um_ = _breakpoint(_STRAT, par, za, sg, um, 0.0, kfirst, c + K // 2)
+            else:
+                um_ = 0.5 * (ua + ub)
+        if have and cub == ub:
+            t, s, o = ct, cs, co
+        else:
+            t, s, o = _gauss(_STRAT, par, tab, za, sg, beta2, ua, ub, nn, -1, ga, na, ca)
+        tl, sl, ol = _gauss(_STRAT, par, tab, za, sg, beta2, ua, um_, nn, -1, ga, na, ca)
+        tr, sr, orr = _gauss(_STRAT, par, tab, za, sg, beta2, um_, ub, nn, -1, ga, na, ca)
+        th, sh, oh = tl + tr, sl + sr, ol + orr
+        et, es, eo = abs(t - th), abs(s - sh), abs(o - oh)
+        rel = max(et / th, es / sh, eo / oh) if th > 0.0 and sh > 0.0 and oh > 0.0 else np.inf
+        ratio = (MERGE_RTOL / rel) ** 0.25 if rel > 0.0 else 4.0
+        if not rel <= MERGE_RTOL and depth < 48:
+            have, cub, ct, cs, co = True, um_, tl, sl, ol     # the left half is the next whole
+            if sub_b < 0.0 and K > 1:
+                K = K // 2
+            else:
+                sub_b = um_
+                depth += 1
+            continue
+        # (depth 48 is not reached for a finite spline; the estimate records what is left)
+        have = False
+        pan = _grow(pan, i + 2)
+        for r, (a, b, tt, ss, oo) in enumerate(((ua, um_, tl, sl, ol), (um_, ub, tr, sr, orr))):
+            q = i + r
+            pan[q, P_UA], pan[q, P_UB], pan[q, P_ZA], pan[q, P_SG], pan[q, P_NN] = a, b, za, sg, nn
+            pan[q, P_T], pan[q, P_S], pan[q, P_O] = tt, ss, oo
+            pan[q, P_ZL] = za + a * a if sg > 0 else za - b * b
+            pan[q, P_CELL] = -1.0
+            pan[q, P_GA], pan[q, P_NA], pan[q, P_CA] = ga, na, ca
+        i += 2
+        if want_err:
+            err[0] += et
+            err[1] += es
+            err[2] += eo
+        ua = ub
+        depth = 0
+        if sub_b > 0.0:
+            cell_end = _breakpoint(_STRAT, par, za, sg, um, 0.0, kfirst, c + 1) if c + 1 <= M else um
+            if ua >= cell_end:
+                sub_b = -1.0
+                c += 1
+                K = 1
+            else:
+                sub_b = cell_end
+        else:
+            c += K
+            K = max(1, min(_MERGE_KMAX, int(K * min(4.0, 0.8 * ratio))))
+    return pan, i
+
+
+@njit(cache=True)
+def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0, err, merge_nodes):
     """Panels of the half leg from anchor ``za`` to ``zm`` (outward order) into rows i0...
 
-    Returns the next free row.  ``err`` accumulates |I_N - I_{N-1}| for T, S, O.
+    Returns (pan, the next free row).  ``err`` accumulates |I_N - I_{N-1}| for T, S, O.
+    With ``merge_nodes`` > 0 the spline cells beyond the anchor's are merged into
+    error-controlled panels of that many nodes (:func:`_merged_rows`).
     """
     um = math.sqrt(abs(zm - za))
     if um == 0.0:
-        return i0
+        return pan, i0
     ga, _, dga = _g(kind, par, tab, za, beta2)
     nnear = min(nodes + 6, _MAXN)
     kfirst = 0
@@ -341,16 +566,18 @@ def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0,
     else:
         pan[i, P_UA], pan[i, P_UB], pan[i, P_NN] = 0.0, u1, nodes
         i += 1
-    ua = u1
-    j = 2
-    while ua < um:
-        ub = _breakpoint(kind, par, za, sg, um, du, kfirst, j)
-        if ub > ua:
-            pan[i, P_UA], pan[i, P_UB] = ua, ub
-            pan[i, P_NN] = nnear if (near and ub - ua > 0.05 * ua) else nodes
-            i += 1
-            ua = ub
-        j += 1
+    fast = kind == _STRAT and not near
+    if not fast and (kind != _STRAT or merge_nodes <= 0):
+        ua = u1
+        j = 2
+        while ua < um:
+            ub = _breakpoint(kind, par, za, sg, um, du, kfirst, j)
+            if ub > ua:
+                pan[i, P_UA], pan[i, P_UB] = ua, ub
+                pan[i, P_NN] = nnear if (near and ub - ua > 0.05 * ua) else nodes
+                i += 1
+                ua = ub
+            j += 1
     pan[i0:i, P_ZA] = za
     pan[i0:i, P_SG] = sg
     # anchor data for the cancellation-free g: the anchor's cell is the one the first panel
@@ -360,11 +587,18 @@ def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0,
         ca = int(math.floor((za + sg * 1e-6 * par[1] - par[0]) / par[1]))
         ca = min(max(ca, 0), int(par[2]) - 1)
     _, _, na = _nz(kind, par, tab, za)
-    pan[i0:i, P_GA] = 0.0 if turn else ga
+    gstore = 0.0 if turn else ga
+    pan[i0:i, P_GA] = gstore
     pan[i0:i, P_NA] = na
     pan[i0:i, P_CA] = ca
     _integrate_rows(kind, par, tab, beta2, want_err, pan, i0, i, err)
-    return i
+    if fast and merge_nodes <= 0 and u1 < um:
+        pan, i = _cell_rows(par, tab, za, sg, beta2, um, kfirst, nodes, gstore, na, ca, want_err, pan,
+                            i, err)
+    elif kind == _STRAT and merge_nodes > 0 and u1 < um:
+        pan, i = _merged_rows(par, tab, za, sg, beta2, um, kfirst, merge_nodes, gstore, na,
+                              ca, want_err, pan, i, err)
+    return pan, i
 
 
 @njit(cache=True)
@@ -398,17 +632,24 @@ def _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, dx, dy, dz):
 
 
 @njit(cache=True)
-def _build_leg(kind, par, tab, z_lo, z_hi, beta2, lo_turn, hi_turn, nodes, du, want_err, pan, npan):
+def _build_leg(kind, par, tab, z_lo, z_hi, beta2, lo_turn, hi_turn, nodes, du, want_err, pan, npan,
+               merge_nodes):
     """Panels and cumulative integrals of the leg [z_lo, z_hi]; returns (pan, new npan, totals, errors)."""
     zm = 0.5 * (z_lo + z_hi)
     if kind == _STRAT:
-        nk = int((z_hi - z_lo) / par[1]) + 4
+        # cells inside the grid only (beyond it the end polynomials are single cells): an
+        # oversized buffer would be fresh mmap'd memory, page-faulted on every trace
+        zg0, zg1 = max(z_lo, par[0]), min(z_hi, par[0] + par[2] * par[1])
+        nk = 0 if merge_nodes > 0 else max(int((zg1 - zg0) / par[1]), 0) + 4
     else:
         nk = 2 * (int(math.sqrt(0.5 * (z_hi - z_lo)) / du) + 2)
     pan = _grow(pan, npan + nk + 2 * 64)
     err = np.zeros(3)
-    i1 = _half(kind, par, tab, z_lo, zm, 1.0, beta2, lo_turn, nodes, du, want_err, pan, npan, err)
-    i2 = _half(kind, par, tab, z_hi, zm, -1.0, beta2, hi_turn, nodes, du, want_err, pan, i1, err)
+    pan, i1 = _half(kind, par, tab, z_lo, zm, 1.0, beta2, lo_turn, nodes, du, want_err, pan, npan, err,
+                    merge_nodes)
+    pan = _grow(pan, i1 + nk + 2 * 64 + 4)
+    pan, i2 = _half(kind, par, tab, z_hi, zm, -1.0, beta2, hi_turn, nodes, du, want_err, pan, i1, err,
+                    merge_nodes)
     # the upper half was generated downward from z_hi: reverse it into z order
     a, b = i1, i2 - 1
     while a < b:
@@ -495,6 +736,7 @@ def _leg_invert(kind, par, tab, pan, legrow, q, target):
     a, b = ua, ub                       # bracket in the panel variable
     x = ua + frac * (ub - ua) if sg > 0 else ub - frac * (ub - ua)
     cell = int(pan[r, P_CELL])
+    beta = math.sqrt(beta2)
     dsg = 1.0 if sg > 0 else -1.0       # d(partial)/dx = dsg * integrand
     t = 0.0
     s = 0.0
@@ -507,7 +749,7 @@ def _leg_invert(kind, par, tab, pan, legrow, q, target):
             b = x
         else:
             a = x
-        ft, fs, fo = _integrand(kind, par, tab, za, sg, beta2, x, cell, pan[r, P_GA],
+        ft, fs, fo = _integrand(kind, par, tab, za, sg, beta, x, cell, pan[r, P_GA],
                                 pan[r, P_NA], int(pan[r, P_CA]))
         f = ft if q == 0 else (fs if q == 1 else fo)
         xn = x - phi / (dsg * f) if f > 0.0 else 0.5 * (a + b)
@@ -746,14 +988,14 @@ def _n2_at(kinds, pars, tab, off, m, z):
 
 @njit(cache=True)
 def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r0, w0, s0, opl0,
-                  frac_s, policy, max_events, max_length, nodes, du, want_err, max_legs):
+                  frac_s, policy, max_events, max_length, nodes, du, want_err, max_legs, merge_nodes):
     pie = np.empty((32, NPIEC))
     npie = 0
     ev = np.empty((min(max_events, 64) + 1, NEVC))
     nev = 0
     leg = np.empty((8, NLEGC))
     nleg = 0
-    pan = np.empty((1024, NPANC))
+    pan = np.empty((256, NPANC))
     npan = 0
     cache = np.empty((16, 7))   # z_start, sigma, beta2, region, start_turn, z_end / is_turn, leg
     ncache = 0
@@ -934,7 +1176,7 @@ def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r
                         if lid < 0:
                             pan, np1, T, S, O, eT, eS, eO = _build_leg(
                                 kind, par, tb, zlo, zhi, beta2, lo_t, hi_t, nodes, du, want_err,
-                                pan, npan)
+                                pan, npan, merge_nodes)
                             leg = _grow(leg, nleg + 1)
                             lr = leg[nleg]
                             lr[L_ZLO], lr[L_ZHI], lr[L_B2], lr[L_REG] = zlo, zhi, beta2, r
@@ -1279,16 +1521,24 @@ class StratifiedPath:
 
     # ------------------------------------------------------------------ evaluation
     def _eval(self, s: np.ndarray):
-        s = np.ascontiguousarray(np.asarray(s, float).ravel())
-        if np.any(~np.isfinite(s)):
-            raise InputError("StratifiedPath: arc lengths must be finite numbers.")
+        if len(self._pieces) == 0:
+            raise InputError("StratifiedPath: the path is empty (the ray started on the world's boundary).")
+        if isinstance(s, (float, int, np.floating, np.integer)) and not isinstance(s, bool):
+            # one arc length (the commonest call: the end point) without the array round trip
+            sf = float(s)
+            if not math.isfinite(sf):
+                raise InputError("StratifiedPath: arc lengths must be finite numbers.")
+            s = np.array([min(max(sf, self.s_start), self.length)])
+        else:
+            s = np.ascontiguousarray(np.asarray(s, float).ravel())
+            if not np.isfinite(s).all():
+                raise InputError("StratifiedPath: arc lengths must be finite numbers.")
+            s = np.clip(s, self.s_start, self.length)
         pos = np.empty((len(s), 3))
         dirs = np.empty((len(s), 3))
         opl = np.empty(len(s))
-        if len(self._pieces) == 0:
-            raise InputError("StratifiedPath: the path is empty (the ray started on the world's boundary).")
-        _eval_kernel(self._pieces, self._legs, self._panels, *self._media,
-                     np.clip(s, self.s_start, self.length), pos, dirs, opl)
+        kind, par, tab, off = self._media
+        _eval_kernel(self._pieces, self._legs, self._panels, kind, par, tab, off, s, pos, dirs, opl)
         return pos, dirs, opl
 
     def point_at(self, s: float | np.ndarray) -> np.ndarray:
@@ -1403,11 +1653,57 @@ def _check_scene(scene: Scene) -> None:
                                      f"box of higher priority ('{scene.names[j] if j < len(scene.names) else j}').")
 
 
+_PACK_ATTR = "_stratified_packed"
+
+
+def _fingerprint(scene: Scene) -> tuple:
+    return (id(scene.boxes), id(scene.box_medium), id(scene.media), len(scene.media),
+            tuple((id(m), m.kind, id(m.params), id(m.table)) for m in scene.media))
+
+
+def _packed(scene: Scene) -> tuple:
+    """Checked and packed arrays of ``scene``, cached on the object.
+
+    Checking and packing cost ~5 us, as much as a short trace; a scene is reused for many rays
+    (a beam's sub-rays, a sweep), so the result is kept on the Scene, keyed by the identity of
+    its arrays and media: replacing any of them (``scene.media[0] = liquid``, a new ``boxes``
+    array) repacks.  Changing the *values* of those arrays in place after tracing is not
+    detected; build a new Scene (as ``tank_scene`` does) instead.
+    """
+    key = _fingerprint(scene)
+    hit = scene.__dict__.get(_PACK_ATTR)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    _check_scene(scene)
+    packed = _pack(scene)
+    scene.__dict__[_PACK_ATTR] = (key, packed)
+    return packed
+
+
+def _check_options(name: str, policy: str, frac_s: float, nodes: int, max_length: float, max_events: int,
+                   du: float, merge_nodes: int) -> None:
+    if policy not in POLICIES:
+        raise InputError(f"{name}: policy must be one of {sorted(POLICIES)}, not {policy!r}.")
+    if not 0.0 <= frac_s <= 1.0:
+        raise InputError(f"{name}: frac_s must lie in [0, 1].")
+    if not (isinstance(nodes, (int, np.integer)) and 2 <= nodes <= _MAXN - 6):
+        raise InputError(f"{name}: nodes must be an integer in [2, {_MAXN - 6}].")
+    if not (isinstance(merge_nodes, (int, np.integer)) and (merge_nodes == 0 or 2 <= merge_nodes <= _MAXN)):
+        raise InputError(f"{name}: merge_nodes must be 0 (one panel a spline cell) or an integer in [2, {_MAXN}].")
+    if not (max_length > 0.0 and math.isfinite(max_length)):
+        raise InputError(f"{name}: max_length must be a positive length in metres.")
+    if not (int(max_events) >= 1):
+        raise InputError(f"{name}: max_events must be at least 1.")
+    if not du > 0.0:
+        raise InputError(f"{name}: du must be positive.")
+
+
 def trace_stratified(scene: Scene, origin: np.ndarray, direction: np.ndarray, *, frac_s: float = 0.5,
                      policy: str = "dominant", max_events: int = 200, max_length: float = 3.0,
                      nodes: int = DEFAULT_NODES, du: float = DEFAULT_DU, weight: float = 1.0,
                      region: int | None = None, s0: float = 0.0, opl0: float = 0.0,
-                     error_estimate: bool = True, max_legs: int = 100000) -> StratifiedPath:
+                     error_estimate: bool = True, max_legs: int = 100000,
+                     merge_nodes: int = DEFAULT_MERGE_NODES) -> StratifiedPath:
     """Trace the exact path of a ray through a scene of z-only media.
 
     Straight lines in homogeneous boxes, invariant quadrature in graded ones, Snell refraction and
@@ -1417,7 +1713,8 @@ def trace_stratified(scene: Scene, origin: np.ndarray, direction: np.ndarray, *,
     Parameters
     ----------
     scene : Scene
-        Boxes and media (:func:`pipeline.scene.tank_scene`).
+        Boxes and media (:func:`pipeline.scene.tank_scene`).  Its checked, packed arrays are
+        cached on it (see :func:`_packed`): build a new Scene rather than editing its arrays.
     origin, direction : array_like (3,)
         Start point (inside the world box) and direction (any length > 0).
     frac_s : float
@@ -1444,6 +1741,12 @@ def trace_stratified(scene: Scene, origin: np.ndarray, direction: np.ndarray, *,
         Also integrate every panel with nodes - 1 to bound the quadrature error.
     max_legs : int
         Safety limit on the number of monotone legs.
+    merge_nodes : int
+        0 (default): one panel per spline cell, on which the integrand is analytic.  N >= 2:
+        spline panels over several cells with N nodes each, accepted only where the whole-panel
+        rule and its two halves agree to ``MERGE_RTOL`` (:func:`_merged_rows`).  This pays for
+        splines of smooth profiles; on the sucrose profiles (whose n(w) table puts kinks into
+        n(z)) panels stay at 2-4 cells and the default is faster.
 
     Returns
     -------
@@ -1457,22 +1760,10 @@ def trace_stratified(scene: Scene, origin: np.ndarray, direction: np.ndarray, *,
     dd = float(d @ d) if d.shape == (3,) else math.nan
     if not (math.isfinite(dd) and dd > 0.0):
         raise InputError("trace_stratified: direction must be 3 finite numbers, not all zero.")
-    if policy not in POLICIES:
-        raise InputError(f"trace_stratified: policy must be one of {sorted(POLICIES)}, not {policy!r}.")
-    if not 0.0 <= frac_s <= 1.0:
-        raise InputError("trace_stratified: frac_s must lie in [0, 1].")
-    if not (isinstance(nodes, (int, np.integer)) and 2 <= nodes <= _MAXN - 6):
-        raise InputError(f"trace_stratified: nodes must be an integer in [2, {_MAXN - 6}].")
-    if not (max_length > 0.0 and math.isfinite(max_length)):
-        raise InputError("trace_stratified: max_length must be a positive length in metres.")
-    if not (int(max_events) >= 1):
-        raise InputError("trace_stratified: max_events must be at least 1.")
-    if not du > 0.0:
-        raise InputError("trace_stratified: du must be positive.")
-    _check_scene(scene)
-    boxes, box_medium, kind, par, tab, off = _pack(scene)
+    _check_options("trace_stratified", policy, frac_s, nodes, max_length, max_events, du, merge_nodes)
+    boxes, box_medium, kind, par, tab, off = _packed(scene)
     if region is None:
-        r0 = scene.region_of(o)
+        r0 = _region_of(boxes, o)
         if r0 < 0:
             raise InputError("trace_stratified: origin lies outside the scene's world box.")
     else:
@@ -1485,13 +1776,160 @@ def trace_stratified(scene: Scene, origin: np.ndarray, direction: np.ndarray, *,
     st, pie, ev, leg, pan, s, opl, w, nlegs = _trace_kernel(
         boxes, box_medium, kind, par, tab, off, o, d, r0, float(weight), float(s0), float(opl0),
         float(frac_s), POLICIES[policy], int(max_events), float(max_length), int(nodes), float(du),
-        bool(error_estimate), int(max_legs))
+        bool(error_estimate), int(max_legs), int(merge_nodes))
     return StratifiedPath(
         length=float(s), opl=float(opl), s_start=float(s0), weight=float(w), status=STATUS_NAMES[st],
         error_estimate=float(pie[:, Q_ERR].sum()) if error_estimate and len(pie) else 0.0,
         nodes=int(nodes), legs_evaluated=len(leg), frac_s=float(frac_s), policy=policy, _ev=ev,
         _pieces=pie, _legs=leg, _panels=pan,
         _media=(kind, par, tab, off))
+
+
+@njit(cache=True, parallel=True)
+def _many_kernel(boxes, box_medium, kinds, pars, tab, off, O, D, w0, frac_s, policy, max_events,
+                 max_length, nodes, du, want_err, max_legs, merge_nodes, S, end, end_dir, length, opl,
+                 weight, status, err, pts):
+    """Rays in parallel (one per thread at a time): trace, then evaluate the end and S[i]."""
+    m = S.shape[1]
+    for i in prange(O.shape[0]):
+        st, pie, ev, leg, pan, s, o, w, nl = _trace_kernel(
+            boxes, box_medium, kinds, pars, tab, off, O[i], D[i], -1, w0, 0.0, 0.0, frac_s, policy,
+            max_events, max_length, nodes, du, want_err, max_legs, merge_nodes)
+        status[i] = st
+        length[i] = s
+        opl[i] = o
+        weight[i] = w
+        e = 0.0
+        for k in range(pie.shape[0]):
+            e += pie[k, Q_ERR]
+        err[i] = e
+        if pie.shape[0] == 0:
+            end[i, :] = np.nan
+            end_dir[i, :] = np.nan
+            pts[i] = np.nan
+            continue
+        sv = np.empty(m + 1)
+        sv[0] = s
+        for k in range(m):
+            sv[k + 1] = min(max(S[i, k], 0.0), s)
+        pos = np.empty((m + 1, 3))
+        dirs = np.empty((m + 1, 3))
+        opls = np.empty(m + 1)
+        _eval_kernel(pie, leg, pan, kinds, pars, tab, off, sv, pos, dirs, opls)
+        end[i, :] = pos[0]
+        end_dir[i, :] = dirs[0]
+        pts[i] = pos[1:]
+
+
+@dataclass
+class StratifiedBatch:
+    """Result of :func:`trace_stratified_many`: one row per ray.
+
+    Attributes
+    ----------
+    end, end_direction : ndarray (N, 3)
+        Exact position and unit direction at the end of each path (NaN for an empty path).
+    length, opl, weight : ndarray (N,)
+        Arc length, optical path length and Fresnel weight at the end.
+    status : ndarray of int (N,)
+        Why each path ended, an index into ``STATUS_NAMES``.
+    error_estimate : ndarray (N,)
+        Quadrature error bound of each path, m (0 unless requested).
+    points : ndarray (N, M, 3)
+        Positions at the arc lengths ``s_out`` (clipped to [0, length]); M = 0 without them.
+    """
+
+    end: np.ndarray
+    end_direction: np.ndarray
+    length: np.ndarray
+    opl: np.ndarray
+    weight: np.ndarray
+    status: np.ndarray
+    error_estimate: np.ndarray
+    points: np.ndarray
+
+    @property
+    def status_names(self) -> list[str]:
+        """``status`` as names."""
+        return [STATUS_NAMES[int(k)] for k in self.status]
+
+
+def trace_stratified_many(scene: Scene, origins: np.ndarray, directions: np.ndarray, *,
+                          s_out: np.ndarray | None = None, frac_s: float = 0.5, policy: str = "dominant",
+                          max_events: int = 200, max_length: float = 3.0, nodes: int = DEFAULT_NODES,
+                          du: float = DEFAULT_DU, weight: float = 1.0, error_estimate: bool = False,
+                          max_legs: int = 100000, merge_nodes: int = DEFAULT_MERGE_NODES) -> StratifiedBatch:
+    """Trace many rays through a scene of z-only media in parallel (Numba ``prange``).
+
+    Each ray is exactly the path :func:`trace_stratified` would trace from the same start with
+    the same options (the same kernel, bit for bit); what comes back is its end and, optionally,
+    points at given arc lengths, not the whole path object.  This is the call for sub-rays of
+    a beam or parameter sweeps: no Python work per ray.
+
+    Parameters
+    ----------
+    scene : Scene
+        Boxes and media, as for :func:`trace_stratified`.
+    origins, directions : array_like (N, 3)
+        Start points (inside the world box) and directions (any length > 0); either may be a
+        single (3,) row shared by all rays.
+    s_out : array_like (M,) or (N, M), optional
+        Arc lengths (m) at which to return positions: the same for every ray, or one row each.
+    frac_s, policy, max_events, max_length, nodes, du, weight, max_legs, merge_nodes
+        As for :func:`trace_stratified`.
+    error_estimate : bool
+        Also compute each path's quadrature error bound (costs about twice the quadrature).
+
+    Returns
+    -------
+    StratifiedBatch
+    """
+    O = np.asarray(origins, float)
+    D = np.asarray(directions, float)
+    if O.ndim == 1:
+        O = O[None, :]
+    if D.ndim == 1:
+        D = D[None, :]
+    if O.ndim != 2 or O.shape[1] != 3 or D.ndim != 2 or D.shape[1] != 3:
+        raise InputError("trace_stratified_many: origins and directions must be (N, 3) arrays (or one (3,) row).")
+    N = max(len(O), len(D))
+    if len(O) not in (1, N) or len(D) not in (1, N):
+        raise InputError("trace_stratified_many: origins and directions must have the same number of rows.")
+    O = np.ascontiguousarray(np.broadcast_to(O, (N, 3)))
+    D = np.ascontiguousarray(np.broadcast_to(D, (N, 3)))
+    if not np.isfinite(O).all():
+        raise InputError("trace_stratified_many: origins must be finite coordinates.")
+    dd = np.einsum("ij,ij->i", D, D)
+    if not (np.isfinite(dd).all() and (dd > 0.0).all()):
+        raise InputError("trace_stratified_many: directions must be finite and not all zero.")
+    _check_options("trace_stratified_many", policy, frac_s, nodes, max_length, max_events, du, merge_nodes)
+    boxes, box_medium, kind, par, tab, off = _packed(scene)
+    inside = ((O[:, None, 0] >= boxes[:, 0]) & (O[:, None, 0] <= boxes[:, 1]) & (O[:, None, 1] >= boxes[:, 2])
+              & (O[:, None, 1] <= boxes[:, 3]) & (O[:, None, 2] >= boxes[:, 4]) & (O[:, None, 2] <= boxes[:, 5]))
+    out_rows = np.flatnonzero(~inside.any(axis=1))
+    if len(out_rows):
+        raise InputError(f"trace_stratified_many: origin {int(out_rows[0])} lies outside the scene's world box.")
+    if s_out is None:
+        S = np.zeros((N, 0))
+    else:
+        S = np.asarray(s_out, float)
+        if S.ndim == 0:
+            S = S[None]
+        if S.ndim == 1:
+            S = S[None, :]
+        if S.ndim != 2 or S.shape[0] not in (1, N) or not np.isfinite(S).all():
+            raise InputError("trace_stratified_many: s_out must be finite arc lengths, (M,) or (N, M).")
+        S = np.ascontiguousarray(np.broadcast_to(S, (N, S.shape[1])))
+    M = S.shape[1]
+    end, end_dir = np.empty((N, 3)), np.empty((N, 3))
+    length, opl, w, err = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
+    status = np.empty(N, np.int64)
+    pts = np.empty((N, M, 3))
+    _many_kernel(boxes, box_medium, kind, par, tab, off, O, D, float(weight), float(frac_s), POLICIES[policy],
+                 int(max_events), float(max_length), int(nodes), float(du), bool(error_estimate), int(max_legs),
+                 int(merge_nodes), S, end, end_dir, length, opl, w, status, err, pts)
+    return StratifiedBatch(end=end, end_direction=end_dir, length=length, opl=opl, weight=w, status=status,
+                           error_estimate=err if error_estimate else np.zeros(N), points=pts)
 
 
 def trace_alternative(scene: Scene, path: StratifiedPath, event: int, **kwargs) -> StratifiedPath:

@@ -573,3 +573,106 @@ def test_bench_invariant_reports_measured_figures():
     assert r["invariant_points"] == 100
     assert 0 < r["invariant_trace_seconds"] <= r["invariant_seconds_per_path"]
     assert r["invariant_events"] >= 5 and r["invariant_error_estimate_m"] < TOL
+
+
+# --------------------------------------------------------------------------- merged panels, batches
+
+
+def test_merged_spline_panels_match_closed_form_parabola():
+    """A spline of n = sqrt(A + B z) on 2049 knots is the LINEAR_N2 medium to ~1e-17 (cubic
+    interpolation error dz^4 |n''''| / 384), so its rays are the closed-form parabolas
+    z = z0 + pz0 t + B t^2 / 4, x = beta t; xy_at_z inverts that exactly.  Both the one-cell
+    panels and the merged panels must reproduce them to TOL, and merging must actually happen
+    (fewer panels), else the test would not exercise the merged path."""
+    zz = np.linspace(0.0, H, 2049)
+    spl = md.stratified(zz, np.sqrt(A_LIN + B_LIN * zz), clamped=False)
+    scene = sc.single_medium_scene(spl, 1.0)
+    z0, el = 0.02, 0.2
+    n0 = math.sqrt(A_LIN + B_LIN * z0)
+    beta, pz0 = n0 * math.cos(el), n0 * math.sin(el)
+    z_top = z0 - pz0 ** 2 / B_LIN
+    assert z_top < H                                   # the arch stays on the grid
+    zq = np.linspace(z0, z_top, 41)[1:-1]
+    t = (-pz0 + np.sqrt(pz0 ** 2 + B_LIN * (zq - z0))) / (0.5 * B_LIN)
+    panels = {}
+    for merge in (0, 5):
+        path = st.trace_stratified(scene, [0.0, 0.0, z0], [math.cos(el), 0.0, math.sin(el)], max_length=0.5,
+                                   merge_nodes=merge)
+        xy = path.xy_at_z(0, zq)
+        assert np.abs(xy[:, 0] - beta * t).max() < TOL and np.abs(xy[:, 1]).max() == 0.0
+        assert path.pieces["error"][0] < TOL    # (later legs leave the grid: not compared)
+        panels[merge] = path._legs[0, st.L_P1] - path._legs[0, st.L_P0]
+    assert panels[5] < panels[0] / 3
+
+
+def test_merged_panels_agree_with_one_cell_panels_on_the_sucrose_bounce(erf_scene):
+    """Merged panels against the one-cell reference over several bounces of the erf profile and
+    of the configured sucrose profile (whose n(w) table leaves kinks in n(z)).  Both carry their
+    own error estimate; the difference must lie within them (plus rounding, ~1e-14 m) and TOL."""
+    from pipeline import config
+    from pipeline.bench import DEFAULT_CONFIG
+
+    cfg = config.load(DEFAULT_CONFIG)
+    scenes = [(erf_scene[1], erf_scene[0]["laser"]), (sc.tank_scene(cfg), cfg["laser"])]
+    for scene, las in scenes:
+        o, d = las["position"], las["direction"]
+        ref = st.trace_stratified(scene, o, d, max_length=1.2)
+        mer = st.trace_stratified(scene, o, d, max_length=1.2, merge_nodes=5)
+        assert len(mer.events) == len(ref.events) and mer.n_panels < ref.n_panels
+        s = np.linspace(0.0, ref.length, 400)
+        dev = max(np.abs(mer.point_at(s) - ref.point_at(s)).max(),
+                  np.abs(mer.events["pos"] - ref.events["pos"]).max())
+        assert dev <= mer.error_estimate + ref.error_estimate + 1e-14
+        assert dev < TOL
+
+
+@pytest.mark.parametrize("merge", [0, 5])
+def test_batch_is_the_single_ray_trace(erf_scene, merge):
+    """trace_stratified_many runs the same kernel as trace_stratified, ray by ray in parallel:
+    ends, points at given arc lengths, lengths, weights, statuses and error estimates must be
+    those of single calls (1e-13 m allows for nothing but a different summation order)."""
+    cfg, scene, _ = erf_scene
+    o = np.asarray(cfg["laser"]["position"], float)
+    n = 12
+    origins = np.repeat(o[None, :], n, axis=0)
+    origins[:, 2] += np.linspace(-0.004, 0.004, n)
+    el = np.linspace(-0.03, 0.03, n)
+    dirs = np.column_stack([np.cos(el), np.zeros(n), np.sin(el)])
+    s_out = np.linspace(0.0, 1.5, 37)
+    kw = dict(max_length=1.3, merge_nodes=merge, max_events=40)
+    b = st.trace_stratified_many(scene, origins, dirs, s_out=s_out, error_estimate=True, **kw)
+    assert b.points.shape == (n, len(s_out), 3)
+    for i in range(n):
+        p = st.trace_stratified(scene, origins[i], dirs[i], **kw)
+        assert np.abs(b.end[i] - p.point_at(p.length)).max() <= 1e-13
+        assert np.abs(b.end_direction[i] - p.direction_at(p.length)).max() <= 1e-13
+        assert np.abs(b.points[i] - p.point_at(s_out)).max() <= 1e-13
+        assert b.length[i] == p.length and b.weight[i] == p.weight and b.opl[i] == p.opl
+        assert b.status_names[i] == p.status
+        assert b.error_estimate[i] == pytest.approx(p.error_estimate, rel=1e-12, abs=1e-300)
+    # one shared direction, per-ray s_out rows
+    b2 = st.trace_stratified_many(scene, origins[:3], dirs[0], s_out=np.tile(s_out[:5], (3, 1)), **kw)
+    p0 = st.trace_stratified(scene, origins[1], dirs[0], **kw)
+    assert np.abs(b2.points[1] - p0.point_at(s_out[:5])).max() <= 1e-13
+
+
+def test_batch_bad_input_and_scene_cache(erf_scene):
+    cfg, scene, liq = erf_scene
+    o = np.asarray(cfg["laser"]["position"], float)
+    with pytest.raises(InputError):
+        st.trace_stratified_many(scene, np.zeros((2, 2)), [1.0, 0, 0])
+    with pytest.raises(InputError):
+        st.trace_stratified_many(scene, [o, [50.0, 0, 0]], [1.0, 0, 0])
+    with pytest.raises(InputError):
+        st.trace_stratified_many(scene, [o, o], [[1.0, 0, 0], [0, 0, 0]])
+    with pytest.raises(InputError):
+        st.trace_stratified_many(scene, [o, o, o], [[1.0, 0, 0], [1.0, 0, 0]])
+    with pytest.raises(InputError):
+        st.trace_stratified(scene, o, [1.0, 0, 0], merge_nodes=1)
+    # the packed arrays are cached on the scene and rebuilt when a medium is replaced
+    a = st.trace_stratified(scene, o, [1.0, 0, 0], max_length=0.4).point_at(0.4)
+    s2 = sc.Scene(scene.boxes, scene.box_medium, list(scene.media), scene.names)
+    st.trace_stratified(s2, o, [1.0, 0, 0], max_length=0.4)
+    s2.media[0] = md.homogeneous(1.4)
+    b = st.trace_stratified(s2, o, [1.0, 0, 0], max_length=0.4).point_at(0.4)
+    assert abs(b[2] - o[2]) < 1e-15 < abs(a[2] - o[2])     # a straight line now, not the arch
