@@ -77,41 +77,127 @@ def _ray_to_plane(q0, q1, R, C, tw, ng, par, tab, y_target, nsteps):
 
 
 @njit(cache=True, error_model="numpy")
-def _project_kernel(X, R, C, tw, ng, par, tab, q_init, nsteps, out):
-    """Normalised image coords whose refracted ray meets each point X (Newton, FD Jacobian)."""
+def _project_kernel(X, first, R, C, tw, ng, par, tab, q_init, nsteps, tol, out):
+    """Normalised image coords whose refracted ray meets each point X (Newton's method).
+
+    Points come in beam order, ``first[i]`` marks the start of a liquid piece. The refraction
+    offset (refracted minus pinhole coordinates) changes smoothly along a piece, so each point
+    starts from the offset extrapolated (quadratically) from its three predecessors; the Jacobian is kept
+    from point to point and refreshed by Broyden's update after every step (a finite-difference
+    Jacobian only at a piece start or when convergence stalls): ~2 ray integrations a point
+    instead of ~5. Returns the number of ray integrations."""
     J00 = J01 = J10 = J11 = 0.0
     have_j = False
-    off0 = off1 = 0.0  # refraction offset of the previous point: neighbours shift alike
+    o0 = o1 = p0 = p1 = u0 = u1 = 0.0  # offsets of the last three points, newest first
+    run = 0  # points converged so far in this piece
+    evals = 0
     for i in range(X.shape[0]):
-        q0, q1 = q_init[i, 0] + off0, q_init[i, 1] + off1
+        if first[i]:
+            run = 0
+        if run >= 3:
+            g0, g1 = 3.0 * (o0 - p0) + u0, 3.0 * (o1 - p1) + u1
+        elif run == 2:
+            g0, g1 = 2.0 * o0 - p0, 2.0 * o1 - p1
+        elif run == 1:
+            g0, g1 = o0, o1
+        else:
+            g0 = g1 = 0.0
+            have_j = False
+        q0, q1 = q_init[i, 0] + g0, q_init[i, 1] + g1
         ok = False
         prev = np.inf
+        r0 = r1 = d0 = d1 = 0.0
         for it in range(30):
             x, z = _ray_to_plane(q0, q1, R, C, tw, ng, par, tab, X[i, 1], nsteps)
+            evals += 1
             if not (np.isfinite(x) and np.isfinite(z)):
                 break
-            r0, r1 = x - X[i, 0], z - X[i, 2]
+            n0, n1 = x - X[i, 0], z - X[i, 2]
+            if it > 0:  # Broyden: J += (dr - J d) d^T / (d . d)
+                dd = d0 * d0 + d1 * d1
+                e0 = (n0 - r0) - (J00 * d0 + J01 * d1)
+                e1 = (n1 - r1) - (J10 * d0 + J11 * d1)
+                J00 += e0 * d0 / dd
+                J01 += e0 * d1 / dd
+                J10 += e1 * d0 / dd
+                J11 += e1 * d1 / dd
+            r0, r1 = n0, n1
             err = math.sqrt(r0 * r0 + r1 * r1)
-            if err < 1e-11:
+            if err < tol:
                 ok = True
                 break
-            if not have_j or err > 0.3 * prev:
+            if not have_j or err > 0.25 * prev:
                 hq = 1e-7
                 xa, za = _ray_to_plane(q0 + hq, q1, R, C, tw, ng, par, tab, X[i, 1], nsteps)
                 xb, zb = _ray_to_plane(q0, q1 + hq, R, C, tw, ng, par, tab, X[i, 1], nsteps)
+                evals += 2
                 J00, J10 = (xa - x) / hq, (za - z) / hq
                 J01, J11 = (xb - x) / hq, (zb - z) / hq
                 have_j = True
             det = J00 * J11 - J01 * J10
             if det == 0.0:
                 break
-            q0 -= (J11 * r0 - J01 * r1) / det
-            q1 -= (-J10 * r0 + J00 * r1) / det
+            d0 = -(J11 * r0 - J01 * r1) / det
+            d1 = -(-J10 * r0 + J00 * r1) / det
+            q0 += d0
+            q1 += d1
             prev = err
         out[i, 0] = q0 if ok else np.nan
         out[i, 1] = q1 if ok else np.nan
         if ok:
-            off0, off1 = q0 - q_init[i, 0], q1 - q_init[i, 1]
+            u0, u1 = p0, p1
+            p0, p1 = o0, o1
+            o0, o1 = q0 - q_init[i, 0], q1 - q_init[i, 1]
+            run += 1
+        else:
+            run = 0
+    return evals
+
+
+@njit(cache=True)
+def _midpoints(poly, out):
+    n = poly.shape[0]
+    for j in range(poly.shape[1]):
+        for i in range(n):
+            out[2 * i, j] = poly[i, j]
+        if n >= 4:  # cubic through the first (last) four points
+            out[1, j] = (5.0 * poly[0, j] + 15.0 * poly[1, j] - 5.0 * poly[2, j] + poly[3, j]) / 16.0
+            out[2 * n - 3, j] = (5.0 * poly[n - 1, j] + 15.0 * poly[n - 2, j] - 5.0 * poly[n - 3, j]
+                                 + poly[n - 4, j]) / 16.0
+        else:  # three points: the parabola through them
+            out[1, j] = (3.0 * poly[0, j] + 6.0 * poly[1, j] - poly[2, j]) / 8.0
+            out[3, j] = (3.0 * poly[2, j] + 6.0 * poly[1, j] - poly[0, j]) / 8.0
+        for i in range(1, n - 2):
+            out[2 * i + 1, j] = (9.0 * (poly[i, j] + poly[i + 1, j]) - poly[i - 1, j] - poly[i + 2, j]) / 16.0
+
+
+def densify(poly: np.ndarray, passes: int) -> np.ndarray:
+    """Insert a midpoint between every two points of a curve sampled uniformly in arc length,
+    ``passes`` times: the cubic through the four nearest points, weights (-1, 9, 9, -1)/16 inside
+    and (5, 15, -5, 1)/16 in the end intervals.
+
+    The inserted points err by (3/128) h^4 |f^(4)| inside and (5/128) h^4 |f^(4)| at the ends, far
+    less than straight chords of the same length miss a curved beam by (h^2 kappa / 8).
+
+    Parameters
+    ----------
+    poly : ndarray, shape (n, d)
+        Points uniform in arc length (a curve with fewer than 3 points is returned as it is).
+    passes : int
+        Number of insertions; the result has ``(n - 1) * 2**passes + 1`` points.
+
+    Returns
+    -------
+    ndarray, shape (m, d)
+    """
+    poly = np.ascontiguousarray(poly, dtype=float)
+    for _ in range(passes):
+        if len(poly) < 3:
+            return poly
+        out = np.empty((2 * len(poly) - 1, poly.shape[1]))
+        _midpoints(poly, out)
+        poly = out
+    return poly
 
 
 class ForwardModel:
@@ -124,16 +210,28 @@ class ForwardModel:
         laser, camera, and ``fit.times`` (elapsed diffusion time of each photo, s; default the
         config's ``medium.time``).
     spacing : float
-        Arc length between predicted points along the beam, m (the likelihood interpolates
-        linearly between them: a 2 mm chord of a beam curving with radius >= 0.1 m is off the
-        arc by < 5 um, ~0.01 px).
+        Arc length between the points projected exactly, m.
+    densify : int
+        Midpoint insertions (:func:`densify`) between the projected points: the likelihood
+        measures distances to the chords of the returned polyline. Measured on the default
+        scene against an exact projection every 0.25 mm: 2 mm chords miss the curve by up to
+        0.0098 px; 4 mm spacing densified twice (1 mm chords, half the projections) by up to
+        0.0055 px (RMS 0.0010 px).
     coordinates : {'seen', 'undistorted'}
         Pixels with the lens distortion (as in the photo) or without it.
     """
 
-    def __init__(self, cfg: dict, spacing: float = 2e-3, coordinates: str = "seen", nodes: int = 513):
+    #: Ray-integration (RK4) steps of a camera ray across the liquid, and Newton's tolerance on
+    #: the miss at the beam, m. The spline index is only C2, so the RK4 error falls ~h^2, not h^4:
+    #: on the default scene 6 steps are 1.3e-4 px from 64 (8 steps: 9e-5 px); 1e-9 m is 5e-6 px.
+    RAY_STEPS = 6
+    NEWTON_TOL = 1e-9
+
+    def __init__(self, cfg: dict, spacing: float = 4e-3, coordinates: str = "seen", nodes: int = 257,
+                 densify: int = 2):
         self.cfg = cfg
         self.spacing = spacing
+        self.densify = int(densify)
         self.coordinates = coordinates
         self.nodes = nodes
         fit = cfg.get("fit") or {}
@@ -145,6 +243,7 @@ class ForwardModel:
                              f"(y < -{t['wall_thickness']} m).")
         self.H = t["liquid_height"]
         self.z = np.linspace(0.0, self.H, nodes)
+        self._scene = sc.tank_scene(cfg, liquid=md.homogeneous(1.0), extra_points=np.array([self.cam.center]))
         self.free_form = fit.get("profile", "physical") == "spline"
         self.knots = int(fit.get("spline_knots", 8))
         if not self.free_form and cfg["medium"]["model"] not in {"series", "erf", "fick"}:
@@ -184,7 +283,8 @@ class ForwardModel:
         """The exact stratified laser path of photo k and the liquid it crossed."""
         z, n = self.profile(theta, k)
         liquid = md.stratified(z, n, clamped=not self.free_form and self.cfg["medium"]["model"] != "erf")
-        scene = sc.tank_scene(self.cfg, liquid=liquid, extra_points=np.array([self.cam.center]))
+        base = self._scene  # the tank's boxes do not change with theta: only the liquid does
+        scene = sc.Scene(base.boxes, base.box_medium, [liquid] + base.media[1:], base.names)
         las = self.cfg["laser"]
         o = np.array(las["position"], float)
         o[2] += self._value(theta, "laser_dz", k, 0.0)
@@ -199,44 +299,53 @@ class ForwardModel:
                                            max_length=self.cfg["tracer"]["max_length"], error_estimate=False)
         return path, scene, liquid
 
-    def beam_points(self, theta: Mapping[str, float], k: int = 0) -> tuple[np.ndarray, md.Medium]:
-        """3D points of the main branch inside the liquid: each liquid piece from its entry to its
-        exit point (exactly), with points at most ``spacing`` apart in arc length."""
+    def beam_pieces(self, theta: Mapping[str, float], k: int = 0) -> tuple[list[np.ndarray], md.Medium]:
+        """3D points of the main branch inside the liquid, one array per smooth liquid piece
+        (from one event to the next: entry, exit, or a reflection inside the liquid, where the
+        beam has a kink), points uniform in arc length at most ``spacing`` apart, ends exact."""
         path, scene, liquid = self.laser_path(theta, k)
         ev = path.events
-        s_in = None  # the laser starts outside the tank (config check), so a piece opens at an entry
-        pieces = []
-        for e in ev:
-            if e["region_to"] == sc.LIQUID and e["region_from"] != sc.LIQUID and e["kind"] == stratified.REFRACT:
-                s_in = e["s"]
-            elif e["region_from"] == sc.LIQUID and e["region_to"] != sc.LIQUID and e["kind"] == stratified.REFRACT:
-                if s_in is not None:
-                    pieces.append((s_in, e["s"]))
-                s_in = None
-        if s_in is not None:
-            pieces.append((s_in, path.length))
-        if not pieces:
-            return np.zeros((0, 3)), liquid
-        svals = np.concatenate([np.linspace(a, b, max(2, int(math.ceil((b - a) / self.spacing)) + 1))
-                                for a, b in pieces if b > a])
-        return path.point_at(svals), liquid
+        # the region the ray is in after each event (a reflection stays on its side)
+        after = np.where(ev["kind"] == stratified.REFRACT, ev["region_to"], ev["region_from"])
+        ends = np.r_[ev["s"][1:], path.length]
+        inside = (after == sc.LIQUID) & (ends > ev["s"])
+        if not inside.any():
+            return [], liquid
+        a, b = ev["s"][inside], ends[inside]
+        count = np.maximum(2, np.ceil((b - a) / self.spacing).astype(np.int64) + 1)
+        piece = np.repeat(np.arange(len(a)), count)
+        frac = (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)) / (count[piece] - 1.0)
+        X = path.point_at(a[piece] + (b - a)[piece] * frac)
+        return np.split(X, np.cumsum(count)[:-1]), liquid
+
+    def beam_points(self, theta: Mapping[str, float], k: int = 0) -> tuple[np.ndarray, md.Medium]:
+        """All points of :meth:`beam_pieces` in beam order, (N, 3)."""
+        pieces, liquid = self.beam_pieces(theta, k)
+        return (np.concatenate(pieces) if pieces else np.zeros((0, 3))), liquid
 
     def project(self, X: np.ndarray, liquid: md.Medium, theta: Mapping[str, float] | None = None,
-                k: int = 0) -> np.ndarray:
-        """Pixels at which the camera sees liquid points X (N, 3) through the graded liquid."""
+                k: int = 0, first: np.ndarray | None = None) -> np.ndarray:
+        """Pixels at which the camera sees liquid points X (N, 3) through the graded liquid.
+
+        ``first`` (bool, N) marks where a new smooth piece of the beam starts (Newton's warm
+        start is not carried across); default: X is one piece."""
         theta = theta or {}
         cam = self.cam
         C = cam.center.copy()
         C[0] += self._value(theta, "camera_dx", k, 0.0)
         C[2] += self._value(theta, "camera_dz", k, 0.0)
         R = np.ascontiguousarray(cam.R)
+        X = np.ascontiguousarray(X, dtype=float)
+        if first is None:
+            first = np.zeros(len(X), np.bool_)
+            first[:1] = True
         # pinhole guess ignoring refraction, in normalised coordinates
         pc = (X - C) @ R.T
         q = np.ascontiguousarray(pc[:, :2] / pc[:, 2:3])
         out = np.empty_like(q)
         t = self.cfg["tank"]
-        _project_kernel(np.ascontiguousarray(X), R, C, t["wall_thickness"], t["glass_index"], liquid.params,
-                        liquid.table, q, 8, out)
+        _project_kernel(X, np.ascontiguousarray(first, np.bool_), R, C, t["wall_thickness"], t["glass_index"],
+                        liquid.params, liquid.table, q, self.RAY_STEPS, self.NEWTON_TOL, out)
         ok = np.isfinite(out).all(1)
         px = np.full((len(X), 2), np.nan)
         if ok.any():
@@ -246,9 +355,18 @@ class ForwardModel:
         return px
 
     def __call__(self, theta: Mapping[str, float], k: int = 0) -> np.ndarray:
-        X, liquid = self.beam_points(theta, k)
-        px = self.project(X, liquid, theta, k)
-        return px[np.isfinite(px).all(1)]
+        pieces, liquid = self.beam_pieces(theta, k)
+        if not pieces:
+            return np.zeros((0, 2))
+        sizes = [len(p) for p in pieces]
+        first = np.zeros(sum(sizes), np.bool_)
+        first[np.r_[0, np.cumsum(sizes)[:-1]]] = True
+        px = self.project(np.concatenate(pieces), liquid, theta, k, first)
+        out = []
+        for p in np.split(px, np.cumsum(sizes)[:-1]):
+            p = p[np.isfinite(p).all(1)]  # points the camera cannot see drop out
+            out.append(densify(p, self.densify))
+        return np.concatenate(out)
 
 
 def build_forward_model(config: dict) -> ForwardModel:

@@ -30,6 +30,35 @@ def test_projection_matches_newton_on_full_3d_camera_rays(cfg):
     assert np.abs(fm.cam.project(X[idx]) - px[idx]).max() > 3.0
 
 
+def test_densify_error_is_the_cubic_interpolation_bound():
+    # a circle of radius R sampled uniformly in arc length: x = R sin(s/R), y = R (1 - cos(s/R));
+    # every derivative is bounded by R^(1-k), so one midpoint pass errs by <= (5/128) h^4 / R^3
+    R, h = 0.3, 0.02
+    s = np.arange(0.0, 0.5 + 1e-12, h)
+    circle = np.c_[R * np.sin(s / R), R * (1 - np.cos(s / R))]
+    dense = forward.densify(circle, 1)
+    assert len(dense) == 2 * len(circle) - 1
+    err = np.abs(np.hypot(dense[:, 0], dense[:, 1] - R) - R)
+    bound = 5 / 128 * h**4 / R**3
+    assert err.max() < bound and err[1::2].max() > bound / 100  # the bound is tight, not vacuous
+    np.testing.assert_array_equal(dense[::2], circle)  # the given points are kept exactly
+
+
+def test_fast_polyline_matches_an_exact_fine_projection(cfg):
+    """What the likelihood sees (exact projections every 4 mm, two midpoint passes, 6 RK4 steps a
+    camera ray) against exact projections every 0.25 mm (64 RK4 steps, Newton to 1e-12 m)."""
+    from pipeline.synthetic_beam import distance_to_polyline
+
+    ref = forward.ForwardModel(cfg, spacing=0.25e-3, densify=0)
+    ref.RAY_STEPS, ref.NEWTON_TOL = 64, 1e-12
+    fine = ref({}, 0)
+    fast = forward.build_forward_model(cfg)({}, 0)
+    d, _ = distance_to_polyline(fine, fast)
+    # a bias far below the extraction's accuracy on clean renders (0.016 px RMS): the likelihood
+    # compares ~1000 points with the curve, so a one-sided chord error would add up
+    assert np.abs(d).max() < 0.01 and np.sqrt(np.mean(d**2)) < 0.002
+
+
 def test_polyline_starts_and_ends_on_the_liquid_faces(cfg):
     fm = forward.build_forward_model(cfg)
     X, _ = fm.beam_points({}, 0)

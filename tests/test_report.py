@@ -266,12 +266,13 @@ def test_report_numbers_against_independent_answers(inputs, full):
         assert abs(ph.stats["chi2_per_point"] - 1.0) < 4 * math.sqrt(2.0 / n)
         assert ph.stats["rms_px"] == pytest.approx(SIGMA_PX, rel=4 / math.sqrt(2 * n))
     for k, pr in enumerate(data.profiles):
-        # the report's profile is the fitted forward model's (pipeline.forward.profile on its 513-node
-        # grid): they share the nodes z = i H / 8 (i = 0..8), where both are the same closed form
+        # the report's profile is the fitted forward model's (pipeline.forward.profile on its grid of
+        # 2^k + 1 nodes): they share the nodes z = i H / 8 (i = 0..8), where both are the same closed form
         z_fm, n_fm = fm.profile(data.fit["estimates"], k)
         common = np.arange(0, 201, 25)
-        assert np.allclose(pr["z"][common], z_fm[np.arange(0, 513, 64)], rtol=0, atol=1e-15)
-        assert np.allclose(pr["n_map"][common], n_fm[np.arange(0, 513, 64)], rtol=0, atol=1e-12)
+        on_fm = np.arange(0, len(z_fm), (len(z_fm) - 1) // 8)
+        assert np.allclose(pr["z"][common], z_fm[on_fm], rtol=0, atol=1e-15)
+        assert np.allclose(pr["n_map"][common], n_fm[on_fm], rtol=0, atol=1e-12)
         b = pr["n_band"]
         assert np.all(b[0] <= b[1]) and np.all(b[1] <= b[3]) and np.all(b[3] <= b[4])
     for rep in data.reproductions:
