@@ -374,6 +374,9 @@ def fit_map(logpost: Callable[[np.ndarray], float], params: ParameterSet, *, glo
         Number of local polishes: from the global optimum, from ``x0`` if given, the rest from prior draws.
     maxeval : int
         Evaluation budget of each local polish (and of the global stage unless ``global_maxeval``).
+    global_maxeval : int, optional
+        Budget of the global stage; 0 skips it (then ``x0`` is required and the polishes start
+        from ``x0`` and from prior draws).
     seed : int
         Seeds NLopt's stochastic algorithms and the prior draws.
     x0 : ndarray, optional
@@ -397,36 +400,38 @@ def fit_map(logpost: Callable[[np.ndarray], float], params: ParameterSet, *, glo
     rng = np.random.default_rng(seed)
     obj = _Objective(logpost, params)
 
-    # --- global stage
-    g = nlopt.opt(getattr(nlopt, global_alg), n)
-    g.set_lower_bounds(np.zeros(n))
-    g.set_upper_bounds(np.ones(n))
-    g.set_maxeval(int(global_maxeval or maxeval))
-    if global_alg == "G_MLSL_LDS":
-        # loose local tolerances inside MLSL, one tight polish afterwards (REFERENCES.md 5 [NLopt])
-        inner = nlopt.opt(getattr(nlopt, local_alg), n)
-        inner.set_ftol_rel(1e-4)
-        inner.set_xtol_rel(1e-3)
-        g.set_local_optimizer(inner)
-    u_mid = params.to_unit(params.sample_prior(1, rng)[0]) if global_alg != "GN_DIRECT_L" else np.full(n, 0.5)
-    ug, fg, code_g, ng = _run(g, obj, u_mid)
-    if obj.best_u is not None and obj.best <= fg:
-        ug, fg = obj.best_u.copy(), obj.best
+    skip_global = global_maxeval == 0
+    if skip_global and x0 is None:
+        raise InputError("fit_map: skipping the global stage (global_maxeval = 0) needs a starting point x0.")
+    origins: list[tuple[str, np.ndarray]] = []
+    code_g, ng = nlopt.SUCCESS, 0
+    if not skip_global:  # --- global stage
+        g = nlopt.opt(getattr(nlopt, global_alg), n)
+        g.set_lower_bounds(np.zeros(n))
+        g.set_upper_bounds(np.ones(n))
+        g.set_maxeval(int(global_maxeval or maxeval))
+        if global_alg == "G_MLSL_LDS":
+            # loose local tolerances inside MLSL, one tight polish afterwards (REFERENCES.md 5 [NLopt])
+            inner = nlopt.opt(getattr(nlopt, local_alg), n)
+            inner.set_ftol_rel(1e-4)
+            inner.set_xtol_rel(1e-3)
+            g.set_local_optimizer(inner)
+        u_mid = params.to_unit(params.sample_prior(1, rng)[0]) if global_alg != "GN_DIRECT_L" else np.full(n, 0.5)
+        ug, fg, code_g, ng = _run(g, obj, u_mid)
+        if obj.best_u is not None and obj.best <= fg:
+            ug, fg = obj.best_u.copy(), obj.best
+        origins.append(("global", ug))
 
-    # --- local polishes
-    starts_u = [ug]
+    # --- local polishes: small first steps from the global optimum and x0, larger from prior draws
     if x0 is not None:
-        starts_u.append(np.clip(params.to_unit(np.asarray(x0, float)), 0, 1))
-    if n_starts > len(starts_u):
-        draws = params.sample_prior(n_starts - len(starts_u), rng)
-        starts_u += [params.to_unit(d) for d in draws]
-    starts_u = starts_u[:max(n_starts, 1 + (x0 is not None))]
-    first_prior = 1 + (x0 is not None)
+        origins.append(("x0", np.clip(params.to_unit(np.asarray(x0, float)), 0, 1)))
+    if n_starts > len(origins):
+        origins += [("prior", params.to_unit(d)) for d in params.sample_prior(n_starts - len(origins), rng)]
     starts = []
-    for k, u0 in enumerate(starts_u):
-        big = 0.05 if k >= first_prior else 0.01
+    for k, (origin, u0) in enumerate(origins):
+        big = 0.05 if origin == "prior" else 0.01
         u, f, code, ne, hess = _polish(obj, u0, local_alg, maxeval, big, xtol, ftol_abs)
-        starts.append({"start": k, "origin": "global" if k == 0 else ("x0" if (x0 is not None and k == 1) else "prior"),
+        starts.append({"start": k, "origin": origin,
                        "objective": f, "status": RESULT_NAMES.get(code, str(code)), "code": code,
                        "evaluations": ne, "estimate": params.to_dict(params.from_unit(u)), "_u": u, "_H": hess})
     best = min(starts, key=lambda s: s["objective"] if math.isfinite(s["objective"]) else math.inf)
@@ -512,13 +517,25 @@ def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any
             likelihood.estimate_correlation_length(first.last_point)
         else:
             likelihood.corr_length_px = [0.0] * len(likelihood.datasets)
-        kw = dict(kw)
-        kw["x0"] = np.asarray(first.theta)
+        # The correlation only reweights the residuals, so the optimum moves by a fraction of its
+        # error bar: the second fit polishes from the first one's optimum, whose global stage and
+        # multi-start agreement already answered the question of the global mode.
+        kw = dict(kw, x0=np.asarray(first.theta), global_maxeval=0, n_starts=1)
         res = fit_map(LogPosterior(params, likelihood), params, **kw)
         res.extra["first_stage"] = {"correlation": "none", "objective": first.objective,
-                                    "converged": first.converged, "evaluations": first.evaluations["total"]}
+                                    "converged": first.converged, "evaluations": first.evaluations["total"],
+                                    "agreement": first.agreement, "starts": len(first.starts)}
         res.evaluations["total"] += first.evaluations["total"]
         res.time_s += first.time_s
+        res.agreement = first.agreement
+        res.starts = first.starts + res.starts
+        if res.converged and not first.converged:
+            res.converged = False
+            res.estimates = None
+            res.reason = f"the first (uncorrelated) fit did not converge: {first.reason}"
+        elif res.converged:
+            res.reason += (f"; {first.agreement} of {len(first.starts)} starts of the first "
+                           "(uncorrelated) fit reached its best objective")
     else:
         res = fit_map(LogPosterior(params, likelihood), params, **kw)
     res.extra["likelihood"] = likelihood.settings()
