@@ -46,7 +46,7 @@ RESULT_NAMES = {**TOLERANCE_CODES, nlopt.MAXEVAL_REACHED: "MAXEVAL_REACHED", nlo
 CSV_COLUMNS = ("s_px", "x_px", "y_px", "x_undist_px", "y_undist_px", "sx_px", "sy_px", "width_px", "intensity", "flags")
 #: flag bits of pipeline.centerline that mark a row as not a measurement (FIT_FAILED, OUTLIER,
 #: MASKED, OVERLAP); kept here as numbers so reading a CSV needs no image libraries
-FLAG_INVALID = 8 | 16 | 32 | 64
+FLAG_INVALID = 8 | 16 | 32 | 64 | 128  # pipeline.centerline: fit failed, outlier, masked, overlap, predicted
 
 #: JSON Schema of the config's ``fit`` section (for the lead to merge into configs/schema.json).
 FIT_SCHEMA: dict = {

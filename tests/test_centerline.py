@@ -15,7 +15,7 @@ from pipeline import centerline as C
 from pipeline.camera import look_at
 from pipeline.errors import InputError, NoBeamError
 from pipeline.imageio import read_image
-from synth_images import BeamScene, compare_to_truth, photo_jpeg, photo_scene, render_clean, render_photo_linear, sensor
+from synth_images import BeamScene, compare_to_truth, distance_to_polyline, photo_jpeg, photo_scene, render_clean, render_photo_linear, sensor
 
 SEEDS = (3, 11, 13)
 
@@ -53,8 +53,10 @@ def test_photo_rms(photos):
         assert compare_to_truth(cl.xy(), truth)["rms_px"] < 0.3
 
 
-@pytest.mark.xfail(strict=False, reason="measured 97.2-98.0 % on photo-like images: ~15 px hidden in the saturated "
-                                        "entry spot and ~20 px per bounce where the branches overlap")
+@pytest.mark.xfail(strict=False, reason="measured 97.1-97.8 % of the true length as measurements on photo-like "
+                                        "images: ~14 px inside the saturated entry spot and the fully saturated "
+                                        "bounce tips (beam, glow and both branches overlap); the tips are bridged "
+                                        "by predicted points, which are not counted (they are not data)")
 def test_photo_completeness(photos):
     for _, cl, truth in photos:
         assert compare_to_truth(cl.xy(), truth)["completeness"] >= 0.98
@@ -121,8 +123,6 @@ def test_no_beam_writes_overlay_and_raises(tmp_path):
     assert (tmp_path / "o.png").exists() and not (tmp_path / "c.csv").exists() and not (tmp_path / "c.json").exists()
 
 
-@pytest.mark.xfail(strict=False, reason="with every distractor and no beam, fragments of the liquid-surface or "
-                                        "bottom lines that escape the straight-line test are taken for a beam")
 def test_no_beam_with_all_distractors():
     jpg, _ = photo_jpeg(BeamScene(amplitude=3.0, beam=False), seed=3)
     with pytest.raises(NoBeamError):
@@ -155,3 +155,24 @@ def test_bench_extract_keys_small():
     r = C.bench_extract(include_24mp=False)
     for k in ("rms_px_clean", "rms_px_photo", "completeness", "max_false_segment_px", "seconds_1600x1000"):
         assert np.isfinite(r[k])
+
+
+def test_predicted_points_across_bounces(photos):
+    """The saturated bounce tips are bridged by predictions from both sides, flagged as such, and
+    their standard errors describe their real error (same bounds as the measured points)."""
+    z_all = []
+    for _, cl, truth in photos:
+        pred = cl.predicted
+        assert pred.any() and not np.any(cl.valid[pred])  # flagged, and not counted as measurements
+        assert np.all(np.isnan(cl.width[pred]))  # nothing was measured there
+        xy = np.column_stack([cl.x[pred], cl.y[pred]])
+        d, _ = distance_to_polyline(xy, truth)
+        assert d.max() <= 1.0  # the completeness criterion's match distance
+        # every bounce tip (the true corner) has a predicted point within 1 px
+        for b in BeamScene(amplitude=3.0).bounce_points():
+            assert np.hypot(*(xy - b).T).min() <= 1.0
+        z_all.append(C._signed_residuals(cl, truth, pred))
+    z = np.concatenate(z_all)
+    # ~80 strongly correlated points (one side fit each): a loose check that the errors are not
+    # understated by much more than the sampling spread of such a small set
+    assert np.std(z) <= 2.0

@@ -95,3 +95,28 @@ def test_bending_scene_defaults(bending):
         assert r["rms_px"] < rms_max and r["completeness"] >= 0.98 and r["max_false_segment_px"] <= 5.0
         assert r["outside_image"] == 0
 
+
+
+@pytest.fixture(scope="module")
+def bright(tmp_path_factory):
+    """configs/bouncing_258.yaml at its shipped camera (1280 x 800, fx 1500) and laser sampling.
+
+    The beam is narrow (sigma ~1 px) and bright (full well 20000 e-: shot noise ~1 %), so the
+    position error of the photo-like JPEG is dominated by demosaicing and JPEG quantisation, which
+    the pixel noise model does not describe: the error floor estimated from the curve's local
+    scatter (pipeline.centerline._scatter_floor) must account for it.
+    """
+    from pipeline import config
+    name = CONFIG.with_name("bouncing_258.yaml")
+    cam = config.load(name)["camera"]
+    return C.bench_render_case(name, tmp_path_factory.mktemp("bright"), width=cam["width"], height=cam["height"],
+                               fx=cam["fx"], sub_rays=config.load(name)["render"]["sub_rays"])
+
+
+def test_bright_render_standard_errors_are_honest(bright):
+    r = bright["photo"]
+    # without the floor the normalised residuals had sd 1.51 on this image; the issue's bounds
+    assert 0.8 <= r["normalised_residual_std"] <= 1.25
+    assert r["rms_px"] < 0.3 and r["completeness"] >= 0.98 and r["max_false_segment_px"] <= 5.0
+    # the floor is a real part of the error here, not a rounding of zero
+    assert bright["photo_centerline"].info["unmodelled_error_floor_px"] > 0.01
