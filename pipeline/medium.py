@@ -201,15 +201,22 @@ def voxel_grid(values: np.ndarray, origin: np.ndarray, spacing: np.ndarray, *,
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _spline_n(par, table, z):
+def _spline_cell(par, z):
+    """Cell of height z in a STRATIFIED spline, clamped to the grid: outside it the end
+    polynomials extrapolate smoothly (RK stages can poke past an interface by a fraction of a
+    step before the crossing is located)."""
     nseg = int(par[2])
     k = int(math.floor((z - par[0]) * par[3]))  # par[3] = 1/dz: a multiply, not a divide
-    # Outside the grid the end polynomials extrapolate smoothly (RK stages can poke past an
-    # interface by a fraction of a step before the crossing is located).
     if k < 0:
-        k = 0
-    elif k >= nseg:
-        k = nseg - 1
+        return 0
+    if k >= nseg:
+        return nseg - 1
+    return k
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _spline_n(par, table, z):
+    k = _spline_cell(par, z)
     u = z - (par[0] + k * par[1])
     c = 4 * k
     c0, c1, c2, c3 = table[c], table[c + 1], table[c + 2], table[c + 3]

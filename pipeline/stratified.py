@@ -198,14 +198,7 @@ def _integrand(kind, par, tab, za, sg, beta, u, cell, ga, na, ca):
             g = ga + dn * (n + na)
             n2 = n * n
         else:
-            k = cell
-            if k < 0:
-                k = int(math.floor((z - par[0]) * par[3]))
-                nseg = int(par[2])
-                if k < 0:
-                    k = 0
-                elif k >= nseg:
-                    k = nseg - 1
+            k = cell if cell >= 0 else md._spline_cell(par, z)
             w = z - (par[0] + k * par[1])
             c = 4 * k
             pw = w * (tab[c + 1] + w * (tab[c + 2] + w * tab[c + 3]))
