@@ -95,6 +95,32 @@ def _interval_summary(x: np.ndarray) -> dict[str, Any]:
     return {"median": q[2], "ci68": [q[1], q[3]], "ci95": [q[0], q[4]], "mean": float(np.mean(x)), "sd": float(np.std(x))}
 
 
+_WORKER_LOGPOST: Callable[[np.ndarray], float] | None = None
+
+
+def _set_worker_logpost(fn: Callable[[np.ndarray], float]) -> None:
+    global _WORKER_LOGPOST
+    _WORKER_LOGPOST = fn
+
+
+def _worker_logpost(theta: np.ndarray) -> float:
+    """The log posterior a forked pool worker was started with (``_set_worker_logpost``)."""
+    return _WORKER_LOGPOST(theta)
+
+
+class _EvenPool:
+    """``map`` in one chunk a worker: emcee maps half the walkers at a time, and the default
+    chunks (a quarter of that per worker) spend more time in inter-process messages."""
+
+    def __init__(self, pool: Any, workers: int):
+        self.pool = pool
+        self.workers = workers
+
+    def map(self, fn: Callable, items: Any) -> list:
+        items = list(items)
+        return self.pool.map(fn, items, chunksize=max(1, math.ceil(len(items) / self.workers)))
+
+
 def sample_posterior(logpost: Callable[[np.ndarray], float], params: ParameterSet, start: np.ndarray, *,
                      nwalkers: int | None = None, backend_path: str | Path | None = None, max_steps: int = 20000,
                      check_every: int = 100, target_tau: float = 50.0, progress: bool = True,
@@ -158,12 +184,19 @@ def sample_posterior(logpost: Callable[[np.ndarray], float], params: ParameterSe
             raise InputError(f"{backend_path}: holds a chain of {backend.shape[0]} walkers x {backend.shape[1]} "
                              f"parameters, not {nwalkers} x {ndim}; use a new file to start over.")
     own_pool = None
+    fn = logpost
     if isinstance(pool, int):
-        own_pool = multiprocessing.get_context("fork").Pool(pool) if pool > 1 else None
-        pool = own_pool
+        if pool > 1:
+            # the workers inherit the log posterior at fork; each task then ships only theta
+            # (pickling the likelihood and its forward model for every batch of walkers cost
+            # about as much as evaluating them)
+            own_pool = multiprocessing.get_context("fork").Pool(pool, initializer=_set_worker_logpost,
+                                                                 initargs=(logpost,))
+            fn = _worker_logpost
+        pool = _EvenPool(own_pool, pool) if own_pool is not None else None
     t0 = time.perf_counter()
     try:
-        sampler = emcee.EnsembleSampler(nwalkers, ndim, logpost, backend=backend, pool=pool, moves=_moves(moves))
+        sampler = emcee.EnsembleSampler(nwalkers, ndim, fn, backend=backend, pool=pool, moves=_moves(moves))
         done = sampler.iteration
         resumed = done > 0
         if resumed:
