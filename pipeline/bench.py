@@ -265,6 +265,63 @@ _SBC_PRIORS = {
 }
 
 
+def bench_one_photo(workers: int | None = None) -> dict:
+    """The user's path for one photo, timed: the committed photo-like render
+    ``data_synthetic/bouncing_series/photo_0.jpg`` extracted, then ``rrte fit`` and ``rrte sample``
+    with the CLI defaults (the experiment's own optimizer and sampler settings removed).
+
+    One photo fixes only D t + sigma0^2 / 2 (DESIGN.md "Physics"), so sigma0 is fixed at its true
+    value here, as a user with one photo must know it; the time series separates the two.
+    """
+    import copy
+    import tempfile
+    from pathlib import Path
+
+    import yaml
+
+    from . import centerline, fit as fitmod, sample as samplemod
+    from .likelihood import LogPosterior
+
+    data = Path(__file__).resolve().parent.parent / "data_synthetic" / "bouncing_series"
+    truth = json.loads((data / "truth.json").read_text())
+    one = copy.deepcopy(config.read_yaml(data / "experiment.yaml")[0])
+    one["fit"]["times"] = one["fit"]["times"][:1]
+    one["fit"]["parameters"]["sigma0"]["fixed"] = truth["parameters"]["sigma0"]
+    for section in ("optimizer", "sampler"):
+        one["fit"].pop(section, None)
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg_path = Path(tmp) / "one_photo.yaml"
+        cfg_path.write_text(yaml.safe_dump(one))
+        csv = Path(tmp) / "photo_0.csv"
+        centerline.extract_file(data / "photo_0.jpg", config.load(cfg_path), csv)
+        _, fs, params, like = fitmod.build_problem([csv], cfg_path)
+        LogPosterior(params, like)(params.from_unit(np.full(params.ndim, 0.5)))  # JIT warm-up, not timed
+        res = fitmod.fit_with_correlation(like, params, **fitmod.optimizer_kwargs(fs))
+        sm = fs["sampler"]
+        workers = workers or os.cpu_count() or 1
+        t0 = time.perf_counter()
+        post = samplemod.sample_posterior(
+            LogPosterior(params, like), params, np.asarray(res.theta), nwalkers=sm["nwalkers"],
+            max_steps=sm["max_steps"], check_every=sm["check_every"], target_tau=sm["target_tau"],
+            tau_rtol=sm["tau_rtol"], progress=False, pool=workers if workers > 1 else None, seed=sm["seed"],
+            start_sd=None if not res.laplace_sd else np.array([res.laplace_sd[n] for n in params.names]))
+        t_post = time.perf_counter() - t0
+    s = post.summary
+    d_true = truth["parameters"]["D"]
+    dq = s["parameters"]["D"]
+    return {
+        "data": "data_synthetic/bouncing_series/photo_0.jpg (sigma0 fixed at its true value)",
+        "n_points": len(like.datasets[0]), "free_parameters": params.names,
+        "map_fit_s": res.time_s, "map_evaluations": res.evaluations["total"], "map_converged": res.converged,
+        "map_d_rel_error": abs(res.last_point["D"] / d_true - 1.0),
+        "posterior_s": t_post, "posterior_workers": workers, "posterior_converged": s["converged"],
+        "posterior_steps": s["n_steps"], "nwalkers": s["nwalkers"], "tau_max": s["tau_max"],
+        "n_eff_min": s["n_eff_min"], "d_true": d_true, "d_median": dq["median"],
+        "d_rel_error": abs(dq["median"] / d_true - 1.0), "d_ci95": dq.get("ci95"),
+        "d_ci95_contains_truth": bool(dq["ci95"][0] <= d_true <= dq["ci95"][1]) if dq.get("ci95") else None,
+    }
+
+
 def bench_infer(config_path: str = DEFAULT_CONFIG, n_sbc: int = 100, sigma_px: float = 0.3,
                 toy: bool = True) -> dict:
     """Inference figures with the physical forward model (forward evaluation, MAP fit, a
@@ -287,10 +344,13 @@ def bench_infer(config_path: str = DEFAULT_CONFIG, n_sbc: int = 100, sigma_px: f
     r = np.array(rows)
     ok = np.isfinite(r[:, 1])
     z = (r[ok, 1] - r[ok, 0]) / r[ok, 2]
+    one = bench_one_photo()
+    out.update({k: one[k] for k in ("map_fit_s", "posterior_s", "tau_max", "n_eff_min", "d_rel_error")})
+    out["one_photo"] = one
     out.update(
         sbc_datasets=int(n_sbc), sbc_converged=int(ok.sum()), sbc_noise_px=sigma_px,
-        map_fit_s=float(np.median(r[:, 3])), map_fit_evaluations=float(np.median(r[:, 4])),
-        d_rel_error=float(np.median(np.abs(np.expm1(r[ok, 1] - r[ok, 0])))),
+        sbc_map_fit_s=float(np.median(r[:, 3])), sbc_map_fit_evaluations=float(np.median(r[:, 4])),
+        sbc_d_rel_error=float(np.median(np.abs(np.expm1(r[ok, 1] - r[ok, 0])))),
         coverage_68=float(np.mean(np.abs(z) < _norm.ppf(0.84))),
         coverage_95=float(np.mean(np.abs(z) < _norm.ppf(0.975))),
         interval="MAP +- Laplace sd of ln D (posterior sampling per dataset is too slow for 100 draws)")
