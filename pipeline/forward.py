@@ -216,9 +216,13 @@ class ForwardModel:
         measures distances to the chords of the returned polyline. Measured on the default
         scene against an exact projection every 0.25 mm: 2 mm chords miss the curve by up to
         0.0098 px; 4 mm spacing densified twice (1 mm chords, half the projections) by up to
-        0.0055 px (RMS 0.0010 px).
+        0.0057 px (RMS 0.0010 px).
     coordinates : {'seen', 'undistorted'}
         Pixels with the lens distortion (as in the photo) or without it.
+    nodes : int
+        Heights of the index-profile spline. Against 4097 nodes, 257 move the predicted beam by
+        at most 2e-4 px on the default scene (4e-4 px at D = 2e-10 m^2/s, sigma0 = 1 mm) at half
+        the cost of 513 (the spline and the laser-path quadrature are linear in it).
     """
 
     #: Ray-integration (RK4) steps of a camera ray across the liquid, and Newton's tolerance on
