@@ -397,7 +397,7 @@ EXTRACT_DEFAULTS: dict[str, Any] = {
 #: Flag bits in the centerline CSV.
 FLAG_SATURATED = 1        # saturated core left out, flanks fitted
 FLAG_NEAR_BRANCH = 2      # another branch of the beam within the window (pixels split between them)
-FLAG_BRIDGE = 4           # initial position bridged a gap in the detected ridge
+FLAG_BRIDGE = 4           # initial position bridged a gap in the detected ridge (or ran on into a spot's halo)
 FLAG_FIT_FAILED = 8       # too few pixels or a singular fit
 FLAG_OUTLIER = 16         # fitted centre/width/amplitude implausible
 FLAG_MASKED = 32          # inside a masked region (marker, white-saturated spot)
@@ -1002,6 +1002,14 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
             grown = ctr + (cf - ctr) * 1.35  # the white card margin of a printed marker
             cv2.fillPoly(excl_full, [np.round(grown).astype(np.int32)], 1)
             masks.append((f"aruco marker {mid}", cf))
+    # A white-saturated spot (the entry spot where the laser crosses the wall, a reflection) is
+    # masked in two sizes.  Ridge detection avoids its halo (the clipped core grown by 3 beam
+    # sigmas: the rim of its glow makes ridges of its own).  The profile fit only avoids the
+    # clipped core grown by the blooming of demosaicing and JPEG (_SPOT_BLOOM_PX): in the halo the
+    # beam's unsaturated flanks are still there to fit, and the chain is extended into it
+    # (_extend_into_spots) so that the beam is measured up to where the image holds it.
+    spot_halo = np.zeros((H, W), np.uint8)
+    spot_core = np.zeros((H, W), np.uint8)
     if sat_all.any():
         n, lab, st, _ = cv2.connectedComponentsWithStats(sat_all.astype(np.uint8), connectivity=8)
         rad = int(math.ceil(3.0 * float(cfg["beam_sigma_px"]) + 2))
@@ -1013,12 +1021,14 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
             pad = rad + 1
             sub = np.zeros((bh + 2 * pad, bw + 2 * pad), np.uint8)
             sub[pad:pad + bh, pad:pad + bw] = blob
+            core = cv2.dilate(sub, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * _SPOT_BLOOM_PX + 1,) * 2))
             sub = cv2.dilate(sub, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rad + 1, 2 * rad + 1)))
             ya, xa = y0 - pad, x0 - pad
             yb, xb = ya + sub.shape[0], xa + sub.shape[1]
             cy0, cx0 = max(ya, 0), max(xa, 0)
             cy1, cx1 = min(yb, H), min(xb, W)
-            excl_full[cy0:cy1, cx0:cx1] |= sub[cy0 - ya:cy1 - ya, cx0 - xa:cx1 - xa]
+            spot_halo[cy0:cy1, cx0:cx1] |= sub[cy0 - ya:cy1 - ya, cx0 - xa:cx1 - xa]
+            spot_core[cy0:cy1, cx0:cx1] |= core[cy0 - ya:cy1 - ya, cx0 - xa:cx1 - xa]
             masks.append(("saturated spot", np.array([[x0, y0], [x0 + bw, y0], [x0 + bw, y0 + bh], [x0, y0 + bh]], float)))
     if cfg["roi"] is not None:
         x0, y0, x1, y1 = (int(round(v)) for v in cfg["roi"])
@@ -1032,6 +1042,8 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
         inside = cv2.dilate(inside, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
         excl_full |= (1 - inside).astype(np.uint8)
         masks.append(("outside the laser plane's liquid", np.asarray(region, float)))
+    excl_fit = excl_full | spot_core
+    excl_full = excl_full | spot_halo
     excl_w = cv2.resize(excl_full, (ww, wh), interpolation=cv2.INTER_NEAREST) > 0 if f > 1 else excl_full > 0
 
     # -- ridges and segments ---------------------------------------------------------------------
@@ -1119,12 +1131,20 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
             candidates[i].reason = "not on the beam path"
     poly, bridge, piece = _chain_polyline(candidates, chain, links)
     poly, bridge, piece = _orient(poly, bridge, piece, cfg, W, H)
+    if spot_halo.any():
+        poly, bridge, piece = _extend_into_spots(poly, bridge, piece, spot_halo > 0, spot_core > 0,
+                                                 reach=3.0 * float(cfg["beam_sigma_px"]) + 3.0 * f + 2.0)
 
     # -- sub-pixel refinement at full resolution -------------------------------------------------
-    usable = (~cv2.dilate(sat_loc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)) & (excl_full == 0)
+    usable = (~cv2.dilate(sat_loc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)) & (excl_fit == 0)
     distractors = [c.points for c in candidates if c.reason and c.reason != "short"
                    and not c.reason.startswith("straight")]
-    cl = _refine(loc, usable, sat_loc, excl_full > 0, poly, bridge, piece, cfg, distractors)
+    loc_fit, glow = loc, None
+    if spot_halo.any():
+        loc_fit, glow = _subtract_spot_glow(loc, spot_halo > 0, spot_core > 0, ~usable, poly,
+                                            band=4.0 * float(cfg["beam_sigma_px"]) + 2.0,
+                                            reach=2.0 * float(cfg["beam_sigma_px"]))
+    cl = _refine(loc_fit, usable, sat_loc, excl_fit > 0, poly, bridge, piece, cfg, distractors, glow=glow)
     cl.candidates = candidates
     cl.masks = masks
     cl.info.update(info)
@@ -1396,6 +1416,207 @@ def _orient(poly, bridge, piece, cfg, W, H):
     return poly, bridge, piece
 
 
+#: Growth (px) of a white-saturated spot's clipped core for the profile fit: bilinear demosaicing
+#: spreads a clipped photosite over its 1-px neighbours and JPEG's 8x8 DCT rings about as far again
+#: at a hard edge; pixels farther out are the beam's and the glow's own (the flank fit still drops
+#: every pixel clipped in the laser's channel).
+_SPOT_BLOOM_PX = 2
+
+
+def _extend_into_spots(poly: np.ndarray, bridge: np.ndarray, piece: np.ndarray, halo: np.ndarray,
+                       core: np.ndarray, reach: float, span: float = 15.0):
+    """Continue the chain's open ends straight into the halo of a saturated spot, up to its core.
+
+    Ridge detection keeps out of a spot's halo, so the detected beam stops short of where the
+    laser enters through its spot.  An end that reaches the halo within ``reach`` px along its
+    outward tangent (over the last ``span`` px) is extended, 0.5 px at a time, while the line
+    stays inside the halo and outside the clipped core.  The new points are initial positions only
+    (flagged like a bridge): the profile fit decides whether the image holds the beam there.
+    """
+    H, W = halo.shape
+
+    def walk(p, t):
+        out, entered = [], False
+        for k in range(1, 10 ** 4):
+            q = p + 0.5 * k * t
+            ix, iy = int(round(q[0])), int(round(q[1]))
+            if not (0 <= ix < W and 0 <= iy < H) or core[iy, ix]:
+                break
+            if halo[iy, ix]:
+                entered = True
+            elif entered or 0.5 * k > reach:
+                break
+            out.append(q)
+        return np.array(out) if entered and out else np.zeros((0, 2))
+
+    first = piece == piece[0]
+    last = piece == piece[-1]
+    head = walk(poly[0], _end_dir(poly[first], False, span)) if first.sum() >= 2 else np.zeros((0, 2))
+    tail = walk(poly[-1], _end_dir(poly[last], True, span)) if last.sum() >= 2 else np.zeros((0, 2))
+    # the points before the halo (if any) stay: they lie on the extended straight line
+    poly = np.vstack([head[::-1], poly, tail])
+    bridge = np.concatenate([np.ones(len(head), bool), bridge, np.ones(len(tail), bool)])
+    piece = np.concatenate([np.full(len(head), piece[0]), piece, np.full(len(tail), piece[-1])])
+    return poly, bridge, piece
+
+
+def _subtract_spot_glow(loc: np.ndarray, halo: np.ndarray, core: np.ndarray, unusable: np.ndarray,
+                        poly: np.ndarray, band: float, reach: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """The laser channel with the radial glow of each saturated spot the beam runs into removed.
+
+    A spot's glow (light scattered where the laser crosses the wall) is a broad blob under the
+    first few beam widths of the beam; the profile model's linear background cannot absorb its
+    curvature, so a fit there is widened and pulled.  Its radial profile about the clipped core's
+    centroid is measured as the median of the usable pixels farther than ``band`` px from the
+    beam's polyline (behind the entry and beside the beam), in 1-px rings, relative to the
+    outermost ring (the local background), and subtracted within the disc it was measured on.
+    Spots the beam does not reach are left alone.
+
+    Returns the corrected channel and the mask (or None) of the pixels within ``reach`` px of
+    where the subtracted glow exceeds 5 % of its peak: fits centred there depend on it.
+    """
+    from scipy.spatial import cKDTree
+    H, W = loc.shape
+    out = None
+    n, lab, st, _ = cv2.connectedComponentsWithStats(halo.astype(np.uint8), connectivity=8)
+    tree = cKDTree(poly)
+    for i in range(1, n):
+        x0, y0, bw, bh, _ = st[i]
+        comp = lab[y0:y0 + bh, x0:x0 + bw] == i
+        cy, cx = np.nonzero(comp & core[y0:y0 + bh, x0:x0 + bw])
+        if len(cx) == 0:
+            continue
+        c = np.array([cx.mean() + x0, cy.mean() + y0])
+        # the beam must pass through this halo
+        if tree.query(c)[0] > 0.5 * math.hypot(bw, bh) + 1.0:
+            continue
+        R = 0.5 * math.hypot(bw, bh) + band
+        xa, xb = max(0, int(c[0] - R - 2)), min(W - 1, int(c[0] + R + 2) + 1)
+        ya, yb = max(0, int(c[1] - R - 2)), min(H - 1, int(c[1] + R + 2) + 1)
+        yy, xx = np.mgrid[ya:yb + 1, xa:xb + 1]
+        dbeam = tree.query(np.column_stack([xx.ravel(), yy.ravel()]))[0].reshape(xx.shape)
+        sub = loc[ya:yb + 1, xa:xb + 1]
+        off0 = (dbeam > band) & ~unusable[ya:yb + 1, xa:xb + 1]
+        # the glow's centre: the clipped core's centroid is only good to a pixel or so (its edge is
+        # noise and JPEG), and an off-centre profile would be subtracted lopsided across the
+        # beam; the centre that makes the off-beam pixels most nearly radially symmetric (least
+        # scatter about their 0.5-px ring means) is taken instead
+        xo, yo, vo = xx[off0].astype(float), yy[off0].astype(float), sub[off0].astype(float)
+        nr = int(2 * R) + 2
+
+        def ring_scatter(cc):
+            rr = np.hypot(xo - cc[0], yo - cc[1])
+            keep = rr <= R
+            b = (2.0 * rr[keep]).astype(int)
+            cnt = np.bincount(b, minlength=nr)
+            mean = np.bincount(b, vo[keep], minlength=nr) / np.maximum(cnt, 1)
+            return float(np.sum((vo[keep] - mean[b]) ** 2)) / max(int(keep.sum()), 1)
+
+        best = (ring_scatter(c), c)
+        for h in (0.5, 0.25, 0.125):
+            c0 = best[1]
+            for dx in (-2 * h, -h, 0.0, h, 2 * h):
+                for dy in (-2 * h, -h, 0.0, h, 2 * h):
+                    cc = c0 + np.array([dx, dy])
+                    v = ring_scatter(cc)
+                    if v < best[0]:
+                        best = (v, cc)
+        c = best[1]
+        r = np.hypot(xx - c[0], yy - c[1])
+        off = off0 & (r <= R)
+        nb = int(math.ceil(R))
+        rb = np.minimum(r.astype(int), nb)
+        prof = np.full(nb + 1, np.nan)
+        for k in range(nb + 1):
+            v = sub[off & (rb == k)]
+            if len(v) >= 5:
+                prof[k] = np.median(v)
+        good = np.isfinite(prof)
+        if good.sum() < 3:
+            continue
+        kk = np.nonzero(good)[0]
+        bg = prof[kk[-1]]
+        # rings with too few off-beam pixels take the profile of their neighbours; inside the
+        # innermost measured ring the glow is held (those pixels are clipped anyway)
+        g = np.interp(r, kk + 0.5, prof[kk] - bg, left=prof[kk[0]] - bg, right=0.0)
+        g[r > R] = 0.0
+        if out is None:
+            out = loc.copy()
+            gmask = np.zeros((H, W), np.uint8)
+        out[ya:yb + 1, xa:xb + 1] -= g.astype(out.dtype)
+        gmask[ya:yb + 1, xa:xb + 1] |= (g > 0.05 * max(float(g.max()), 1e-30)).astype(np.uint8)
+    if out is None:
+        return loc, None
+    k = 2 * int(math.ceil(reach)) + 1
+    return out, cv2.dilate(gmask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+
+
+def _glow_error(xy: np.ndarray, se: np.ndarray, fl: np.ndarray, nrm: np.ndarray, piece: np.ndarray,
+                glow_pt: np.ndarray, step: float, half_px: float = 30.0) -> np.ndarray:
+    """Standard errors of the centres measured under a subtracted spot glow, with its error added.
+
+    What is left of the glow after the radial profile's subtraction (its asymmetry, the profile's
+    own noise) shifts those centres together, which neither the noise model nor the scatter
+    floor sees.  The centres of each run of such points are compared with a weighted quadratic
+    through the valid centres of the same piece within ``half_px`` px beyond the run on either
+    side (outside the glow); the common error ``f`` added in quadrature to the run's standard
+    errors is the smallest that makes the RMS of the normalised differences (prediction variance
+    included) 1.  The RMS, not a robust spread: a shared shift is what is to be caught.
+    """
+    ok = ((fl & FLAG_INVALID) == 0) & np.isfinite(se)
+    se = se.copy()
+    s = np.arange(len(xy)) * float(step)
+    k = 0
+    n = len(xy)
+    while k < n:
+        if not glow_pt[k]:
+            k += 1
+            continue
+        a = k
+        while k < n and glow_pt[k] and piece[k] == piece[a]:
+            k += 1
+        run = np.arange(a, k)
+        run = run[ok[run]]
+        if len(run) == 0:
+            continue
+        same = (piece == piece[a]) & ok & ~glow_pt
+        near = same & (((s >= s[k - 1]) & (s <= s[k - 1] + half_px)) | ((s <= s[a]) & (s >= s[a] - half_px)))
+        j = np.nonzero(near)[0]
+        if len(j) < 8:
+            se[run] = np.nan  # nothing to check them against: not a measurement to trust
+            continue
+        # frame at the clean end nearest the run: u along the tangent, v along the normal
+        k0 = j[np.argmin(np.minimum(np.abs(s[j] - s[a]), np.abs(s[j] - s[k - 1])))]
+        t = np.array([nrm[k0, 1], -nrm[k0, 0]])
+        rel = xy - xy[k0]
+        u, v = rel @ t / half_px, rel @ nrm[k0]
+        w = 1.0 / se[j] ** 2
+        V = np.column_stack([np.ones(len(j)), u[j], u[j] ** 2])
+        try:
+            C = np.linalg.inv(V.T @ (V * w[:, None]))
+        except np.linalg.LinAlgError:
+            se[run] = np.nan
+            continue
+        coef = C @ (V.T @ (w * v[j]))
+        Vr = np.column_stack([np.ones(len(run)), u[run], u[run] ** 2])
+        r = v[run] - Vr @ coef
+        vp = np.einsum("ij,jk,ik->i", Vr, C, Vr)
+        base = se[run] ** 2 + vp
+
+        def rms(f):
+            return float(np.sqrt(np.mean(r * r / (base + f * f))))
+
+        f = 0.0
+        if rms(0.0) > 1.0:
+            lo, hi = 0.0, float(np.max(np.abs(r)))
+            for _ in range(50):  # rms decreases monotonically with f
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if rms(mid) > 1.0 else (lo, mid)
+            f = hi
+        se[run] = np.sqrt(se[run] ** 2 + f * f)
+    return se
+
+
 def _resample_chain(poly, bridge, piece, step):
     """Resample each piece at ``step`` px of arc length (a glass jump is not resampled)."""
     out, brs, ids = [], [], []
@@ -1434,7 +1655,7 @@ def _normals(pts: np.ndarray, span: int) -> np.ndarray:
     return np.column_stack([-a[:, 1], a[:, 0]])
 
 
-def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=()) -> Centerline:
+def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=(), glow=None) -> Centerline:
     from scipy.spatial import cKDTree
     dtree = None
     if distractors:
@@ -1540,11 +1761,23 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
     pts0, nrm, params, stats, acf, acfn, vm, vr, fl, args, max_pix, new, ok, sat_half = result
     # -- noise model from the pooled residuals of the valid fits ---------------------------------
     rho, vcoef, local = _noise_model(acf, acfn, vm, vr, ok)
+    glow_pt = np.zeros(len(pts0), bool)
+    if glow is not None:
+        glow_pt = glow[np.clip(np.round(pts0[:, 1]).astype(int), 0, H - 1), np.clip(np.round(pts0[:, 0]).astype(int), 0, W - 1)]
+        # under a subtracted glow the profile model is only as good as the glow's radial symmetry:
+        # a window's own excess of residuals over the noise model scales its variance (a Birge
+        # ratio, never below the smoothed local scale)
+        mm = vcoef[0] * vm[:, 0] + vcoef[1] * vm[:, 1] + vcoef[2] * vm[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            own = np.where(mm > 0, vr[:, 0] / mm, np.nan)
+        local = np.where(glow_pt & np.isfinite(own), np.maximum(local, own), local)
     var = sandwich_variance(*args, params, stats, rho, vcoef, local, max_pix)
     sigma_perp = np.sqrt(np.where(np.isfinite(var), var, np.nan))
     floor = _scatter_floor(new, sigma_perp, (fl & FLAG_INVALID) == 0, nrm, piece, step)
     sigma_perp = np.sqrt(sigma_perp ** 2 + floor ** 2)
     fl[~np.isfinite(sigma_perp) & ((fl & FLAG_INVALID) == 0)] |= FLAG_FIT_FAILED
+    if glow_pt.any():
+        sigma_perp = _glow_error(new, sigma_perp, fl, nrm, piece, glow_pt, step)
     # a fit ten times less precise than its neighbours' did not find this point's profile (a crossing
     # ghost, the edge of a glow): an outlier, left to the gap filling below
     okv = (fl & FLAG_INVALID) == 0

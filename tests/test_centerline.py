@@ -53,13 +53,34 @@ def test_photo_rms(photos):
         assert compare_to_truth(cl.xy(), truth)["rms_px"] < 0.3
 
 
-@pytest.mark.xfail(strict=False, reason="measured 97.1-97.8 % of the true length as measurements on photo-like "
-                                        "images: ~14 px inside the saturated entry spot and the fully saturated "
-                                        "bounce tips (beam, glow and both branches overlap); the tips are bridged "
-                                        "by predicted points, which are not counted (they are not data)")
+@pytest.mark.xfail(strict=False, reason="measured 97.6-98.2 % of the true length as measurements on photo-like "
+                                        "images (seeds 3, 11, 13, 7: 97.9, 97.9, 98.2, 97.6 %): 6-7 px inside the "
+                                        "entry spot's clipped core and 25-35 px at the fully saturated bounce tips "
+                                        "(beam, glow and both branches overlap); the tips are bridged by predicted "
+                                        "points, which are not counted (they are not data)")
 def test_photo_completeness(photos):
     for _, cl, truth in photos:
         assert compare_to_truth(cl.xy(), truth)["completeness"] >= 0.98
+
+
+def test_entry_spot_measured(photos):
+    """The beam is measured into the saturated entry spot's halo, up to its clipped core.
+
+    The spot's glow (sigma 5 px, 6x full scale in the laser channel) clips the laser channel out to
+    about 7 px from the entry; the glow is subtracted and the flanks fitted from there on, so the
+    first measurement lies within 10 px of the true start (it was 14-15 px when the whole halo
+    was masked).  Those points must still match the truth (1 px, the completeness criterion) and
+    their standard errors must cover their errors (|z| < 4: a few points, no rare tail expected).
+    """
+    for _, cl, truth in photos:
+        m = cl.valid
+        d, s = distance_to_polyline(cl.xy(), truth)
+        assert s.min() <= 10.0
+        near = s < 14.0
+        assert near.sum() >= 3 and d[near].max() <= 1.0
+        z = C._signed_residuals(cl, truth)
+        assert np.all(np.abs(z[near]) < 4.0)
+        assert np.all(cl.flags[m][near] & C.FLAG_SATURATED)  # flank fits: the core is clipped
 
 
 def test_photo_no_long_false_segment(photos):
