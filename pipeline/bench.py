@@ -156,6 +156,13 @@ def bench_tracer(config_path: str = DEFAULT_CONFIG, target_error: float = 1e-9) 
         return stratified.trace_stratified_many(ray_scene, fan, d0, max_length=L).end
 
     t_many = _best_time(inv_many) / nfan
+    # the same batch on one core: the like-for-like figure against single-threaded solve_ivp
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        t_many_1 = _best_time(inv_many) / nfan
+    finally:
+        numba.set_num_threads(threads)
     # solve_ivp is timed on rays of the same fan at the tolerance that met the target on the bench
     # ray (each starts horizontal 1 mm or less from it through the same gradient, so its cost per
     # ray is the same within noise; the mean over a few of them is the fair baseline)
@@ -169,6 +176,8 @@ def bench_tracer(config_path: str = DEFAULT_CONFIG, target_error: float = 1e-9) 
         invariant_batch_threads=numba.get_num_threads(),
         seconds_solve_ivp_dop853_fan_mean=t_sp_fan,
         invariant_ratio_vs_solve_ivp=t_sp_fan / t_many,
+        seconds_invariant_1core=t_many_1,
+        invariant_ratio_vs_solve_ivp_1core=t_sp_fan / t_many_1,
         # the batch traces the same paths as single calls (same kernel): checked on one fan ray
         invariant_batch_vs_single_m=float(np.linalg.norm(
             stratified.trace_stratified_many(ray_scene, fan[mid], d0, max_length=L).end[0]
