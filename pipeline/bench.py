@@ -304,7 +304,7 @@ def bench_one_photo(workers: int | None = None) -> dict:
         csv = Path(tmp) / "photo_0.csv"
         centerline.extract_file(data / "photo_0.jpg", config.load(cfg_path), csv)
         _, fs, params, like = fitmod.build_problem([csv], cfg_path)
-        LogPosterior(params, like)(params.from_unit(np.full(params.ndim, 0.5)))  # JIT warm-up, not timed
+        like.residuals(params.to_dict(params.from_unit(np.full(params.ndim, 0.5))), 0)  # JIT warm-up, not timed
         res = fitmod.fit_with_correlation(like, params, **fitmod.optimizer_kwargs(fs))
         sm = fs["sampler"]
         workers = workers or os.cpu_count() or 1
