@@ -47,3 +47,18 @@ def test_D_recovered_within_one_percent(experiment, image):
     # and the truth lies inside the (Laplace) 95 % interval of ln D
     sd = fit["laplace_sd"]["D"]
     assert abs(math.log(D / TRUE_D)) < 1.96 * sd, (D, sd)
+
+
+def test_one_photo_posterior_with_cli_defaults():
+    """Issue 5 for one photo-like photo (bench infer's one-photo path): the committed render
+    extracted, fitted and sampled with the CLI's default optimizer and sampler settings. The chain
+    must converge on its own criterion (> 50 tau, tau settled), and D must be within 1 % of the
+    truth with the truth inside the 95 % interval; speed is reported by the bench, not tested."""
+    from pipeline import bench
+
+    r = bench.bench_one_photo()
+    assert r["map_converged"] and r["posterior_converged"]
+    assert r["posterior_steps"] > 50 * r["tau_max"]
+    assert r["d_rel_error"] < 0.01 and r["d_ci95_contains_truth"]
+    # 32 walkers x > 50 tau: the summary's effective sample size must be at least ~1600
+    assert r["n_eff_min"] > 0.9 * r["nwalkers"] * 50
