@@ -1551,6 +1551,21 @@ def _subtract_spot_glow(loc: np.ndarray, halo: np.ndarray, core: np.ndarray, unu
     return out, cv2.dilate(gmask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
 
 
+def _runs(mask: np.ndarray, piece: np.ndarray) -> list[tuple[int, int]]:
+    """``(start, stop)`` of the maximal runs of True in ``mask`` that stay within one piece."""
+    out = []
+    n, k = len(mask), 0
+    while k < n:
+        if not mask[k]:
+            k += 1
+            continue
+        a = k
+        while k < n and mask[k] and piece[k] == piece[a]:
+            k += 1
+        out.append((a, k))
+    return out
+
+
 def _glow_error(xy: np.ndarray, se: np.ndarray, fl: np.ndarray, nrm: np.ndarray, piece: np.ndarray,
                 glow_pt: np.ndarray, step: float, half_px: float = 30.0) -> np.ndarray:
     """Standard errors of the centres measured under a subtracted spot glow, with its error added.
@@ -1566,15 +1581,7 @@ def _glow_error(xy: np.ndarray, se: np.ndarray, fl: np.ndarray, nrm: np.ndarray,
     ok = ((fl & FLAG_INVALID) == 0) & np.isfinite(se)
     se = se.copy()
     s = np.arange(len(xy)) * float(step)
-    k = 0
-    n = len(xy)
-    while k < n:
-        if not glow_pt[k]:
-            k += 1
-            continue
-        a = k
-        while k < n and glow_pt[k] and piece[k] == piece[a]:
-            k += 1
+    for a, k in _runs(glow_pt, piece):
         run = np.arange(a, k)
         run = run[ok[run]]
         if len(run) == 0:
@@ -2000,25 +2007,11 @@ def _fill_gaps(xy, se, nrm, params, fl, piece, step, max_gap, fit_len, corr_pts,
     # a few valid points between two invalid runs (a lucky fit in a saturated tip) are no side to
     # fit: the runs are one gap
     island = max(3, int(round(2.0 * sig_beam / step)))
-    k = 0
-    while k < n:
-        if not ok[k]:
-            k += 1
-            continue
-        a = k
-        while k < n and ok[k] and piece[k] == piece[a]:
-            k += 1
+    for a, k in _runs(ok, piece):
         if a > 0 and k < n and not ok[a - 1] and not ok[k] and piece[a - 1] == piece[a] == piece[k] and k - a < island:
             ok[a:k] = False
     repl = []  # (first index replaced, last index replaced, new points, their sd)
-    k = 0
-    while k < n:
-        if ok[k]:
-            k += 1
-            continue
-        a = k
-        while k < n and not ok[k] and piece[k] == piece[a]:
-            k += 1
+    for a, k in _runs(~ok, piece):
         b = k - 1  # invalid run a..b
         if a == 0 or k >= n or piece[a - 1] != piece[a] or piece[k] != piece[a] or np.any(fl[a:b + 1] & FLAG_MASKED):
             continue
