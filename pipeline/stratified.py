@@ -34,7 +34,10 @@ Quadrature (why it is exact to rounding, ~1e-15 m over a metre of path)
   position bounds |p|_max dt + ds over all legs traversed.
 
 Legs are cached within a trace: beta is conserved bitwise across horizontal faces (only p_z is
-recomputed there), so every arch of a bouncing beam repeats the same legs, computed once.  A trace
+recomputed there), so every arch of a bouncing beam repeats the same legs, computed once.  A
+leg's half at the ray's start is built first, cell block by cell block, and a ray that ends
+inside it (at ``max_length`` or a vertical face) stops the quadrature a block past its end:
+such a cut leg is the ray's own and is never reused.  A trace
 of the paper's bouncing beam through the whole tank plus 500 points sampled on it takes ~0.13 ms
 (``bench_invariant``).
 
@@ -332,65 +335,83 @@ def _n_breaks(par, za, sg, um, kfirst):
     return M
 
 
-@njit(cache=True, error_model="numpy")
-def _cell_rules(par, tab, za, sg, beta, kfirst, M, U, xs, ws, F, out):
-    """Gauss rule (nodes ``xs``, weights ``ws`` on [-1, 1]) over the spline cells of a half leg
-    beyond the anchor's cell: row j (0-based) spans [U[j], U[j + 1]] in u (the knots, then
-    um).  Sums into out[j] = (T, S, O).
+#: Spline cells integrated per block by :func:`_cell_rules`: the scratch stays in L1 cache, and
+#: a half leg stops at the first block past the ray's remaining length (:func:`_cell_rows`).
+_BLOCK = 64
 
-    The same integrand as :func:`_integrand` off the anchor's cell, written as a branch-free
-    loop over (cell, node) into the scratch ``F`` and summed afterwards: the compiler then
-    issues the square roots and divisions of many nodes at once (SIMD), ~2.5 ns a node
-    against ~10 ns through the general per-panel path (measured on the bench ray).
+
+@njit(cache=True, error_model="numpy")
+def _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, xs, ws, W, out):
+    """Gauss rule (nodes ``xs``, weights ``ws`` on [-1, 1]) over the spline cells of a half leg
+    beyond the anchor's cell: row j spans [U[j], U[j + 1]] in u (the knots, then um).  Sums
+    rows j0..j1-1 (at most ``W.shape[1]``) into out[j] = (T, S, O).
+
+    The same integrand as :func:`_integrand` off the anchor's cell.  The node loop is outside
+    and the loop over cells inside, on per-cell arrays gathered into the scratch ``W`` first:
+    the inner loop is then unit-stride and branch-free, and the compiler issues the square
+    roots and divisions of four cells at once (AVX2).  Each cell's sum still runs over its
+    nodes in order, so the result is bitwise that of a node-by-node loop.
     """
     z0, dz = par[0], par[1]
     nn = xs.shape[0]
     isg = 1 if sg > 0 else -1
-    for j in range(M):
+    m = j1 - j0
+    C, H, ZK, A0, A1, A2, A3, D0, T, S, O = W[0], W[1], W[2], W[3], W[4], W[5], W[6], W[7], W[8], W[9], W[10]
+    nseg = int(par[2])
+    for q in range(m):
+        j = j0 + q
         ua = U[j]
         ub = U[j + 1]
         k = kfirst + isg * j
         if isg < 0:
             k -= 1
-        k = min(max(k, 0), int(par[2]) - 1)
-        c = 0.5 * (ua + ub)
-        h = 0.5 * (ub - ua)
-        zk = z0 + k * dz
+        k = min(max(k, 0), nseg - 1)
+        C[q] = 0.5 * (ua + ub)
+        H[q] = 0.5 * (ub - ua)
+        ZK[q] = z0 + k * dz
         c4 = 4 * k
-        cc0, c1, c2, c3 = tab[c4], tab[c4 + 1], tab[c4 + 2], tab[c4 + 3]
-        d0 = cc0 - beta
-        for i in range(nn):
-            u = c + h * xs[i]
-            w = (za + sg * (u * u)) - zk
-            pw = w * (c1 + w * (c2 + w * c3))
-            n = cc0 + pw
-            g = max((d0 + pw) * (n + beta), 1e-300)
-            f = (h * ws[i]) * (2.0 * u / math.sqrt(g))
-            F[0, j * nn + i] = f
-            F[1, j * nn + i] = f * n
-            F[2, j * nn + i] = f * (n * n)
-    for j in range(M):
-        t = 0.0
-        s = 0.0
-        o = 0.0
-        for i in range(nn):
-            t += F[0, j * nn + i]
-            s += F[1, j * nn + i]
-            o += F[2, j * nn + i]
-        out[j, 0] = t
-        out[j, 1] = s
-        out[j, 2] = o
+        A0[q], A1[q], A2[q], A3[q] = tab[c4], tab[c4 + 1], tab[c4 + 2], tab[c4 + 3]
+        D0[q] = tab[c4] - beta
+        T[q] = 0.0
+        S[q] = 0.0
+        O[q] = 0.0
+    for i in range(nn):
+        xi = xs[i]
+        wi = ws[i]
+        for q in range(m):
+            h = H[q]
+            u = C[q] + h * xi
+            w = (za + sg * (u * u)) - ZK[q]
+            pw = w * (A1[q] + w * (A2[q] + w * A3[q]))
+            n = A0[q] + pw
+            g = max((D0[q] + pw) * (n + beta), 1e-300)
+            f = (h * wi) * (2.0 * u / math.sqrt(g))
+            T[q] += f
+            S[q] += f * n
+            O[q] += f * (n * n)
+    for q in range(m):
+        out[j0 + q, 0] = T[q]
+        out[j0 + q, 1] = S[q]
+        out[j0 + q, 2] = O[q]
 
 
 @njit(cache=True)
-def _cell_rows(par, tab, za, sg, beta2, um, kfirst, nodes, ga, na, ca, want_err, pan, i, err):
-    """One panel a spline cell (``nodes`` nodes) from the first knot out to ``um``, through the
-    SIMD-friendly :func:`_cell_rules`.  Returns (pan, next free row)."""
-    M = _n_breaks(par, za, sg, um, kfirst)
+def _cell_rows(par, tab, za, sg, beta2, um, kfirst, M, nodes, ga, na, ca, want_err, pan, i, top, err,
+               budget):
+    """One panel a spline cell (``nodes`` nodes) for the M cells from the first knot out to
+    ``um`` (:func:`_n_breaks`), through the SIMD-friendly :func:`_cell_rules`, a block of cells
+    at a time.
+
+    Cell j goes to row i + j, or with ``top`` >= 0 to row top - j (z order for a half that
+    runs downward: no reversal afterwards).  ``budget`` = (T, S) still to go on this half,
+    running totals subtracted as blocks are done (callers pass inf for no limit): once either
+    is used up the cells beyond that block are not integrated (the ray ends inside it).
+    Returns (pan, the next free row, or with ``top`` the lowest row written; the u where the
+    rows end when cut short, else -1)."""
     if M <= 0:
-        return pan, i
+        return pan, (i if top < 0 else top + 1), -1.0
     beta = math.sqrt(beta2)
-    pan = _grow(pan, i + M)
+    pan = _grow(pan, (i + M) if top < 0 else (top + 1))
     isg = 1 if sg > 0 else -1
     nseg = int(par[2])
     # the knots in u, as _breakpoint computes them (same expression, same bits)
@@ -398,30 +419,39 @@ def _cell_rows(par, tab, za, sg, beta2, um, kfirst, nodes, ga, na, ca, want_err,
     for j in range(M):
         U[j] = math.sqrt(sg * (par[0] + (kfirst + isg * j) * par[1] - za))
     U[M] = um
-    F = np.empty((3, M * nodes))
+    W = np.empty((11, min(M, _BLOCK)))
     out = np.empty((M, 3))
-    _cell_rules(par, tab, za, sg, beta, kfirst, M, U, _GLX[nodes, :nodes], _GLW[nodes, :nodes], F, out)
-    for j in range(M):
-        ua = U[j]
-        ub = U[j + 1]
-        k = kfirst + isg * j
-        if isg < 0:
-            k -= 1
-        q = i + j
-        pan[q, P_UA], pan[q, P_UB], pan[q, P_ZA], pan[q, P_SG], pan[q, P_NN] = ua, ub, za, sg, nodes
-        pan[q, P_T], pan[q, P_S], pan[q, P_O] = out[j, 0], out[j, 1], out[j, 2]
-        pan[q, P_ZL] = za + ua * ua if sg > 0 else za - ub * ub
-        pan[q, P_CELL] = min(max(k, 0), nseg - 1)
-        pan[q, P_GA], pan[q, P_NA], pan[q, P_CA] = ga, na, ca
-    if want_err:
-        m1 = nodes - 1
-        _cell_rules(par, tab, za, sg, beta, kfirst, M, U, _GLX[m1, :m1], _GLW[m1, :m1], F, out)
-        for j in range(M):
-            q = i + j
-            err[0] += abs(pan[q, P_T] - out[j, 0])
-            err[1] += abs(pan[q, P_S] - out[j, 1])
-            err[2] += abs(pan[q, P_O] - out[j, 2])
-    return pan, i + M
+    xs, ws = _GLX[nodes, :nodes], _GLW[nodes, :nodes]
+    m1 = nodes - 1
+    done = M
+    for j0 in range(0, M, _BLOCK):
+        j1 = min(j0 + _BLOCK, M)
+        _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, xs, ws, W, out)
+        for j in range(j0, j1):
+            ua = U[j]
+            ub = U[j + 1]
+            k = kfirst + isg * j
+            if isg < 0:
+                k -= 1
+            q = i + j if top < 0 else top - j
+            pan[q, P_UA], pan[q, P_UB], pan[q, P_ZA], pan[q, P_SG], pan[q, P_NN] = ua, ub, za, sg, nodes
+            pan[q, P_T], pan[q, P_S], pan[q, P_O] = out[j, 0], out[j, 1], out[j, 2]
+            pan[q, P_ZL] = za + ua * ua if sg > 0 else za - ub * ub
+            pan[q, P_CELL] = min(max(k, 0), nseg - 1)
+            pan[q, P_GA], pan[q, P_NA], pan[q, P_CA] = ga, na, ca
+            budget[0] -= out[j, 0]
+            budget[1] -= out[j, 1]
+        if want_err:
+            _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, _GLX[m1, :m1], _GLW[m1, :m1], W, out)
+            for j in range(j0, j1):
+                q = i + j if top < 0 else top - j
+                err[0] += abs(pan[q, P_T] - out[j, 0])
+                err[1] += abs(pan[q, P_S] - out[j, 1])
+                err[2] += abs(pan[q, P_O] - out[j, 2])
+        if j1 < M and (budget[0] < 0.0 or budget[1] < 0.0):
+            done = j1
+            break
+    return pan, (i + done) if top < 0 else (top - done + 1), (U[done] if done < M else -1.0)
 
 
 @njit(cache=True)
@@ -512,16 +542,23 @@ def _merged_rows(par, tab, za, sg, beta2, um, kfirst, nn, ga, na, ca, want_err, 
 
 
 @njit(cache=True)
-def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0, err, merge_nodes):
+def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0, err, merge_nodes,
+          budget):
     """Panels of the half leg from anchor ``za`` to ``zm`` (outward order) into rows i0...
 
-    Returns (pan, the next free row).  ``err`` accumulates |I_N - I_{N-1}| for T, S, O.
+    Returns (pan, first row, next free row, whether the rows are in z order, the u where the
+    rows end if cut short, else -1).  A half that runs downward (``sg`` < 0) comes out in
+    outward order, to be reversed, except on the one-panel-a-cell path, which writes it in z
+    order (from row i0 + cells down; a half cut short then starts above i0).  ``budget`` =
+    (T, S) the ray has left (inf: no limit): the one-panel-a-cell rows stop a block past it
+    (:func:`_cell_rows`), the half then ends short of ``zm``.  ``err`` accumulates
+    |I_N - I_{N-1}| for T, S, O.
     With ``merge_nodes`` > 0 the spline cells beyond the anchor's are merged into
     error-controlled panels of that many nodes (:func:`_merged_rows`).
     """
     um = math.sqrt(abs(zm - za))
     if um == 0.0:
-        return pan, i0
+        return pan, i0, i0, True, -1.0
     ga, _, dga = _g(kind, par, tab, za, beta2)
     nnear = min(nodes + 6, _MAXN)
     kfirst = 0
@@ -556,10 +593,20 @@ def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0,
             a = u1 * 0.5 ** lev
             pan[i, P_UA], pan[i, P_UB], pan[i, P_NN] = a, (2.0 * a if lev > 1 else u1), nnear
             i += 1
-    else:
+    fast = kind == _STRAT and not near and merge_nodes <= 0 and u1 < um
+    M = 0
+    down = False
+    i_first = i0
+    if fast:
+        M = _n_breaks(par, za, sg, um, kfirst)
+        # downward: the anchor's panel is the highest, the cells go below it in z order
+        down = sg < 0 and M > 0
+        if down:
+            i = i_first = i0 + M
+            pan = _grow(pan, i + 1)
+    if not near:
         pan[i, P_UA], pan[i, P_UB], pan[i, P_NN] = 0.0, u1, nodes
         i += 1
-    fast = kind == _STRAT and not near
     if not fast and (kind != _STRAT or merge_nodes <= 0):
         ua = u1
         j = 2
@@ -571,8 +618,8 @@ def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0,
                 i += 1
                 ua = ub
             j += 1
-    pan[i0:i, P_ZA] = za
-    pan[i0:i, P_SG] = sg
+    pan[i_first:i, P_ZA] = za
+    pan[i_first:i, P_SG] = sg
     # anchor data for the cancellation-free g: the anchor's cell is the one the first panel
     # starts in, on the side the half extends to
     ca = -1
@@ -581,17 +628,25 @@ def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0,
         ca = min(max(ca, 0), int(par[2]) - 1)
     _, _, na = _nz(kind, par, tab, za)
     gstore = 0.0 if turn else ga
-    pan[i0:i, P_GA] = gstore
-    pan[i0:i, P_NA] = na
-    pan[i0:i, P_CA] = ca
-    _integrate_rows(kind, par, tab, beta2, want_err, pan, i0, i, err)
-    if fast and merge_nodes <= 0 and u1 < um:
-        pan, i = _cell_rows(par, tab, za, sg, beta2, um, kfirst, nodes, gstore, na, ca, want_err, pan,
-                            i, err)
+    pan[i_first:i, P_GA] = gstore
+    pan[i_first:i, P_NA] = na
+    pan[i_first:i, P_CA] = ca
+    _integrate_rows(kind, par, tab, beta2, want_err, pan, i_first, i, err)
+    uend = -1.0
+    first = i0
+    if fast:
+        budget[0] -= pan[i_first, P_T]
+        budget[1] -= pan[i_first, P_S]
+        if down:
+            pan, first, uend = _cell_rows(par, tab, za, sg, beta2, um, kfirst, M, nodes, gstore, na, ca,
+                                          want_err, pan, 0, i_first - 1, err, budget)
+        else:
+            pan, i, uend = _cell_rows(par, tab, za, sg, beta2, um, kfirst, M, nodes, gstore, na, ca,
+                                      want_err, pan, i, -1, err, budget)
     elif kind == _STRAT and merge_nodes > 0 and u1 < um:
         pan, i = _merged_rows(par, tab, za, sg, beta2, um, kfirst, merge_nodes, gstore, na,
                               ca, want_err, pan, i, err)
-    return pan, i
+    return pan, first, i, sg > 0 or down, uend
 
 
 @njit(cache=True)
@@ -625,9 +680,43 @@ def _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, dx, dy, dz):
 
 
 @njit(cache=True)
+def _reverse_rows(pan, a, b):
+    """Reverse rows a..b-1 of the panel table in place."""
+    b -= 1
+    while a < b:
+        for c in range(NPANC):
+            tmp = pan[a, c]
+            pan[a, c] = pan[b, c]
+            pan[b, c] = tmp
+        a += 1
+        b -= 1
+
+
+@njit(cache=True)
+def _swap_blocks(pan, a, m, b):
+    """Rows a..m-1 and m..b-1 of the panel table trade places (in place, through a copy of the
+    second block)."""
+    tmp = pan[m:b].copy()
+    nb = b - m
+    for r in range(m - 1, a - 1, -1):
+        for c in range(NPANC):
+            pan[r + nb, c] = pan[r, c]
+    for r in range(nb):
+        for c in range(NPANC):
+            pan[a + r, c] = tmp[r, c]
+
+
+@njit(cache=True)
 def _build_leg(kind, par, tab, z_lo, z_hi, beta2, lo_turn, hi_turn, nodes, du, want_err, pan, npan,
-               merge_nodes):
-    """Panels and cumulative integrals of the leg [z_lo, z_hi]; returns (pan, new npan, totals, errors)."""
+               merge_nodes, sigma, t_left, s_left):
+    """Panels and cumulative integrals of the leg [z_lo, z_hi] travelled in direction ``sigma``.
+
+    ``t_left``, ``s_left``: the ray parameter and arc length the ray has left (to a vertical
+    face, to ``max_length``).  The half leg at the start is built first, and when the ray ends
+    inside it the rest is not integrated: the leg is then cut short at a block of spline cells
+    past the ray's end (the bench ray's leg runs to the turning point below the grid, a third
+    of it past the ray's end).  Returns (pan, the leg's first row, the next free row, totals,
+    errors, z where the leg was cut or nan)."""
     zm = 0.5 * (z_lo + z_hi)
     if kind == _STRAT:
         # cells inside the grid only (beyond it the end polynomials are single cells): an
@@ -638,24 +727,39 @@ def _build_leg(kind, par, tab, z_lo, z_hi, beta2, lo_turn, hi_turn, nodes, du, w
         nk = 2 * (int(math.sqrt(0.5 * (z_hi - z_lo)) / du) + 2)
     pan = _grow(pan, npan + nk + 2 * 64)
     err = np.zeros(3)
-    pan, i1 = _half(kind, par, tab, z_lo, zm, 1.0, beta2, lo_turn, nodes, du, want_err, pan, npan, err,
-                    merge_nodes)
-    pan = _grow(pan, i1 + nk + 2 * 64 + 4)
-    pan, i2 = _half(kind, par, tab, z_hi, zm, -1.0, beta2, hi_turn, nodes, du, want_err, pan, i1, err,
-                    merge_nodes)
-    # the upper half was generated downward from z_hi: reverse it into z order
-    a, b = i1, i2 - 1
-    while a < b:
-        for c in range(NPANC):
-            tmp = pan[a, c]
-            pan[a, c] = pan[b, c]
-            pan[b, c] = tmp
-        a += 1
-        b -= 1
+    budget = np.array([t_left, s_left])
+    unlimited = np.array([np.inf, np.inf])
+    cut = np.nan
+    p0 = npan
+    if sigma > 0:
+        pan, _, i1, _, ue = _half(kind, par, tab, z_lo, zm, 1.0, beta2, lo_turn, nodes, du, want_err, pan,
+                                  npan, err, merge_nodes, budget)
+        i2 = i1
+        if ue >= 0.0:
+            cut = z_lo + ue * ue
+        else:
+            pan = _grow(pan, i1 + nk + 2 * 64 + 4)
+            pan, _, i2, ordered, _ = _half(kind, par, tab, z_hi, zm, -1.0, beta2, hi_turn, nodes, du,
+                                           want_err, pan, i1, err, merge_nodes, unlimited)
+            if not ordered:  # generated downward from z_hi
+                _reverse_rows(pan, i1, i2)
+    else:
+        pan, p0, i1, ordered, ue = _half(kind, par, tab, z_hi, zm, -1.0, beta2, hi_turn, nodes, du,
+                                         want_err, pan, npan, err, merge_nodes, budget)
+        if not ordered:
+            _reverse_rows(pan, p0, i1)
+        i2 = i1
+        if ue >= 0.0:
+            cut = z_hi - ue * ue
+        else:
+            pan = _grow(pan, i1 + nk + 2 * 64 + 4)
+            pan, _, i2, _, _ = _half(kind, par, tab, z_lo, zm, 1.0, beta2, lo_turn, nodes, du, want_err,
+                                     pan, i1, err, merge_nodes, unlimited)
+            _swap_blocks(pan, p0, i1, i2)  # [upper half, lower half] -> z order
     t = 0.0
     s = 0.0
     o = 0.0
-    for r in range(npan, i2):
+    for r in range(p0, i2):
         dt, ds, do = pan[r, P_T], pan[r, P_S], pan[r, P_O]
         pan[r, P_T] = t
         pan[r, P_S] = s
@@ -663,7 +767,8 @@ def _build_leg(kind, par, tab, z_lo, z_hi, beta2, lo_turn, hi_turn, nodes, du, w
         t += dt
         s += ds
         o += do
-    return pan, i2, t, s, o, err[0], err[1], err[2]
+    return pan, p0, i2, t, s, o, err[0], err[1], err[2], cut
+
 
 
 @njit(cache=True)
@@ -988,7 +1093,7 @@ def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r
     nev = 0
     leg = np.empty((8, NLEGC))
     nleg = 0
-    pan = np.empty((256, NPANC))
+    pan = np.empty((64, NPANC))  # grown per leg to its cell count
     npan = 0
     cache = np.empty((16, 7))   # z_start, sigma, beta2, region, start_turn, z_end / is_turn, leg
     ncache = 0
@@ -1137,6 +1242,7 @@ def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r
                     ze = 0.0
                     is_turn = False
                     lid = -1
+                    partial = False
                     for c in range(ncache):
                         cc = cache[c]
                         if (cc[0] == z and cc[1] == sigma and cc[2] == beta2 and cc[3] == r
@@ -1166,14 +1272,24 @@ def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r
                                     and lr[L_REG] == r):
                                 lid = c
                                 break
+                        partial = False
                         if lid < 0:
-                            pan, np1, T, S, O, eT, eS, eO = _build_leg(
+                            t_left = (hexit - h) / beta if beta > 0.0 else np.inf
+                            pan, p0, np1, T, S, O, eT, eS, eO, zcut = _build_leg(
                                 kind, par, tb, zlo, zhi, beta2, lo_t, hi_t, nodes, du, want_err,
-                                pan, npan, merge_nodes)
+                                pan, npan, merge_nodes, sigma, t_left, max_length - s)
+                            partial = not math.isnan(zcut)
+                            if partial:
+                                # the ray ends inside: a leg of its own, never reused
+                                if sigma > 0:
+                                    zhi, hi_t = zcut, False
+                                else:
+                                    zlo, lo_t = zcut, False
                             leg = _grow(leg, nleg + 1)
                             lr = leg[nleg]
-                            lr[L_ZLO], lr[L_ZHI], lr[L_B2], lr[L_REG] = zlo, zhi, beta2, r
-                            lr[L_P0], lr[L_P1] = npan, np1
+                            lr[L_ZLO], lr[L_ZHI], lr[L_B2] = zlo, zhi, beta2
+                            lr[L_REG] = -1.0 if partial else r
+                            lr[L_P0], lr[L_P1] = p0, np1
                             lr[L_T], lr[L_S], lr[L_O] = T, S, O
                             lr[L_ET], lr[L_ES], lr[L_EO] = eT, eS, eO
                             gl, _, _ = _g(kind, par, tb, zlo, beta2)
@@ -1185,13 +1301,14 @@ def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r
                             lid = nleg
                             nleg += 1
                             npan = np1
-                        cache = _grow(cache, ncache + 1)
-                        cc = cache[ncache]
-                        cc[0], cc[1], cc[2], cc[3] = z, sigma, beta2, r
-                        cc[4] = 1.0 if start_turn else 0.0
-                        cc[5] = ze
-                        cc[6] = (lid + 1.0) if is_turn else -(lid + 1.0)
-                        ncache += 1
+                        if not partial:
+                            cache = _grow(cache, ncache + 1)
+                            cc = cache[ncache]
+                            cc[0], cc[1], cc[2], cc[3] = z, sigma, beta2, r
+                            cc[4] = 1.0 if start_turn else 0.0
+                            cc[5] = ze
+                            cc[6] = (lid + 1.0) if is_turn else -(lid + 1.0)
+                            ncache += 1
                     lr = leg[lid]
                     T, S, O = lr[L_T], lr[L_S], lr[L_O]
                     if sigma > 0:
@@ -1209,13 +1326,19 @@ def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r
                         cT, cS, cO = 0.0, 0.0, 0.0
                     dT = abs(cT - cT0)
                     dS = abs(cS - cS0)
-                    if beta > 0.0 and h + beta * dT >= hexit:
+                    face = beta > 0.0 and h + beta * dT >= hexit
+                    if partial and not face and not s + dS > max_length:
+                        # the ray ends inside a cut leg by construction: only rounding at the
+                        # budget's edge can hide which end it reaches first
+                        rt = beta * dT / (hexit - h) if beta > 0.0 and hexit > h else 0.0
+                        face = rt >= dS / (max_length - s)
+                    if face:
                         mode = 1
                         dT = (hexit - h) / beta
                         zend, cT, cS, cO = _leg_invert(kind, par, tb, pan, lr, 0,
                                                        cT0 + sigma * dT)
                         dS = abs(cS - cS0)
-                    if s + dS > max_length:
+                    if s + dS > max_length or (partial and mode == 0):
                         mode = 2
                         dS = max_length - s
                         zend, cT, cS, cO = _leg_invert(kind, par, tb, pan, lr, 1,
@@ -1501,7 +1624,8 @@ class StratifiedPath:
     @property
     def n_panels(self) -> int:
         """Quadrature panels evaluated for the whole path."""
-        return len(self._panels)
+        legs = self._legs
+        return int((legs[:, L_P1] - legs[:, L_P0]).sum()) if len(legs) else 0
 
     def event_list(self) -> list[dict]:
         """The events as a list of plain dicts (``kind`` as its name)."""

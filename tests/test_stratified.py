@@ -676,3 +676,43 @@ def test_batch_bad_input_and_scene_cache(erf_scene):
     s2.media[0] = md.homogeneous(1.4)
     b = st.trace_stratified(s2, o, [1.0, 0, 0], max_length=0.4).point_at(0.4)
     assert abs(b[2] - o[2]) < 1e-15 < abs(a[2] - o[2])     # a straight line now, not the arch
+
+
+@pytest.mark.parametrize("elevation", [0.0, 0.02])
+def test_leg_cut_at_the_rays_end_is_the_full_leg(erf_scene, elevation):
+    """A ray that ends inside a leg (max_length, or a vertical face) integrates only the cells up
+    to a block past its end (``_cell_rows``), so its leg is cut short: the point, direction and
+    OPL at its end must be those of a longer trace that integrates the whole leg (1e-13 m:
+    only the cumulative sums start from another cell), and it must really skip cells.
+
+    Both rays reach a turning point at 3.3 cm (the horizontal one at once), where the leg down
+    starts on the one-panel-a-cell path; they end in that leg's upper half, the half that is
+    built first."""
+    _, _, liq = erf_scene
+    scene = sc.single_medium_scene(liq, 2.0)
+    o = np.array([0.0, 0.05, 0.033])
+    d = np.array([math.cos(elevation), 0.0, math.sin(elevation)])
+    full = st.trace_stratified(scene, o, d, max_length=0.6)
+    assert full.status == "max-length"
+    dz = liq.params[1]
+    for L in (0.03, 0.07):
+        short = st.trace_stratified(scene, o, d, max_length=L)
+        assert np.abs(short.point_at(L) - full.point_at(L)).max() <= 1e-13
+        assert np.abs(short.direction_at(L) - full.direction_at(L)).max() <= 1e-13
+        assert abs(short.opl_at(L) - full.opl_at(L)) <= 1e-13
+        # cells from the turning point to the ray's end, plus at most one block of _BLOCK, plus
+        # the short first leg of the rising ray (< 70 panels): far fewer than the whole leg's
+        z_top = short._legs[-1, st.L_ZHI]
+        cells = (z_top - short.point_at(L)[2]) / dz
+        assert short.n_panels <= cells + st._BLOCK + 70 < full.n_panels
+    # the same ray stopped by a vertical face at x = 8 cm: the exit point is where the long
+    # trace crosses that plane (its x is monotone; the crossing found to rounding)
+    from scipy.optimize import brentq
+
+    boxes = np.array([[-2.0, 0.08, -2.0, 2.0, -2.0, 2.0], [-2.0, 2.0, -2.0, 2.0, -2.0, 2.0]])
+    walled = sc.Scene(boxes, np.array([0, 1]), [liq, md.homogeneous(1.0)], ["liquid", "air"])
+    exit_ = st.trace_stratified(walled, o, d, max_length=0.6, max_events=1)
+    s_wall = brentq(lambda s: full.point_at(s)[0] - 0.08, 0.04, 0.2, xtol=1e-16)
+    assert abs(exit_.events["s"][0] - s_wall) <= 1e-12
+    assert np.abs(exit_.events["pos"][0] - full.point_at(s_wall)).max() <= 1e-12
+    assert exit_.n_panels < full.n_panels
