@@ -397,7 +397,7 @@ EXTRACT_DEFAULTS: dict[str, Any] = {
 #: Flag bits in the centerline CSV.
 FLAG_SATURATED = 1        # saturated core left out, flanks fitted
 FLAG_NEAR_BRANCH = 2      # another branch of the beam within the window (pixels split between them)
-FLAG_BRIDGE = 4           # initial position bridged a gap in the detected ridge (or ran on into a spot's halo)
+FLAG_BRIDGE = 4           # initial position bridged a gap in the detected ridge (or ran on past its end)
 FLAG_FIT_FAILED = 8       # too few pixels or a singular fit
 FLAG_OUTLIER = 16         # fitted centre/width/amplitude implausible
 FLAG_MASKED = 32          # inside a masked region (marker, white-saturated spot)
@@ -1134,6 +1134,10 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     if spot_halo.any():
         poly, bridge, piece = _extend_into_spots(poly, bridge, piece, spot_halo > 0, spot_core > 0,
                                                  reach=3.0 * float(cfg["beam_sigma_px"]) + 3.0 * f + 2.0)
+    # the ridge detector stops a smoothing scale or so short of where a beam ends: continue the
+    # open ends so that the fits reach the end, which _beam_end then measures
+    poly, bridge, piece, ext = _extend_open_ends(poly, bridge, piece, excl_full > 0,
+                                                 reach=6.0 * float(cfg["beam_sigma_px"]) + 2.0 * f)
 
     # -- sub-pixel refinement at full resolution -------------------------------------------------
     usable = (~cv2.dilate(sat_loc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)) & (excl_fit == 0)
@@ -1144,7 +1148,7 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
         loc_fit, glow = _subtract_spot_glow(loc, spot_halo > 0, spot_core > 0, ~usable, poly,
                                             band=4.0 * float(cfg["beam_sigma_px"]) + 2.0,
                                             reach=2.0 * float(cfg["beam_sigma_px"]))
-    cl = _refine(loc_fit, usable, sat_loc, excl_fit > 0, poly, bridge, piece, cfg, distractors, glow=glow)
+    cl = _refine(loc_fit, usable, sat_loc, excl_fit > 0, poly, bridge, piece, cfg, distractors, glow=glow, ext=ext)
     cl.candidates = candidates
     cl.masks = masks
     cl.info.update(info)
@@ -1449,15 +1453,114 @@ def _extend_into_spots(poly: np.ndarray, bridge: np.ndarray, piece: np.ndarray, 
             out.append(q)
         return np.array(out) if entered and out else np.zeros((0, 2))
 
+    # the points before the halo (if any) stay: they lie on the extended straight line
+    return _walk_ends(poly, bridge, piece, walk, span)[:3]
+
+
+def _walk_ends(poly: np.ndarray, bridge: np.ndarray, piece: np.ndarray, walk, span: float):
+    """Add ``walk(end point, outward tangent)``'s points at both open ends of the chain (flagged
+    as bridged, in the end pieces); returns poly, bridge, piece and the two added arrays."""
     first = piece == piece[0]
     last = piece == piece[-1]
     head = walk(poly[0], _end_dir(poly[first], False, span)) if first.sum() >= 2 else np.zeros((0, 2))
     tail = walk(poly[-1], _end_dir(poly[last], True, span)) if last.sum() >= 2 else np.zeros((0, 2))
-    # the points before the halo (if any) stay: they lie on the extended straight line
     poly = np.vstack([head[::-1], poly, tail])
     bridge = np.concatenate([np.ones(len(head), bool), bridge, np.ones(len(tail), bool)])
     piece = np.concatenate([np.full(len(head), piece[0]), piece, np.full(len(tail), piece[-1])])
-    return poly, bridge, piece
+    return poly, bridge, piece, head, tail
+
+
+def _extend_open_ends(poly: np.ndarray, bridge: np.ndarray, piece: np.ndarray, blocked: np.ndarray,
+                      reach: float, span: float = 15.0):
+    """Continue both open ends of the chain straight along their outward tangents by ``reach`` px.
+
+    The walk (0.5 px steps) stops at the image border and in ``blocked`` pixels (masks, a
+    saturated spot's halo: an end already run into a spot is not extended again).  The new points
+    are initial positions only (flagged like a bridge); :func:`_beam_end` measures where the
+    beam really ends and the points beyond are dropped.
+
+    Returns the new polyline, bridge and piece arrays and the lengths (px) added at the head and
+    at the tail.
+    """
+    H, W = blocked.shape
+
+    def walk(p, t):
+        out = []
+        for k in range(1, int(2.0 * reach) + 1):
+            q = p + 0.5 * k * t
+            ix, iy = int(round(q[0])), int(round(q[1]))
+            if not (0 <= ix < W and 0 <= iy < H) or blocked[iy, ix]:
+                break
+            out.append(q)
+        return np.array(out).reshape(-1, 2)
+
+    poly, bridge, piece, head, tail = _walk_ends(poly, bridge, piece, walk, span)
+    return poly, bridge, piece, (0.5 * len(head), 0.5 * len(tail))
+
+
+def _beam_end(loc: np.ndarray, usable: np.ndarray, xy: np.ndarray, ok: np.ndarray, sat_half: np.ndarray,
+              sigma: float, reach: float, ref_px: float = 12.0) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Where the beam ends, along the outward tangent of its last measured centres.
+
+    A Gaussian beam that stops at ``u_e`` (the line integral of a 2-D Gaussian along a path that
+    ends there) has, at every distance ``d`` from its axis, the along-beam profile
+    ``R(d) erfc((u - u_e) / (sigma sqrt 2)) / 2``: half its level at the end, whatever its width.
+    ``R(d)`` is measured on the beam's usable (unclipped) pixels ``3 sigma`` to ``ref_px`` before
+    the end of the interior centres ``xy[ok]`` (given in order towards the end), the background as
+    the median of the pixels beyond the profile, and ``u_e`` is the least-squares step position
+    over the pixels from there on (a grid of 0.05 px; the bright pixels weigh most).  The
+    saturated core is left out like in the flank fits: the flanks end where the beam ends.
+
+    Returns the frame (origin, outward unit tangent) and ``u_e``, or None when there is too
+    little to measure (``u_e`` at the search's far bound means the beam runs on: no end seen).
+    """
+    from scipy.special import erfc
+    j = np.nonzero(ok)[0]
+    if len(j) < 6:
+        return None
+    c = xy[j]
+    ds = np.hypot(*(c - c[-1]).T)
+    c = c[ds <= ref_px]
+    if len(c) < 6:
+        return None
+    t = c[-1] - c[0]
+    if np.hypot(*t) < 0.5 * ref_px:
+        return None
+    t = t / np.hypot(*t)
+    n = np.array([-t[1], t[0]])
+    p0 = c[-1]
+    # the interior centres' offsets from the tangent line (curvature, noise) are < 0.3 px here
+    h = float(np.median(sat_half[j[-len(c):]]))
+    dmax = h + 3.0 * sigma
+    bg_out = dmax + 3.0 * sigma
+    H, W = loc.shape
+    R = ref_px + reach + bg_out + 2.0
+    x0, x1 = max(0, int(p0[0] - R)), min(W - 1, int(p0[0] + R) + 1)
+    y0, y1 = max(0, int(p0[1] - R)), min(H - 1, int(p0[1] + R) + 1)
+    yy, xx = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+    rel = np.stack([xx - p0[0], yy - p0[1]], -1)
+    u, d = rel @ t, np.abs(rel @ n)
+    v = loc[y0:y1 + 1, x0:x1 + 1].astype(float)
+    good = usable[y0:y1 + 1, x0:x1 + 1] & (u >= -ref_px) & (u <= reach + 2.0 * sigma)
+    bgm = good & (d >= dmax + sigma) & (d <= bg_out)
+    if bgm.sum() < 10:
+        return None
+    v = v - float(np.median(v[bgm]))
+    prof = good & (d <= dmax)
+    b = (2.0 * d).astype(int)
+    ref = prof & (u <= -3.0 * sigma)
+    nb = int(2.0 * dmax) + 2
+    cnt = np.bincount(b[ref], minlength=nb)[:nb]
+    Rb = np.bincount(b[ref], v[ref], minlength=nb)[:nb] / np.maximum(cnt, 1)
+    keep_b = (cnt >= 3) & (Rb > 0.2 * max(float(Rb.max()), 1e-30))
+    m = prof & (u > -3.0 * sigma) & keep_b[np.minimum(b, nb - 1)]
+    if m.sum() < 10:
+        return None
+    um, vm, rm = u[m], v[m], Rb[b[m]]
+    grid = np.arange(-3.0 * sigma, reach + 2.0 * sigma + 1e-9, 0.05)
+    step = 0.5 * erfc((um[None, :] - grid[:, None]) / (sigma * math.sqrt(2.0)))
+    cost = np.sum((vm[None, :] - rm[None, :] * step) ** 2, axis=1)
+    return p0, t, float(grid[int(np.argmin(cost))])
 
 
 def _subtract_spot_glow(loc: np.ndarray, halo: np.ndarray, core: np.ndarray, unusable: np.ndarray,
@@ -1662,7 +1765,8 @@ def _normals(pts: np.ndarray, span: int) -> np.ndarray:
     return np.column_stack([-a[:, 1], a[:, 0]])
 
 
-def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=(), glow=None) -> Centerline:
+def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=(), glow=None,
+            ext=(0.0, 0.0)) -> Centerline:
     from scipy.spatial import cKDTree
     dtree = None
     if distractors:
@@ -1728,7 +1832,13 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
                 if d_line < half_w[k] + 3.0 * sig0 and d_line < sep[k]:
                     has_o[k] = True
                     o[k] = dpts[j]
-                    on[k] = dnrm[j]
+                    # the pixels are split at the distractor's tangent line through its nearest
+                    # point; for a smooth ridge the direction to that point is its normal, but
+                    # at a corner or an end of the ridge (a ghost's bounce tip) the tangent line
+                    # runs on past it and cuts off this beam's own pixels: there the line across
+                    # the direction to the nearest point is the boundary between the two
+                    u = (pts[k] - dpts[j]) / max(d_line, 1e-9)
+                    on[k] = dnrm[j] if abs(float(u @ dnrm[j])) >= math.cos(math.radians(30.0)) else u
                     sep_d[k] = d_line
         max_pix = int((2 * half_len + 3) * (2 * float(np.max(half_w)) + 3) * 2.2) + 16
         args = (loc64, usable_c, np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
@@ -1766,6 +1876,34 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
                 sigma_est = np.where(ok, np.clip(sg, 0.5 * sig0, 3 * sig0), float(np.median(sg[ok])))
                 sigma_est = np.clip(gaussian_filter1d(sigma_est, 5.0, mode="nearest"), 0.5, None)
     pts0, nrm, params, stats, acf, acfn, vm, vr, fl, args, max_pix, new, ok, sat_half = result
+    # -- the beam's ends: the open ends were extended past the detected ridge; measure where the
+    # beam ends and drop the points beyond it.  No slack: on the photo-like images the measured end
+    # lies 0.4-0.7 px beyond the true one (JPEG blurs the step in sRGB, which moves the linear
+    # half level outward), so the last point kept is within 0.7 px of the end.  An end that cannot
+    # be measured keeps only the detected ridge.
+    beyond = np.zeros(len(pts0), bool)
+    s_p = np.concatenate([_arc(pts0[piece == k]) for k in np.unique(piece)])  # arc within each piece
+    for at_end, length in ((False, ext[0]), (True, ext[1])):
+        if length <= 0:
+            continue
+        pc = piece == (piece[-1] if at_end else piece[0])
+        idx = np.nonzero(pc)[0]
+        sp = s_p[idx]
+        e = (sp > sp[-1] - length + 1e-9) if at_end else (sp < length - 1e-9)
+        order = idx if at_end else idx[::-1]
+        e_ord = e if at_end else e[::-1]
+        interior = order[~e_ord]
+        med_sig = float(np.median(params[ok, 3])) if ok.any() else sig0
+        be = None if len(interior) < 6 else _beam_end(loc64, usable_c, new[interior], ok[interior],
+                                                      sat_half[interior], med_sig, reach=length)
+        if be is None:
+            beyond[order[e_ord]] = True
+            continue
+        p0, t, u_e = be
+        ue = (new[order[e_ord]] - p0) @ t
+        beyond[order[e_ord][ue > u_e]] = True
+    fl[beyond] |= FLAG_OUTLIER
+    ok = ok & ~beyond
     # -- noise model from the pooled residuals of the valid fits ---------------------------------
     rho, vcoef, local = _noise_model(acf, acfn, vm, vr, ok)
     glow_pt = np.zeros(len(pts0), bool)
@@ -1794,6 +1932,8 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
             __import__("warnings").simplefilter("ignore", RuntimeWarning)  # all-NaN windows: no reference
             loc_med = np.nanmedian(np.lib.stride_tricks.sliding_window_view(ref, 51), axis=1)
         fl[okv & (sigma_perp > 10.0 * np.nan_to_num(loc_med, nan=np.inf))] |= FLAG_OUTLIER
+    keep = ~beyond
+    new, sigma_perp, nrm, params, fl, piece = (a[keep] for a in (new, sigma_perp, nrm, params, fl, piece))
     new, sigma_perp, nrm, params, fl, n_pred = _fill_gaps(
         new, sigma_perp, nrm, params, fl, piece, step, max_gap=float(cfg["max_gap_px"]),
         fit_len=max(30.0, 15.0 * sig0), corr_pts=max(1.0, 2.0 * half_len / step), sig_beam=sig0)
@@ -2413,7 +2553,9 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
     -------
     dict
         ``rms_px_clean``, ``rms_px_photo`` (RMS perpendicular distance to the true centerline over
-        valid points), ``completeness`` (photo: fraction of the true length recovered),
+        valid points), ``completeness`` (photo: fraction of the true visible length recovered as
+        measurements, :func:`pipeline.synthetic_beam.visible_truth`), ``completeness_whole_length``
+        (the same over the whole true length),
         ``completeness_clean``, ``max_false_segment_px`` (photo), ``normalised_residual_std``
         (photo); ``rms_px_render_clean``, ``rms_px_render_photo``, ``completeness_render`` (photo),
         ``completeness_render_clean``, ``max_false_segment_px_render``,
@@ -2441,9 +2583,13 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
     t0 = time.perf_counter()
     cl = extract(img, meta, cfg)
     out["seconds_1600x1000"] = time.perf_counter() - t0
-    r = sb.compare_to_truth(cl.xy(), truth)
+    # completeness over the visible length: the entry spot's clipped core hides the beam's first
+    # ~6 px (pipeline.synthetic_beam.visible_truth)
+    r = sb.compare_to_truth(cl.xy(), truth, visible=sb.visible_truth(ps))
     out["rms_px_photo"] = r["rms_px"]
     out["completeness"] = r["completeness"]
+    # the same over the whole true length, the hidden core included (the stricter figure)
+    out["completeness_whole_length"] = sb.compare_to_truth(cl.xy(), truth)["completeness"]
     out["max_false_segment_px"] = r["max_false_segment_px"]
     sgn = _signed_residuals(cl, truth)
     out["normalised_residual_std"] = float(np.std(sgn))
@@ -2459,7 +2605,7 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
         t0 = time.perf_counter()
         cl = extract(img, meta, cfg24)
         out["seconds_24mp"] = time.perf_counter() - t0
-        r = sb.compare_to_truth(cl.xy(), truth)
+        r = sb.compare_to_truth(cl.xy(), truth, visible=sb.visible_truth(big))
         out["rms_px_24mp"] = r["rms_px"]
         out["completeness_24mp"] = r["completeness"]
     # a physically based render of the shipped bouncing-beam scene (reduced size), if the repository's

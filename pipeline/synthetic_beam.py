@@ -319,6 +319,69 @@ def photo_scene(scale: float = 1.0) -> BeamScene:
     return sc if scale == 1.0 else sc.scaled(scale)
 
 
+def visible_truth(scene: BeamScene, exposure: float = 1.0, distractors: bool = True, full_well: float = 3000.0,
+                  read_noise: float = 4.0, match_px: float = 1.0, half_len_px: float = 1.5,
+                  resolution_px: float = 1.0) -> np.ndarray:
+    """Which stretches of the true centerline a photo of ``scene`` (:func:`photo_jpeg`) shows at all.
+
+    Where the laser channel is clipped over the beam's whole cross-section (the core of the
+    saturated entry spot), the image holds no trace of where the beam runs, and no extractor can
+    recover it; such a stretch is not part of the visible length.  The criterion is the
+    Cramer-Rao bound on the beam's perpendicular position at each true point, from the unclipped
+    pixels within ``half_len_px`` along the beam (an extractor's window) and everything else in
+    the image known: Poisson + read noise of the sensor model, the derivative of the beam's own
+    radiance with respect to a shift along the normal.  A point is visible when that bound is at
+    most ``match_px`` (the completeness criterion's match distance).  Knowing everything else
+    makes the bound optimistic, so a point is only ever left out when even an ideal extractor
+    could not place it within the match distance.  Clipping is taken on the linear radiance
+    (each photosite clips at full well; demosaicing and JPEG are left out), noise as for a green
+    photosite at every pixel (again optimistic).
+
+    Returns
+    -------
+    ndarray of bool, one per vertex of ``scene.truth()``
+        Evaluated at the centres of ``resolution_px`` bins of arc length (those of
+        :func:`compare_to_truth`); each vertex takes its bin's value.
+    """
+    truth = scene.truth()
+    st = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(truth, axis=0).T))])
+    nb = int(math.ceil(st[-1] / resolution_px))
+    if not scene.beam:
+        return np.zeros(len(truth), bool)
+    ch = int(np.argmax(scene.color))  # the laser's own channel
+    lin = render_photo_linear(scene, distractors=distractors, exposure=exposure)[..., ch].astype(np.float64)
+    beam = np.zeros(lin.shape)
+    draw_curve(beam, truth, scene.sigma, scene.amplitude, attenuation=scene.attenuation_px)
+    beam *= scene.color[ch] * exposure
+    gy, gx = np.gradient(beam)
+    var = np.maximum(lin, 0.0) / full_well + (read_noise / full_well) ** 2
+    unclipped = lin < 1.0
+    H, W = lin.shape
+    r = int(math.ceil(4.0 * scene.sigma + half_len_px)) + 1
+    vis_bin = np.ones(nb, bool)
+    sc = (np.arange(nb) + 0.5) * resolution_px
+    px, py = np.interp(sc, st, truth[:, 0]), np.interp(sc, st, truth[:, 1])
+    span = 2.0 * scene.sigma
+    tx = np.interp(np.minimum(sc + span, st[-1]), st, truth[:, 0]) - np.interp(np.maximum(sc - span, 0.0), st, truth[:, 0])
+    ty = np.interp(np.minimum(sc + span, st[-1]), st, truth[:, 1]) - np.interp(np.maximum(sc - span, 0.0), st, truth[:, 1])
+    tn = np.hypot(tx, ty)
+    for b in range(nb):
+        t = np.array([tx[b], ty[b]]) / tn[b]
+        n = np.array([-t[1], t[0]])
+        x0, y0 = int(round(px[b])), int(round(py[b]))
+        ya, yb, xa, xb = max(0, y0 - r), min(H, y0 + r + 1), max(0, x0 - r), min(W, x0 + r + 1)
+        if ya >= yb or xa >= xb:
+            vis_bin[b] = False
+            continue
+        yy, xx = np.mgrid[ya:yb, xa:xb]
+        u = (xx - px[b]) * t[0] + (yy - py[b]) * t[1]
+        m = (np.abs(u) <= half_len_px) & unclipped[ya:yb, xa:xb]
+        dm = gx[ya:yb, xa:xb] * n[0] + gy[ya:yb, xa:xb] * n[1]
+        info = float(np.sum(dm[m] ** 2 / var[ya:yb, xa:xb][m]))
+        vis_bin[b] = info > 0 and 1.0 / math.sqrt(info) <= match_px
+    return vis_bin[np.clip((st / resolution_px).astype(int), 0, nb - 1)]
+
+
 # -- truth comparison ----------------------------------------------------------------------------
 def distance_to_polyline(points: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Perpendicular distance of each point to a dense polyline, and the arc position of the foot.
@@ -353,7 +416,7 @@ def distance_to_polyline(points: np.ndarray, poly: np.ndarray) -> tuple[np.ndarr
 
 
 def compare_to_truth(xy: np.ndarray, truth: np.ndarray, match_px: float = 1.0,
-                     resolution_px: float = 1.0) -> dict:
+                     resolution_px: float = 1.0, visible: np.ndarray | None = None) -> dict:
     """Figures of merit of an extracted centerline against the true polyline.
 
     Parameters
@@ -367,24 +430,33 @@ def compare_to_truth(xy: np.ndarray, truth: np.ndarray, match_px: float = 1.0,
         most 2 px apart) form a false segment whose length is measured along the extracted curve.
     resolution_px : float
         Bin width along the true curve for the completeness count.
+    visible : ndarray of bool, optional
+        Per vertex of ``truth``: whether the image shows it (:func:`visible_truth`); bins
+        without a visible vertex are left out of the completeness count.  Default: all visible.
 
     Returns
     -------
     dict
         ``rms_px`` (RMS perpendicular distance over matched points), ``completeness`` (fraction
-        of the true length, in bins of ``resolution_px``, that has a matched point within
-        ``match_px``; sampling at 1 px steps fills each bin), ``max_false_segment_px``,
-        ``n_points``, ``n_false``.
+        of the true visible length, in bins of ``resolution_px``, that has a matched point
+        within ``match_px``; sampling at 1 px steps fills each bin), ``max_false_segment_px``,
+        ``n_points``, ``n_false``, ``true_length_px``, ``visible_length_px``.
     """
     xy = np.asarray(xy, float).reshape(-1, 2)
     seg = np.hypot(*np.diff(truth, axis=0).T)
     total = float(seg.sum())
+    nb = int(math.ceil(total / resolution_px))
+    vis = np.ones(nb, bool)
+    if visible is not None:
+        vis[:] = False
+        s_v = np.concatenate([[0.0], np.cumsum(seg)])[np.asarray(visible, bool)]
+        vis[np.clip((s_v / resolution_px).astype(int), 0, nb - 1)] = True
+    visible_len = float(min(vis.sum() * resolution_px, total))
     if len(xy) == 0:
         return {"rms_px": float("nan"), "completeness": 0.0, "max_false_segment_px": 0.0,
-                "n_points": 0, "n_false": 0, "true_length_px": total}
+                "n_points": 0, "n_false": 0, "true_length_px": total, "visible_length_px": visible_len}
     d, s = distance_to_polyline(xy, truth)
     ok = d <= match_px
-    nb = int(math.ceil(total / resolution_px))
     covered = np.zeros(nb, bool)
     # a matched point covers the bins within half a sampling step on either side
     for lo_off in (-0.5, 0.0, 0.5):
@@ -401,8 +473,9 @@ def compare_to_truth(xy: np.ndarray, truth: np.ndarray, match_px: float = 1.0,
         else:
             run = 0.0
     return {"rms_px": float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan"),
-            "completeness": float(covered.mean()), "max_false_segment_px": float(max_false),
-            "n_points": int(len(xy)), "n_false": int((~ok).sum()), "true_length_px": total}
+            "completeness": float(covered[vis].mean()) if vis.any() else 0.0,
+            "max_false_segment_px": float(max_false), "n_points": int(len(xy)), "n_false": int((~ok).sum()),
+            "true_length_px": total, "visible_length_px": visible_len}
 
 
 # -- calibration targets -------------------------------------------------------------------------
