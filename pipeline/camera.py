@@ -12,6 +12,7 @@ the tracer's job: :meth:`Camera.pixel_rays` gives the straight ray in air in fro
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from numba import njit
 
 from .atomic import atomic_path
 from .errors import InputError
@@ -179,6 +181,94 @@ def look_at(position, target, up=(0.0, 0.0, 1.0), fx: float = 2000.0, fy: float 
     cy = (height - 1) / 2.0 if cy is None else cy
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     return Camera(K, np.zeros(5) if dist is None else np.asarray(dist, float), rvec, tvec, width, height)
+
+
+# -- the lens model in Numba ------------------------------------------------------------------
+def lens_arrays(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV distortion coefficients as :func:`_distort_kernel` takes them.
+
+    Parameters
+    ----------
+    dist : array_like, shape (k,)
+        k in {0, 4, 5, 8, 12, 14}: ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1..s4[, tau_x, tau_y]]]])``.
+
+    Returns
+    -------
+    k14 : ndarray, shape (14,)
+        The coefficients padded with zeros.
+    tilt : ndarray, shape (3, 3)
+        OpenCV's tilted-sensor matrix of (tau_x, tau_y) (``computeTiltProjectionMatrix``); the
+        identity when both are 0, as in ``cv2.projectPoints``.
+    """
+    d = np.asarray(dist, dtype=np.float64).ravel()
+    if d.size not in _VALID_DIST_LEN:
+        raise InputError(f"camera.dist: has {d.size} coefficients; OpenCV allows 0, 4, 5, 8, 12 or 14.")
+    k = np.zeros(14)
+    k[:d.size] = d
+    tilt = np.eye(3)
+    if k[12] != 0.0 or k[13] != 0.0:
+        cx_, sx_ = np.cos(k[12]), np.sin(k[12])
+        cy_, sy_ = np.cos(k[13]), np.sin(k[13])
+        rot_x = np.array([[1.0, 0.0, 0.0], [0.0, cx_, sx_], [0.0, -sx_, cx_]])
+        rot_y = np.array([[cy_, 0.0, -sy_], [0.0, 1.0, 0.0], [sy_, 0.0, cy_]])
+        rot_xy = rot_y @ rot_x
+        proj_z = np.array([[rot_xy[2, 2], 0.0, -rot_xy[0, 2]], [0.0, rot_xy[2, 2], -rot_xy[1, 2]],
+                           [0.0, 0.0, 1.0]])
+        tilt = proj_z @ rot_xy
+    return k, np.ascontiguousarray(tilt)
+
+
+@njit(cache=True, error_model="numpy")
+def _distort_kernel(q, k, tilt, fx, fy, cx, cy, out):
+    """Pixels of undistorted normalised image coordinates q (N, 2) through OpenCV's lens model,
+    term by term as ``cv2.projectPoints`` evaluates it (rational radial, tangential, thin-prism,
+    tilted sensor); a non-finite q gives NaN."""
+    for i in range(q.shape[0]):
+        x, y = q[i, 0], q[i, 1]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            out[i, 0] = out[i, 1] = np.nan
+            continue
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        r6 = r4 * r2
+        a1 = 2 * x * y
+        a2 = r2 + 2 * x * x
+        a3 = r2 + 2 * y * y
+        cdist = 1 + k[0] * r2 + k[1] * r4 + k[4] * r6
+        icdist2 = 1.0 / (1 + k[5] * r2 + k[6] * r4 + k[7] * r6)
+        xd0 = x * cdist * icdist2 + k[2] * a1 + k[3] * a2 + k[8] * r2 + k[9] * r4
+        yd0 = y * cdist * icdist2 + k[2] * a3 + k[3] * a1 + k[10] * r2 + k[11] * r4
+        v0 = tilt[0, 0] * xd0 + tilt[0, 1] * yd0 + tilt[0, 2]
+        v1 = tilt[1, 0] * xd0 + tilt[1, 1] * yd0 + tilt[1, 2]
+        v2 = tilt[2, 0] * xd0 + tilt[2, 1] * yd0 + tilt[2, 2]
+        inv = 1.0 / v2 if v2 != 0.0 else 1.0
+        out[i, 0] = inv * v0 * fx + cx
+        out[i, 1] = inv * v1 * fy + cy
+
+
+def distort_normalised(q: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Pixels of undistorted normalised image coordinates ``(x/z, y/z)`` (N, 2) through the lens:
+    ``cv2.projectPoints`` of the points (x, y, 1) with an identity pose, in Numba.
+
+    Parameters
+    ----------
+    q : ndarray, shape (N, 2)
+    K : ndarray, shape (3, 3)
+        Camera matrix (its skew entry is ignored, as by OpenCV).
+    dist : array_like
+        OpenCV distortion coefficients (0, 4, 5, 8, 12 or 14).
+
+    Returns
+    -------
+    ndarray, shape (N, 2)
+        NaN where q is not finite.
+    """
+    k, tilt = lens_arrays(dist)
+    q = np.ascontiguousarray(np.asarray(q, dtype=np.float64).reshape(-1, 2))
+    out = np.empty_like(q)
+    K = np.asarray(K, dtype=np.float64)
+    _distort_kernel(q, k, tilt, K[0, 0], K[1, 1], K[0, 2], K[1, 2], out)
+    return out
 
 
 # -- FileStorage YAML ----------------------------------------------------------------------------

@@ -88,30 +88,77 @@ def _check_t(t: ArrayLike, name: str = "t") -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------------
 # the exact smeared step, three representations
+@njit(cache=True)
+def _cosine_tail(K: int, dW: float, alpha: float) -> float:
+    """Bound on the cosine-series tail beyond K terms (see :func:`_cosine_terms_needed`)."""
+    return 2 * abs(dW) / (math.pi * (K + 1)) * 0.5 * math.sqrt(math.pi / alpha) * math.erfc(K * math.sqrt(alpha))
+
+
+@njit(cache=True)
 def _cosine_terms_needed(H: float, tau: float, dW: float, tol: float) -> int:
     """Smallest K whose cosine-series tail is <= tol everywhere (points and cell averages).
 
     |a_k| <= 2|Δ|/(kπ) and |cos| <= 1 (also for the cell average of cos), so
     tail(K) <= 2|Δ|/(π (K+1)) Σ_{k>K} exp(−α k²) <= 2|Δ|/(π (K+1)) · ½√(π/α) erfc(K √α),
-    α = (π/H)² τ.
+    α = (π/H)² τ. (Numba: the fit's hot path calls it once per evaluation.)
     """
     if dW == 0.0:
         return 0
     alpha = (math.pi / H) ** 2 * tau
-
-    def tail(K: int) -> float:
-        return 2 * abs(dW) / (math.pi * (K + 1)) * 0.5 * math.sqrt(math.pi / alpha) * math.erfc(K * math.sqrt(alpha))
-
     hi = 1
-    while tail(hi) > tol:
+    while _cosine_tail(hi, dW, alpha) > tol:
         hi *= 2
         if hi > 64 * MAX_COSINE_TERMS:
             return hi
     lo = hi // 2
     while hi - lo > 1:  # tail is decreasing in K
         mid = (lo + hi) // 2
-        lo, hi = (lo, mid) if tail(mid) <= tol else (mid, hi)
+        if _cosine_tail(mid, dW, alpha) <= tol:
+            hi = mid
+        else:
+            lo = mid
     return hi
+
+
+@njit(cache=True)
+def _cosine_modes(K, H, h0, dW):
+    """Wavenumbers q_k = kπ/H and step coefficients a_k = 2Δ sin(q_k h0)/(kπ), k = 1..K."""
+    q = np.empty(K)
+    a = np.empty(K)
+    for j in range(K):
+        k = j + 1.0
+        q[j] = k * math.pi / H
+        a[j] = 2.0 * dW * math.sin(q[j] * h0) / (k * math.pi)
+    return q, a
+
+
+@njit(cache=True, error_model="numpy")
+def _cosine_sum_one_tau(x, tau, q, a, out):
+    """:func:`_cosine_sum_points` for one τ at every point, the same operations in the same order
+    (so the same bits) with the loops swapped: terms outside, points inside, so that the points'
+    independent rotations overlap instead of forming one long chain of dependent multiplies
+    (measured 2.2 times faster on 257 heights and 19 terms)."""
+    n = x.size
+    th = np.empty(n)
+    c1 = np.empty(n)
+    s1 = np.empty(n)
+    c = np.empty(n)
+    sn = np.empty(n)
+    for i in range(n):
+        th[i] = q[0] * x[i]
+        c1[i], s1[i] = math.cos(th[i]), math.sin(th[i])
+        c[i], sn[i] = c1[i], s1[i]
+        out[i] = 0.0
+    for k in range(q.size):
+        dk = a[k] * math.exp(-q[k] * q[k] * tau)
+        if k % 64 == 63:
+            for i in range(n):
+                c[i], sn[i] = math.cos((k + 1) * th[i]), math.sin((k + 1) * th[i])
+        for i in range(n):
+            out[i] += dk * c[i]
+            ci = c[i]
+            c[i] = ci * c1[i] - sn[i] * s1[i]
+            sn[i] = sn[i] * c1[i] + ci * s1[i]
 
 
 @njit(cache=True, error_model="numpy")
@@ -121,8 +168,11 @@ def _cosine_sum_points(x, tau, q, a, out):
     cos(k θ) by the rotation e^{i(k+1)θ} = e^{ikθ} e^{iθ} (one complex multiply a term instead of
     a cosine; its round-off grows like k ε, so it is re-anchored with an exact cos/sin every 64
     terms); the damping row is recomputed only when τ changes from one point to the next (one
-    photo: one τ for every height)."""
+    photo: one τ for every height, summed by :func:`_cosine_sum_one_tau`)."""
     K = q.size
+    if x.size > 1 and np.all(tau == tau[0]):
+        _cosine_sum_one_tau(x, tau[0], q, a, out)
+        return
     damp = np.empty(K)
     last = np.nan
     for i in range(x.size):
@@ -148,9 +198,7 @@ def _cosine_sum(x: np.ndarray, tau: np.ndarray, H: float, h0: float, dW: float, 
     out = np.zeros(x.shape)
     if K == 0:
         return out
-    k = np.arange(1, K + 1, dtype=float)
-    q = k * math.pi / H
-    a = 2.0 * dW * np.sin(q * h0) / (k * math.pi)
+    q, a = _cosine_modes(K, H, h0, dW)
     if xb is None:
         _cosine_sum_points(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(tau, dtype=float), q, a, out)
         return out
@@ -260,6 +308,85 @@ def profile_series(z: ArrayLike, t: ArrayLike, *, H: float, h0: float, sigma0: f
     out = _smeared_step(zz.ravel().astype(float), np.ascontiguousarray(tau.ravel(), dtype=float), H, h0,
                         float(w_bottom), float(w_top), tol)
     return out.reshape(shape)
+
+
+@njit(cache=True, error_model="numpy")
+def _series_points(x, tau, H, h0, dW, w_top, tol, out):
+    """The cosine series of :func:`_smeared_step` at heights x for one τ > 0, in one call.
+
+    The same terms, coefficients and sums as the general path (so the same bits). Returns the
+    number of terms, or -1 (out untouched) where more than ``MAX_COSINE_TERMS`` are needed."""
+    K = _cosine_terms_needed(H, tau, dW, tol)
+    if K > MAX_COSINE_TERMS:
+        return -1
+    base = w_top + dW * h0 / H
+    if K == 0:
+        for i in range(x.size):
+            out[i] = base + 0.0
+        return 0
+    q, a = _cosine_modes(K, H, h0, dW)
+    _cosine_sum_one_tau(x, tau, q, a, out)
+    for i in range(x.size):
+        out[i] = base + out[i]
+    return K
+
+
+class SeriesIndexProfile:
+    """n(z) = ``sucrose.refractive_index(profile_series(z, t, ...))`` on fixed heights, for many
+    parameter sets (the fit evaluates it once per likelihood evaluation).
+
+    The heights, H and w_top are checked once here; a call checks only its five scalars (one
+    comparison each when they are valid) and sums the series and the PCHIP in two Numba calls.
+    The result equals :func:`index_profile` of the 'series' model to the last bit, and a bad
+    parameter raises the same InputError. The nearly sharp step (more than ``MAX_COSINE_TERMS``
+    terms) and τ = 0 take the general path.
+
+    Parameters
+    ----------
+    z : array_like
+        Heights within [0, H], m.
+    H : float
+        Liquid depth, m.
+    w_top : float
+        Initial mass fraction above ``h0``.
+    tol : float
+        As in :func:`profile_series`.
+    """
+
+    def __init__(self, z: ArrayLike, H: float, w_top: float, tol: float = 1e-12):
+        self.H = _check_geometry(H, 0.0, 0.0, None)[0]
+        self.z = np.ascontiguousarray(_check_z(z, self.H), dtype=float).ravel()
+        w_top = _finite("medium.w_top", w_top)
+        if not sucrose.W_MIN <= w_top <= sucrose.W_MAX:
+            raise InputError(f"medium.w_top: sucrose mass fraction must lie in [0, 0.85], got {w_top:g}.")
+        self.w_top = w_top
+        self.tol = float(tol)
+
+    def _check(self, D: float, sigma0: float, h0: float, w_bottom: float, time: float) -> None:
+        # the messages of concentration(), raised in its order
+        v = _finite("medium.w_bottom", w_bottom)
+        if not sucrose.W_MIN <= v <= sucrose.W_MAX:
+            raise InputError(f"medium.w_bottom: sucrose mass fraction must lie in [0, 0.85], got {v:g}.")
+        for key, x in (("h0", h0), ("sigma0", sigma0), ("D", D), ("time", time)):
+            _finite(f"medium.{key}", x)
+        if time < 0:
+            raise InputError(f"medium.time: elapsed diffusion time must be >= 0, got {time:g} s.")
+        _check_geometry(self.H, h0, sigma0, D, prefix="medium.")
+
+    def __call__(self, D: float, sigma0: float, h0: float, w_bottom: float, time: float) -> np.ndarray:
+        """n at the heights for these parameters (m^2/s, m, m, mass fraction, s)."""
+        # NaN fails every comparison, so it takes the checking branch too
+        if not (D >= 0.0 and sigma0 >= 0.0 and 0.0 <= h0 <= self.H and time >= 0.0
+                and sucrose.W_MIN <= w_bottom <= sucrose.W_MAX and D * time < math.inf
+                and sigma0 < math.inf):
+            self._check(D, sigma0, h0, w_bottom, time)
+        tau = D * time + 0.5 * sigma0**2
+        w = np.empty(self.z.size)
+        if not (tau > 0.0 and _series_points(self.z, tau, self.H, h0, w_bottom - self.w_top, self.w_top,
+                                             self.tol, w) >= 0):
+            w = profile_series(self.z, time, H=self.H, h0=h0, sigma0=sigma0, D=D, w_bottom=w_bottom,
+                               w_top=self.w_top, tol=self.tol)
+        return sucrose.refractive_index_into(w, np.empty(self.z.size))
 
 
 def profile_erf(z: ArrayLike, t: ArrayLike, *, h0: float, sigma0: float, D: float, w_bottom: float,

@@ -13,7 +13,17 @@ elapsed time t:
    biases D). In a z-only medium a camera ray keeps its horizontal momentum, so only its height
    needs integrating (z'' = (n^2)'/2 in Sharma's parameter, RK4); the pixel whose ray passes
    through the point is found by Newton's method in normalised image coordinates, then the
-   lens distortion is applied (``cv2.projectPoints``).
+   lens distortion is applied (OpenCV's model, ``pipeline.camera``).
+
+One evaluation (:meth:`ForwardModel.__call__`) is a handful of Numba calls: the profile
+(``diffusion.SeriesIndexProfile`` for the 'series' model) straight into the packed scene's
+spline table, the stratified solver's trace and evaluation kernels, then one kernel each for the
+refracted projection, the lens and the densified polyline. Everything that does not depend on
+the parameters (camera matrices, lens coefficients, the packed tank, the laser, the heights) is
+prepared once in ``__init__``. The public steps (:meth:`~ForwardModel.profile`,
+:meth:`~ForwardModel.laser_path`, :meth:`~ForwardModel.beam_pieces`,
+:meth:`~ForwardModel.project`) compute the same through the general entry points, for checks
+and plots.
 
 Parameter names understood in ``theta`` (each may carry a per-photo suffix ``_k``, which then
 wins for photo k): ``D`` (m^2/s), ``sigma0`` (m), ``h0`` (m), ``w_bottom``, ``laser_dz`` (m),
@@ -26,7 +36,6 @@ from __future__ import annotations
 import math
 from typing import Mapping
 
-import cv2
 import numpy as np
 from numba import njit
 
@@ -34,12 +43,14 @@ from . import camera as cammod, diffusion, medium as md, scene as sc, stratified
 from .errors import InputError
 
 PHYSICAL = ("D", "sigma0", "h0", "w_bottom")
+NUISANCE = ("laser_dz", "laser_tilt", "camera_dx", "camera_dz")
 
 
-@njit(cache=True, error_model="numpy")
-def _ray_to_plane(q0, q1, R, C, tw, ng, par, tab, y_target, nsteps):
-    """World (x, z) where the camera ray through normalised coords (q0, q1) reaches y = y_target
-    inside the liquid (front glass = the slab -tw < y < 0)."""
+@njit(cache=True, error_model="numpy", inline="always")
+def _ray_start(q0, q1, y_target, R, C, tw, ng, par, tab, nsteps):
+    """A camera ray through normalised coords (q0, q1) up to the liquid (front glass = the slab
+    -tw < y < 0): its x at y = y_target (exact: p_x, p_y are constant in a z-only medium), its z
+    and p_z where it enters the liquid and the RK4 step; ok = False if it cannot enter."""
     dx = R[0, 0] * q0 + R[1, 0] * q1 + R[2, 0]
     dy = R[0, 1] * q0 + R[1, 1] * q1 + R[2, 1]
     dz = R[0, 2] * q0 + R[1, 2] * q1 + R[2, 2]
@@ -56,102 +67,330 @@ def _ray_to_plane(q0, q1, R, C, tw, ng, par, tab, y_target, nsteps):
     n, _ = md._spline_n(par, tab, z)
     pyl2 = n * n - dx * dx - dz * dz
     if pyl2 <= 0.0:
-        return np.nan, np.nan
+        return np.nan, np.nan, 0.0, 0.0, False
     pyl = math.sqrt(pyl2)
     T = y_target / pyl
-    x = x + dx * T
-    h = T / nsteps
-    pz = dz
+    return x + dx * T, z, dz, T / nsteps, True
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _rk4_step(z, pz, h, par, tab):
+    """One RK4 step of z'' = n n' in Sharma's parameter."""
+    n1, d1 = md._spline_n(par, tab, z)
+    k1z, k1p = pz, n1 * d1
+    n2, d2 = md._spline_n(par, tab, z + 0.5 * h * k1z)
+    k2z, k2p = pz + 0.5 * h * k1p, n2 * d2
+    n3, d3 = md._spline_n(par, tab, z + 0.5 * h * k2z)
+    k3z, k3p = pz + 0.5 * h * k2p, n3 * d3
+    n4, d4 = md._spline_n(par, tab, z + h * k3z)
+    k4z, k4p = pz + h * k3p, n4 * d4
+    return (z + h / 6.0 * (k1z + 2 * k2z + 2 * k3z + k4z),
+            pz + h / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p))
+
+
+@njit(cache=True, error_model="numpy")
+def _ray_to_plane(q0, q1, R, C, tw, ng, par, tab, y_target, nsteps):
+    """World (x, z) where the camera ray through normalised coords (q0, q1) reaches y = y_target
+    inside the liquid (NaN if it cannot enter it)."""
+    x, z, pz, h, ok = _ray_start(q0, q1, y_target, R, C, tw, ng, par, tab, nsteps)
+    if not ok:
+        return np.nan, np.nan
     for _ in range(nsteps):
-        n1, d1 = md._spline_n(par, tab, z)
-        k1z, k1p = pz, n1 * d1
-        n2, d2 = md._spline_n(par, tab, z + 0.5 * h * k1z)
-        k2z, k2p = pz + 0.5 * h * k1p, n2 * d2
-        n3, d3 = md._spline_n(par, tab, z + 0.5 * h * k2z)
-        k3z, k3p = pz + 0.5 * h * k2p, n3 * d3
-        n4, d4 = md._spline_n(par, tab, z + h * k3z)
-        k4z, k4p = pz + h * k3p, n4 * d4
-        z += h / 6.0 * (k1z + 2 * k2z + 2 * k3z + k4z)
-        pz += h / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p)
+        z, pz = _rk4_step(z, pz, h, par, tab)
     return x, z
 
 
 @njit(cache=True, error_model="numpy")
-def _project_kernel(X, first, R, C, tw, ng, par, tab, q_init, nsteps, tol, out):
+def _rays_to_plane(qa0, qa1, ya, qb0, qb1, yb, R, C, tw, ng, par, tab, nsteps):
+    """:func:`_ray_to_plane` of two rays, the same operations for each, stepped side by side: one
+    ray's RK4 is a chain of dependent spline look-ups (latency-bound), so a second, independent
+    chain runs in the gaps and two rays cost little more than one."""
+    xa, za, pza, ha, oka = _ray_start(qa0, qa1, ya, R, C, tw, ng, par, tab, nsteps)
+    xb, zb, pzb, hb, okb = _ray_start(qb0, qb1, yb, R, C, tw, ng, par, tab, nsteps)
+    if not oka:
+        za = 0.0  # a harmless stand-in: its result is replaced by NaN below
+    if not okb:
+        zb = 0.0
+    for _ in range(nsteps):
+        za, pza = _rk4_step(za, pza, ha, par, tab)
+        zb, pzb = _rk4_step(zb, pzb, hb, par, tab)
+    if not oka:
+        xa = za = np.nan
+    if not okb:
+        xb = zb = np.nan
+    return xa, za, xb, zb
+
+
+# The Newton state of a lane of _project_kernel, one tuple kept in registers: the current iterate,
+# the Jacobian, the offsets of the piece's last three points, the last miss, residual and step;
+# then (as floats) the current point, the end of its piece, the iteration, the points converged
+# in this piece so far, whether the Jacobian is valid, the lane's next piece to look at.
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lane_begin(S, q_init):
+    """Start Newton's iteration at the lane's current point: the refraction offset (refracted
+    minus pinhole coordinates) extrapolated (quadratically) from the piece's three previous
+    points, none at a piece start (where the Jacobian is rebuilt too)."""
+    (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
+     pt, end, it, run, have_j, nxt) = S
+    if run >= 3:
+        g0, g1 = 3.0 * (o0 - p0) + u0, 3.0 * (o1 - p1) + u1
+    elif run == 2:
+        g0, g1 = 2.0 * o0 - p0, 2.0 * o1 - p1
+    elif run == 1:
+        g0, g1 = o0, o1
+    else:
+        g0 = g1 = 0.0
+        have_j = 0.0
+    i = int(pt)
+    q0, q1 = q_init[i, 0] + g0, q_init[i, 1] + g1
+    return (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, np.inf, 0.0, 0.0, 0.0, 0.0,
+            pt, end, 0.0, run, have_j, nxt)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lane_finish(S, ok, lane, q_init, owner, pstart, pend, out):
+    """Store the lane's point (NaN if Newton failed), then start its next point, or its next
+    piece; the current point is -1 when the lane has none left."""
+    (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
+     pt, end, it, run, have_j, nxt) = S
+    i = int(pt)
+    out[i, 0] = q0 if ok else np.nan
+    out[i, 1] = q1 if ok else np.nan
+    if ok:
+        u0, u1 = p0, p1
+        p0, p1 = o0, o1
+        o0, o1 = q0 - q_init[i, 0], q1 - q_init[i, 1]
+        run += 1.0
+    else:
+        run = 0.0
+    i += 1
+    if i == int(end):
+        i = -1
+        for p in range(int(nxt), owner.size):
+            if owner[p] == lane:
+                i, end, nxt, run = pstart[p], float(pend[p]), p + 1.0, 0.0
+                break
+    S = (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
+         float(i), end, it, run, have_j, nxt)
+    return _lane_begin(S, q_init) if i >= 0 else S
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lane_step(S, lane, x, z, X, R, C, tw, ng, par, tab, q_init, nsteps, tol, owner, pstart, pend, out):
+    """One Newton step of a lane from the ray it asked for, which met y = X[i, 1] at (x, z): the
+    Jacobian refreshed by Broyden's update (a finite-difference one at a piece start or when
+    convergence stalls), then the next iterate, or the point finished. Returns the new state and
+    the extra ray integrations (2 for a finite-difference Jacobian)."""
+    (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
+     pt, end, it, run, have_j, nxt) = S
+    i = int(pt)
+    extra = 0
+    ok = False
+    failed = not (np.isfinite(x) and np.isfinite(z))
+    if not failed:
+        n0, n1 = x - X[i, 0], z - X[i, 2]
+        if it > 0:  # Broyden: J += (dr - J d) d^T / (d . d)
+            dd = d0 * d0 + d1 * d1
+            e0 = (n0 - r0) - (J00 * d0 + J01 * d1)
+            e1 = (n1 - r1) - (J10 * d0 + J11 * d1)
+            J00 += e0 * d0 / dd
+            J01 += e0 * d1 / dd
+            J10 += e1 * d0 / dd
+            J11 += e1 * d1 / dd
+        r0, r1 = n0, n1
+        err = math.sqrt(r0 * r0 + r1 * r1)
+        ok = err < tol
+        if not ok:
+            if have_j == 0.0 or err > 0.25 * prev:
+                hq = 1e-7
+                xa, za, xb, zb = _rays_to_plane(q0 + hq, q1, X[i, 1], q0, q1 + hq, X[i, 1], R, C, tw, ng, par,
+                                                tab, nsteps)
+                extra = 2
+                J00, J10 = (xa - x) / hq, (za - z) / hq
+                J01, J11 = (xb - x) / hq, (zb - z) / hq
+                have_j = 1.0
+            det = J00 * J11 - J01 * J10
+            failed = det == 0.0
+            if not failed:
+                d0 = -(J11 * r0 - J01 * r1) / det
+                d1 = -(-J10 * r0 + J00 * r1) / det
+                q0 += d0
+                q1 += d1
+                prev = err
+                it += 1.0
+                failed = it == 30.0
+    S = (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
+         pt, end, it, run, have_j, nxt)
+    if ok or failed:
+        return _lane_finish(S, ok, lane, q_init, owner, pstart, pend, out), extra
+    return S, extra
+
+
+@njit(cache=True, error_model="numpy")
+def _project_kernel(X, first, R, C, tw, ng, par, tab, q_init, nsteps, tol, out, lanes=2):
     """Normalised image coords whose refracted ray meets each point X (Newton's method).
 
     Points come in beam order, ``first[i]`` marks the start of a liquid piece. The refraction
     offset (refracted minus pinhole coordinates) changes smoothly along a piece, so each point
-    starts from the offset extrapolated (quadratically) from its three predecessors; the Jacobian is kept
-    from point to point and refreshed by Broyden's update after every step (a finite-difference
-    Jacobian only at a piece start or when convergence stalls): ~2 ray integrations a point
-    instead of ~5. Returns the number of ray integrations."""
-    J00 = J01 = J10 = J11 = 0.0
-    have_j = False
-    o0 = o1 = p0 = p1 = u0 = u1 = 0.0  # offsets of the last three points, newest first
-    run = 0  # points converged so far in this piece
+    starts from the offset extrapolated (quadratically) from its three predecessors; the Jacobian
+    is kept from point to point and refreshed by Broyden's update after every step (a
+    finite-difference Jacobian only at a piece start or when convergence stalls): ~3 ray
+    integrations a point instead of ~5.
+
+    The pieces are independent, so with ``lanes=2`` two of them (the points split evenly) are
+    solved side by side, their rays integrated in pairs (:func:`_rays_to_plane`); every point
+    gets the same iterates, to the bit, as with ``lanes=1`` (one piece after another). Returns the
+    number of ray integrations."""
+    N = X.shape[0]
+    npieces = 0
+    for i in range(N):
+        if i == 0 or first[i]:
+            npieces += 1
+    pstart = np.empty(npieces, np.int64)
+    pend = np.empty(npieces, np.int64)
+    p = 0
+    for i in range(N):
+        if i == 0 or first[i]:
+            pstart[p] = i
+            if p > 0:
+                pend[p - 1] = i
+            p += 1
+    if npieces:
+        pend[npieces - 1] = N
+    # longest piece first to the less loaded lane (pieces keep their own order within a lane)
+    owner = np.zeros(npieces, np.int64)
+    load = np.zeros(2, np.int64)
+    order = np.argsort(-(pend - pstart), kind="mergesort")
+    for j in range(npieces):
+        pc = order[j]
+        lane = 0 if lanes == 1 or load[0] <= load[1] else 1
+        owner[pc] = lane
+        load[lane] += pend[pc] - pstart[pc]
+    idle = (0.0,) * 17 + (-1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    A = B = idle
+    for pc in range(npieces):
+        if owner[pc] == 0:
+            A = _lane_begin(idle[:17] + (float(pstart[pc]), float(pend[pc]), 0.0, 0.0, 0.0, pc + 1.0), q_init)
+            break
+    for pc in range(npieces):
+        if owner[pc] == 1:
+            B = _lane_begin(idle[:17] + (float(pstart[pc]), float(pend[pc]), 0.0, 0.0, 0.0, pc + 1.0), q_init)
+            break
     evals = 0
-    for i in range(X.shape[0]):
-        if first[i]:
-            run = 0
-        if run >= 3:
-            g0, g1 = 3.0 * (o0 - p0) + u0, 3.0 * (o1 - p1) + u1
-        elif run == 2:
-            g0, g1 = 2.0 * o0 - p0, 2.0 * o1 - p1
-        elif run == 1:
-            g0, g1 = o0, o1
-        else:
-            g0 = g1 = 0.0
-            have_j = False
-        q0, q1 = q_init[i, 0] + g0, q_init[i, 1] + g1
-        ok = False
-        prev = np.inf
-        r0 = r1 = d0 = d1 = 0.0
-        for it in range(30):
-            x, z = _ray_to_plane(q0, q1, R, C, tw, ng, par, tab, X[i, 1], nsteps)
+    while True:
+        a, b = int(A[17]), int(B[17])
+        if a >= 0 and b >= 0:
+            xa, za, xb, zb = _rays_to_plane(A[0], A[1], X[a, 1], B[0], B[1], X[b, 1], R, C, tw, ng, par, tab,
+                                            nsteps)
+            evals += 2
+        elif a >= 0:
+            xa, za = _ray_to_plane(A[0], A[1], R, C, tw, ng, par, tab, X[a, 1], nsteps)
+            xb = zb = 0.0
             evals += 1
-            if not (np.isfinite(x) and np.isfinite(z)):
-                break
-            n0, n1 = x - X[i, 0], z - X[i, 2]
-            if it > 0:  # Broyden: J += (dr - J d) d^T / (d . d)
-                dd = d0 * d0 + d1 * d1
-                e0 = (n0 - r0) - (J00 * d0 + J01 * d1)
-                e1 = (n1 - r1) - (J10 * d0 + J11 * d1)
-                J00 += e0 * d0 / dd
-                J01 += e0 * d1 / dd
-                J10 += e1 * d0 / dd
-                J11 += e1 * d1 / dd
-            r0, r1 = n0, n1
-            err = math.sqrt(r0 * r0 + r1 * r1)
-            if err < tol:
-                ok = True
-                break
-            if not have_j or err > 0.25 * prev:
-                hq = 1e-7
-                xa, za = _ray_to_plane(q0 + hq, q1, R, C, tw, ng, par, tab, X[i, 1], nsteps)
-                xb, zb = _ray_to_plane(q0, q1 + hq, R, C, tw, ng, par, tab, X[i, 1], nsteps)
-                evals += 2
-                J00, J10 = (xa - x) / hq, (za - z) / hq
-                J01, J11 = (xb - x) / hq, (zb - z) / hq
-                have_j = True
-            det = J00 * J11 - J01 * J10
-            if det == 0.0:
-                break
-            d0 = -(J11 * r0 - J01 * r1) / det
-            d1 = -(-J10 * r0 + J00 * r1) / det
-            q0 += d0
-            q1 += d1
-            prev = err
-        out[i, 0] = q0 if ok else np.nan
-        out[i, 1] = q1 if ok else np.nan
-        if ok:
-            u0, u1 = p0, p1
-            p0, p1 = o0, o1
-            o0, o1 = q0 - q_init[i, 0], q1 - q_init[i, 1]
-            run += 1
+        elif b >= 0:
+            xb, zb = _ray_to_plane(B[0], B[1], R, C, tw, ng, par, tab, X[b, 1], nsteps)
+            xa = za = 0.0
+            evals += 1
         else:
-            run = 0
+            break
+        if a >= 0:
+            A, e = _lane_step(A, 0, xa, za, X, R, C, tw, ng, par, tab, q_init, nsteps, tol, owner, pstart,
+                              pend, out)
+            evals += e
+        if b >= 0:
+            B, e = _lane_step(B, 1, xb, zb, X, R, C, tw, ng, par, tab, q_init, nsteps, tol, owner, pstart,
+                              pend, out)
+            evals += e
     return evals
+
+
+@njit(cache=True, error_model="numpy")
+def _refracted_normalised(X, first, R, C, tw, ng, par, tab, nsteps, tol, out, lanes=2):
+    """Normalised image coordinates of the camera rays that meet the points X through the glass
+    and the graded liquid (:func:`_project_kernel`, started from the pinhole projection); NaN
+    where none was found."""
+    q = np.empty((X.shape[0], 2))
+    for i in range(X.shape[0]):
+        d0, d1, d2 = X[i, 0] - C[0], X[i, 1] - C[1], X[i, 2] - C[2]
+        pz = d0 * R[2, 0] + d1 * R[2, 1] + d2 * R[2, 2]
+        q[i, 0] = (d0 * R[0, 0] + d1 * R[0, 1] + d2 * R[0, 2]) / pz
+        q[i, 1] = (d0 * R[1, 0] + d1 * R[1, 1] + d2 * R[1, 2]) / pz
+    return _project_kernel(X, first, R, C, tw, ng, par, tab, q, nsteps, tol, out, lanes)
+
+
+@njit(cache=True)
+def _liquid_samples(ev, s_start, length, spacing, c_kind, c_from, c_to, c_s, refract, liquid):
+    """Arc lengths of the points of :meth:`ForwardModel.beam_pieces` from a path's raw event rows
+    (columns ``c_*`` of ``pipeline.stratified``): on each piece between consecutive events that
+    runs inside the liquid, ``max(2, ceil(length / spacing) + 1)`` points uniform in arc length,
+    ends exact. Returns (s, first) with ``first`` marking where each piece starts."""
+    nev = ev.shape[0]
+    total = 0
+    for e in range(nev):
+        a = ev[e, c_s]
+        b = ev[e + 1, c_s] if e + 1 < nev else length
+        after = ev[e, c_to] if int(ev[e, c_kind]) == refract else ev[e, c_from]
+        if int(after) == liquid and b > a:  # a reflection stays on its side
+            total += max(2, int(math.ceil((b - a) / spacing)) + 1)
+    s = np.empty(total)
+    first = np.zeros(total, np.bool_)
+    j = 0
+    for e in range(nev):
+        a = ev[e, c_s]
+        b = ev[e + 1, c_s] if e + 1 < nev else length
+        after = ev[e, c_to] if int(ev[e, c_kind]) == refract else ev[e, c_from]
+        if int(after) == liquid and b > a:
+            count = max(2, int(math.ceil((b - a) / spacing)) + 1)
+            first[j] = True
+            for i in range(count):
+                v = a + (b - a) * (i / (count - 1.0))
+                s[j] = min(max(v, s_start), length)
+                j += 1
+    return s, first
+
+
+@njit(cache=True)
+def _visible_densified(px, first, passes):
+    """Each piece's visible points (both pixel coordinates finite), densified ``passes`` times
+    (:func:`densify`), concatenated in beam order."""
+    n = px.shape[0]
+    vis = np.empty(n, np.bool_)
+    for r in range(n):
+        vis[r] = math.isfinite(px[r, 0]) and math.isfinite(px[r, 1])
+    # pieces: starts and visible counts, then the output size
+    starts = np.empty(n + 1, np.int64)
+    counts = np.zeros(n, np.int64)
+    npc = 0
+    for r in range(n):
+        if r == 0 or first[r]:
+            starts[npc] = r
+            npc += 1
+        if vis[r]:
+            counts[npc - 1] += 1
+    starts[npc] = n
+    total = 0
+    for p in range(npc):
+        m = counts[p]
+        total += (m - 1) * (1 << passes) + 1 if m >= 3 and passes > 0 else m
+    out = np.empty((total, 2))
+    pos = 0
+    for p in range(npc):
+        buf = np.empty((counts[p], 2))
+        m = 0
+        for r in range(starts[p], starts[p + 1]):
+            if vis[r]:
+                buf[m, 0], buf[m, 1] = px[r, 0], px[r, 1]
+                m += 1
+        if m >= 3:
+            for _ in range(passes):
+                nxt = np.empty((2 * buf.shape[0] - 1, 2))
+                _midpoints(buf, nxt)
+                buf = nxt
+        out[pos:pos + buf.shape[0]] = buf
+        pos += buf.shape[0]
+    return out
 
 
 @njit(cache=True)
@@ -223,6 +462,14 @@ class ForwardModel:
         Heights of the index-profile spline. Against 4097 nodes, 257 move the predicted beam by
         at most 2e-4 px on the default scene (4e-4 px at D = 2e-10 m^2/s, sigma0 = 1 mm) at half
         the cost of 513 (the spline and the laser-path quadrature are linear in it).
+
+    Notes
+    -----
+    The config and these options are read once, at construction (build a new model to change
+    them); the checks of the fixed settings happen there too. An evaluation checks only the
+    parameters: a bad one raises the InputError of the general path (e.g. w_bottom outside
+    [0, 0.85], h0 outside [0, H], a laser outside the scene); points no camera ray reaches drop
+    out of the polyline, and a beam that misses the liquid gives an empty one.
     """
 
     #: Ray-integration (RK4) steps of a camera ray across the liquid, and Newton's tolerance on
@@ -253,6 +500,45 @@ class ForwardModel:
         if not self.free_form and cfg["medium"]["model"] not in {"series", "erf", "fick"}:
             raise InputError(f"medium.model = {cfg['medium']['model']!r}: fitting needs a sucrose profile "
                              "model (series, erf or fick).")
+        self._prepare()
+
+    def _prepare(self) -> None:
+        """Everything of an evaluation that does not depend on theta (see :meth:`__call__`)."""
+        cfg, t, las = self.cfg, self.cfg["tank"], self.cfg["laser"]
+        med = cfg["medium"]
+        self._clamped = not self.free_form and med["model"] != "erf"
+        self._series = None
+        self._defaults = tuple(float(med.get(p, math.nan)) for p in PHYSICAL) + (0.0,) * len(NUISANCE)
+        if not self.free_form:
+            diffusion._medium_params(med)  # the fixed settings, checked once
+            if med["model"] == "series":
+                self._series = diffusion.SeriesIndexProfile(self.z, self.H, med["w_top"])
+        # the tank packed once with a placeholder liquid: an evaluation only refills its spline table
+        liquid = md.stratified(self.z, np.ones(self.nodes), clamped=True)
+        scene = sc.Scene(self._scene.boxes, self._scene.box_medium, [liquid] + self._scene.media[1:],
+                         self._scene.names)
+        self._packed = stratified._packed(scene)
+        self._table_len = len(liquid.table)
+        o = np.array(las["position"], float)
+        d = np.array(las["direction"], float)
+        d /= np.linalg.norm(d)
+        self._laser = (o, d)
+        self._trace_opts = dict(frac_s=float(las["polarization_s"]), policy="dominant", max_events=200,
+                                max_length=float(cfg["tracer"]["max_length"]), nodes=stratified.DEFAULT_NODES,
+                                du=stratified.DEFAULT_DU, merge_nodes=stratified.DEFAULT_MERGE_NODES)
+        stratified._check_options("trace_stratified", **self._trace_opts)
+        opts = self._trace_opts
+        self._trace_args = (opts["frac_s"], stratified.POLICIES[opts["policy"]], opts["max_events"],
+                            opts["max_length"], opts["nodes"], opts["du"], False, 100000, opts["merge_nodes"])
+        cam = self.cam
+        self._R = np.ascontiguousarray(cam.R)
+        self._C = cam.center
+        self._lens = cammod.lens_arrays(cam.dist if self.coordinates == "seen" else np.zeros(5))
+        self._K = (float(cam.K[0, 0]), float(cam.K[1, 1]), float(cam.K[0, 2]), float(cam.K[1, 2]))
+        self._glass = (float(t["wall_thickness"]), float(t["glass_index"]))
+        st = stratified
+        self._sample_args = (float(self.spacing), st.E_KIND, st.E_RF, st.E_RT, st.E_S, st.REFRACT, sc.LIQUID)
+        self._keys: dict[int, tuple] = {}
 
     def _value(self, theta: Mapping[str, float], name: str, k: int, default: float) -> float:
         key = f"{name}_{k}"
@@ -260,10 +546,24 @@ class ForwardModel:
             return float(theta[key])
         return float(theta.get(name, default))
 
+    def _values(self, theta: Mapping[str, float], k: int) -> tuple:
+        """(D, sigma0, h0, w_bottom, laser_dz, laser_tilt, camera_dx, camera_dz) of photo k."""
+        if not theta:
+            return self._defaults
+        keys = self._keys.get(k)
+        if keys is None:
+            keys = self._keys[k] = tuple(f"{p}_{k}" for p in PHYSICAL + NUISANCE)
+        names = PHYSICAL + NUISANCE
+        return tuple(float(theta[kk]) if kk in theta else float(theta.get(nm, df))
+                     for kk, nm, df in zip(keys, names, self._defaults))
+
     def profile(self, theta: Mapping[str, float], k: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(z, n(z)) of photo k."""
         if self.free_form:
             return self.z, self.spline_profile(theta, k)
+        if self._series is not None:
+            D, sigma0, h0, w_bottom = self._values(theta, k)[:4]
+            return self.z, self._series(D, sigma0, h0, w_bottom, float(self.times[k]))
         med = dict(self.cfg["medium"])
         for p in PHYSICAL:
             med[p] = self._value(theta, p, k, med[p])
@@ -283,49 +583,67 @@ class ForwardModel:
         nk = n_top + np.r_[np.cumsum(steps[::-1])[::-1], 0.0]
         return PchipInterpolator(zk, nk)(self.z)
 
-    def laser_path(self, theta: Mapping[str, float], k: int = 0):
-        """The exact stratified laser path of photo k and the liquid it crossed."""
-        z, n = self.profile(theta, k)
-        liquid = md.stratified(z, n, clamped=not self.free_form and self.cfg["medium"]["model"] != "erf")
-        base = self._scene  # the tank's boxes do not change with theta: only the liquid does
-        scene = sc.Scene(base.boxes, base.box_medium, [liquid] + base.media[1:], base.names)
-        las = self.cfg["laser"]
-        o = np.array(las["position"], float)
+    def _laser_ray(self, theta: Mapping[str, float], k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Origin and unit direction of the laser of photo k."""
+        o0, d = self._laser
+        o = o0.copy()
         o[2] += self._value(theta, "laser_dz", k, 0.0)
-        d = np.array(las["direction"], float)
-        d /= np.linalg.norm(d)
         tilt = self._value(theta, "laser_tilt", k, 0.0)
         if tilt:
             h = math.hypot(d[0], d[1])
             el = math.atan2(d[2], h) + tilt
             d = np.array([d[0] / h * math.cos(el), d[1] / h * math.cos(el), math.sin(el)])
-        path = stratified.trace_stratified(scene, o, d, frac_s=las["polarization_s"],
-                                           max_length=self.cfg["tracer"]["max_length"], error_estimate=False)
+        return o, d
+
+    def laser_path(self, theta: Mapping[str, float], k: int = 0):
+        """The exact stratified laser path of photo k and the liquid it crossed."""
+        z, n = self.profile(theta, k)
+        liquid = md.stratified(z, n, clamped=self._clamped)
+        base = self._scene  # the tank's boxes do not change with theta: only the liquid does
+        scene = sc.Scene(base.boxes, base.box_medium, [liquid] + base.media[1:], base.names)
+        o, d = self._laser_ray(theta, k)
+        opts = self._trace_opts
+        path = stratified.trace_stratified(scene, o, d, frac_s=opts["frac_s"], max_length=opts["max_length"],
+                                           error_estimate=False)
         return path, scene, liquid
+
+    def _samples(self, ev: np.ndarray, s_start: float, length: float) -> tuple[np.ndarray, np.ndarray]:
+        """Arc lengths of the beam points from a path's raw events (:func:`_liquid_samples`)."""
+        return _liquid_samples(ev, s_start, length, *self._sample_args)
 
     def beam_pieces(self, theta: Mapping[str, float], k: int = 0) -> tuple[list[np.ndarray], md.Medium]:
         """3D points of the main branch inside the liquid, one array per smooth liquid piece
         (from one event to the next: entry, exit, or a reflection inside the liquid, where the
         beam has a kink), points uniform in arc length at most ``spacing`` apart, ends exact."""
         path, scene, liquid = self.laser_path(theta, k)
-        ev = path.events
-        # the region the ray is in after each event (a reflection stays on its side)
-        after = np.where(ev["kind"] == stratified.REFRACT, ev["region_to"], ev["region_from"])
-        ends = np.r_[ev["s"][1:], path.length]
-        inside = (after == sc.LIQUID) & (ends > ev["s"])
-        if not inside.any():
+        s, first = self._samples(path._ev, path.s_start, path.length)
+        if not len(s):
             return [], liquid
-        a, b = ev["s"][inside], ends[inside]
-        count = np.maximum(2, np.ceil((b - a) / self.spacing).astype(np.int64) + 1)
-        piece = np.repeat(np.arange(len(a)), count)
-        frac = (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)) / (count[piece] - 1.0)
-        X = path.point_at(a[piece] + (b - a)[piece] * frac)
-        return np.split(X, np.cumsum(count)[:-1]), liquid
+        X = path.point_at(s)
+        return np.split(X, np.flatnonzero(first)[1:]), liquid
 
     def beam_points(self, theta: Mapping[str, float], k: int = 0) -> tuple[np.ndarray, md.Medium]:
         """All points of :meth:`beam_pieces` in beam order, (N, 3)."""
         pieces, liquid = self.beam_pieces(theta, k)
         return (np.concatenate(pieces) if pieces else np.zeros((0, 3))), liquid
+
+    def _camera_center(self, theta: Mapping[str, float], k: int) -> np.ndarray:
+        C = self._C.copy()
+        C[0] += self._value(theta, "camera_dx", k, 0.0)
+        C[2] += self._value(theta, "camera_dz", k, 0.0)
+        return C
+
+    def _pixels(self, X: np.ndarray, first: np.ndarray, params: np.ndarray, table: np.ndarray,
+                C: np.ndarray) -> np.ndarray:
+        """Pixels (seen or undistorted, per ``coordinates``) at which the camera sees X; NaN where
+        no camera ray reaches a point."""
+        q = np.empty((len(X), 2))
+        tw, ng = self._glass
+        _refracted_normalised(X, first, self._R, C, tw, ng, params, table, self.RAY_STEPS, self.NEWTON_TOL, q)
+        px = np.empty_like(q)
+        k, tilt = self._lens
+        cammod._distort_kernel(q, k, tilt, *self._K, px)
+        return px
 
     def project(self, X: np.ndarray, liquid: md.Medium, theta: Mapping[str, float] | None = None,
                 k: int = 0, first: np.ndarray | None = None) -> np.ndarray:
@@ -334,43 +652,59 @@ class ForwardModel:
         ``first`` (bool, N) marks where a new smooth piece of the beam starts (Newton's warm
         start is not carried across); default: X is one piece."""
         theta = theta or {}
-        cam = self.cam
-        C = cam.center.copy()
-        C[0] += self._value(theta, "camera_dx", k, 0.0)
-        C[2] += self._value(theta, "camera_dz", k, 0.0)
-        R = np.ascontiguousarray(cam.R)
         X = np.ascontiguousarray(X, dtype=float)
         if first is None:
             first = np.zeros(len(X), np.bool_)
             first[:1] = True
-        # pinhole guess ignoring refraction, in normalised coordinates
-        pc = (X - C) @ R.T
-        q = np.ascontiguousarray(pc[:, :2] / pc[:, 2:3])
-        out = np.empty_like(q)
-        t = self.cfg["tank"]
-        _project_kernel(X, np.ascontiguousarray(first, np.bool_), R, C, t["wall_thickness"], t["glass_index"],
-                        liquid.params, liquid.table, q, self.RAY_STEPS, self.NEWTON_TOL, out)
-        ok = np.isfinite(out).all(1)
-        px = np.full((len(X), 2), np.nan)
-        if ok.any():
-            pts = np.column_stack([out[ok], np.ones(ok.sum())])
-            dist = cam.dist if self.coordinates == "seen" else np.zeros(5)
-            px[ok] = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), cam.K, dist)[0].reshape(-1, 2)
-        return px
+        return self._pixels(X, np.ascontiguousarray(first, np.bool_), liquid.params, liquid.table,
+                            self._camera_center(theta, k))
+
+    def _liquid_table(self, theta: Mapping[str, float], k: int, values: tuple) -> np.ndarray:
+        """The packed scene's spline table with photo k's liquid in front."""
+        tab = self._packed[4].copy()
+        L = self._table_len
+        if self._series is not None:
+            n = self._series(values[0], values[1], values[2], values[3], float(self.times[k]))
+        else:
+            n = self.profile(theta, k)[1]
+        if self._clamped:
+            md._clamped_spline(n, self._packed[3][0, 1], tab[:L])
+        else:
+            tab[:L] = md.stratified(self.z, n, clamped=False).table
+        return tab
 
     def __call__(self, theta: Mapping[str, float], k: int = 0) -> np.ndarray:
-        pieces, liquid = self.beam_pieces(theta, k)
-        if not pieces:
+        """Predicted centerline of photo k, (M, 2) pixels: the composition of :meth:`beam_pieces`,
+        :meth:`project` and :func:`densify` (points the camera cannot see drop out), by direct
+        calls of the kernels behind them."""
+        values = self._values(theta, k)
+        tab = self._liquid_table(theta, k, values)
+        boxes, box_medium, kind, par, _, off = self._packed
+        o0, d = self._laser
+        o = o0.copy()
+        o[2] += values[4]
+        if values[5]:
+            o, d = self._laser_ray(theta, k)
+            if not math.isfinite(float(d @ d)):
+                raise InputError("trace_stratified: direction must be 3 finite numbers, not all zero.")
+        if not math.isfinite(o[2]):
+            raise InputError("trace_stratified: origin must be 3 finite coordinates.")
+        r0 = stratified._region_of(boxes, o)
+        if r0 < 0:
+            raise InputError("trace_stratified: origin lies outside the scene's world box.")
+        # trace_stratified(error_estimate=False) without its per-call checks (done in __init__)
+        _, pie, ev, leg, pan, length, _, _, _ = stratified._trace_kernel(
+            boxes, box_medium, kind, par, tab, off, o, d, r0, 1.0, 0.0, 0.0, *self._trace_args)
+        s, first = self._samples(ev, 0.0, length)
+        n = len(s)
+        if not n:
             return np.zeros((0, 2))
-        sizes = [len(p) for p in pieces]
-        first = np.zeros(sum(sizes), np.bool_)
-        first[np.r_[0, np.cumsum(sizes)[:-1]]] = True
-        px = self.project(np.concatenate(pieces), liquid, theta, k, first)
-        out = []
-        for p in np.split(px, np.cumsum(sizes)[:-1]):
-            p = p[np.isfinite(p).all(1)]  # points the camera cannot see drop out
-            out.append(densify(p, self.densify))
-        return np.concatenate(out)
+        X = np.empty((n, 3))
+        stratified._eval_kernel(pie, leg, pan, kind, par, tab, off, s, X, np.empty((n, 3)), np.empty(n))
+        C = self._C.copy()
+        C[0] += values[6]
+        C[2] += values[7]
+        return _visible_densified(self._pixels(X, first, par[0], tab, C), first, self.densify)
 
 
 def build_forward_model(config: dict) -> ForwardModel:

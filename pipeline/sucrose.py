@@ -22,6 +22,7 @@ diffusion coefficient is a Stokes–Einstein *estimate* (REFERENCES.md §2), not
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike
 from scipy.interpolate import PchipInterpolator
 
@@ -111,6 +112,10 @@ _LNETA_PCHIP = PchipInterpolator(W_ETA, np.log(ETA_NODES), extrapolate=False)
 #: Log-slope used above the last viscosity row: the PCHIP end slope of ln(eta) at 0.70, so that
 #: ln(eta) and D(w) stay continuous with a continuous derivative at 0.70.
 LNETA_END_SLOPE = float(_LNETA_PCHIP.derivative()(W_ETA[-1]))
+#: The index PCHIP as scipy stores it (breakpoints; cubic coefficients, highest power first), for
+#: the Numba evaluation :func:`refractive_index_into`.
+_N_X = np.ascontiguousarray(_N_PCHIP.x, dtype=float)
+_N_C = np.ascontiguousarray(_N_PCHIP.c, dtype=float)
 
 
 def _check_range(x: ArrayLike, lo: float, hi: float, name: str, what: str, tol: float) -> np.ndarray:
@@ -143,6 +148,77 @@ def refractive_index(w: ArrayLike) -> np.ndarray:
     """
     a = _check_range(w, W_MIN, W_MAX, "w", "sucrose mass fraction (ICUMSA table range)", W_TOL)
     return _N_PCHIP(a)
+
+
+@njit(cache=True)
+def _ppoly_at(x, c, v, hint):
+    """Value at v in [x[0], x[-1]] of the piecewise polynomial (x, c) in scipy's PPoly layout,
+    and its interval: scipy's interval rule (x[i] <= v < x[i+1], the last interval at v = x[-1];
+    ``hint`` is tried first, as scipy does with the previous point's) and term order
+    (c3 + c2 s + c1 s^2 + c0 s^3 as a running sum of powers), so the value is scipy's to the bit."""
+    n = x.size
+    if v == x[n - 1]:
+        i = n - 2
+    elif x[hint] <= v < x[hint + 1]:
+        i = hint
+    else:
+        lo, hi = 0, n - 1
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if v < x[mid]:
+                hi = mid
+            else:
+                lo = mid
+        i = lo
+    s = v - x[i]
+    res = 0.0
+    z = 1.0
+    k = c.shape[0]
+    for kp in range(k):
+        res = res + c[k - kp - 1, i] * z
+        z *= s
+    return res, i
+
+
+@njit(cache=True)
+def _index_kernel(w, lo, hi, tol, x, c, out):
+    """n of every w, clipped to [lo, hi] when within tol; the index of the first w that is not
+    (or is not finite), else -1."""
+    i = 0
+    for j in range(w.size):
+        v = w[j]
+        if not (lo - tol <= v <= hi + tol):
+            return j
+        out[j], i = _ppoly_at(x, c, min(max(v, lo), hi), i)
+    return -1
+
+
+def refractive_index_into(w: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """:func:`refractive_index` of a 1-D float array, written into ``out`` by one Numba call.
+
+    The same PCHIP, range check and clipping, equal to :func:`refractive_index` to the last bit;
+    no temporaries (the forward model evaluates ~257 heights per likelihood evaluation).
+
+    Parameters
+    ----------
+    w : ndarray of float64, shape (n,)
+        Sucrose mass fraction, C-contiguous.
+    out : ndarray of float64, shape (n,)
+        Receives n(w).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``out``.
+
+    Raises
+    ------
+    InputError
+        As :func:`refractive_index`.
+    """
+    if _index_kernel(w, W_MIN, W_MAX, W_TOL, _N_X, _N_C, out) >= 0:
+        refractive_index(w)  # raises with the message of the general path
+    return out
 
 
 def refractive_index_derivative(w: ArrayLike) -> np.ndarray:

@@ -126,3 +126,173 @@ def test_free_form_spline_profile_reproduces_a_physical_profile(cfg):
     assert np.median(d) < 0.15 and d.max() < 0.5
     with pytest.raises(InputError, match=">= 0"):
         free({"spline_dn_0": -1e-3}, 0)
+
+
+# ------------------------------------------------------------------------------------------------
+# the fast evaluation against the general entry points it replaces
+def _composed(fm, theta, k):
+    """fm(theta, k) the long way: the general steps (trace_stratified, point_at, project), then
+    each piece's visible points densified."""
+    pieces, liquid = fm.beam_pieces(theta, k)
+    if not pieces:
+        return np.zeros((0, 2))
+    first = np.zeros(sum(map(len, pieces)), bool)
+    first[np.r_[0, np.cumsum([len(p) for p in pieces])[:-1]]] = True
+    px = fm.project(np.concatenate(pieces), liquid, theta, k, first)
+    parts = np.split(px, np.flatnonzero(first)[1:])
+    return np.concatenate([forward.densify(p[np.isfinite(p).all(1)], fm.densify) for p in parts])
+
+
+THETAS = [{}, {"D": 3.1e-10, "sigma0": 0.004}, {"h0": 0.025, "w_bottom": 0.5},
+          {"laser_dz": 0.002, "laser_tilt": 0.01, "camera_dx": 0.01, "camera_dz": -0.005},
+          {"D": 5e-10, "D_1": 7e-10, "h0_1": 0.028, "camera_dz_1": 0.001}]
+
+
+@pytest.mark.parametrize("variant", ["series", "distorted", "undistorted", "erf"])
+def test_fast_evaluation_equals_the_general_steps(cfg, variant):
+    import copy
+
+    c = copy.deepcopy(cfg)
+    c["fit"] = {"times": [43200.0, 86400.0]}
+    if variant != "series":
+        c["camera"]["dist"] = [-0.12, 0.05, 1e-3, -5e-4, 0.01, 0.02, -0.01, 0.003]
+    if variant == "undistorted":
+        c["fit"]["likelihood"] = {"coordinates": "undistorted"}
+    if variant == "erf":
+        c["medium"]["model"] = "erf"
+    fm = forward.build_forward_model(c)
+    for theta in THETAS:
+        for k in (0, 1):
+            got, ref = fm(theta, k), _composed(fm, theta, k)
+            # the same kernels on the same inputs: equal to the bit (no rounding slack needed)
+            assert got.shape == ref.shape and len(got) > 300
+            np.testing.assert_array_equal(got, ref)
+
+
+def test_fast_series_profile_equals_index_profile(cfg):
+    from pipeline import diffusion
+
+    med, H = cfg["medium"], cfg["tank"]["liquid_height"]
+    z = np.linspace(0.0, H, 257)
+    fast = diffusion.SeriesIndexProfile(z, H, med["w_top"])
+    # typical, nearly sharp (image sum), sharp (tau = 0), long times, a layer at the bottom
+    for D, s0, h0, wb, t in [(4.6e-10, 2e-3, 0.03, 0.6, 86400.0), (1e-13, 1e-5, 0.03, 0.6, 1.0),
+                             (0.0, 0.0, 0.03, 0.6, 0.0), (9e-10, 4e-3, 0.079, 0.85, 864000.0),
+                             (4.6e-10, 2e-3, 0.0, 0.0, 86400.0), (1e-10, 1e-4, 0.04, 0.3, 3600.0)]:
+        ref = diffusion.index_profile(z, dict(med, D=D, sigma0=s0, h0=h0, w_bottom=wb, time=t), H)
+        # the same terms summed in the same order (loops swapped, not reordered): the same bits
+        np.testing.assert_array_equal(fast(D, s0, h0, wb, t), ref)
+    for bad in ({"w_bottom": 0.9}, {"h0": 0.1}, {"D": -1e-10}, {"sigma0": float("nan")}, {"time": -1.0}):
+        p = {**dict(D=4.6e-10, sigma0=2e-3, h0=0.03, w_bottom=0.6, time=86400.0), **bad}
+        with pytest.raises(InputError) as general:
+            diffusion.index_profile(z, dict(med, **p), H)
+        with pytest.raises(InputError) as quick:
+            fast(**p)
+        assert str(quick.value) == str(general.value)
+
+
+def test_one_tau_cosine_sum_is_the_per_point_sum():
+    from pipeline import diffusion
+
+    H = 0.08
+    x = np.linspace(0.0, H, 257)
+    for tau in (2e-6, 4e-5, 1e-8):  # 19 to 1200 terms: the re-anchoring every 64 terms included
+        K = diffusion._cosine_terms_needed(H, tau, 0.6, 1e-12)
+        q, a = diffusion._cosine_modes(K, H, 0.03, 0.6)
+        swapped = np.empty(x.size)
+        diffusion._cosine_sum_points(x, np.full(x.size, tau), q, a, swapped)
+        one = np.empty(1)
+        for i in range(0, x.size, 16):  # one point per call: the original point-by-point loop
+            diffusion._cosine_sum_points(x[i:i + 1], np.array([tau]), q, a, one)
+            assert swapped[i] == one[0]
+
+
+def test_numba_refractive_index_is_the_scipy_pchip():
+    from pipeline import sucrose
+
+    rng = np.random.default_rng(3)
+    w = np.r_[rng.uniform(0.0, 0.85, 2000), sucrose.W_NODES, -1e-10, 0.85 + 1e-10, np.nextafter(0.05, 0)]
+    out = np.empty(w.size)
+    # scipy's interval rule and term order: the same bits
+    np.testing.assert_array_equal(sucrose.refractive_index_into(w, out), sucrose.refractive_index(w))
+    for bad in (0.86, -0.01, np.nan):
+        with pytest.raises(InputError, match="sucrose mass fraction"):
+            sucrose.refractive_index_into(np.array([0.3, bad]), np.empty(2))
+
+
+@pytest.mark.parametrize("ncoef", [0, 4, 5, 8, 12, 14])
+def test_numba_lens_model_is_cv2_projectPoints(ncoef):
+    import cv2
+
+    coef = [-0.12, 0.05, 1e-3, -5e-4, 0.01, 0.02, -0.01, 0.003, 1e-3, -2e-3, 5e-4, 1e-4, 0.01, -0.02]
+    dist = np.array(coef[:ncoef])
+    K = np.array([[1500.0, 0.0, 640.2], [0.0, 1490.0, 399.7], [0.0, 0.0, 1.0]])
+    q = np.random.default_rng(ncoef).uniform(-0.4, 0.4, (500, 2))
+    ref = cv2.projectPoints(np.c_[q, np.ones(len(q))], np.zeros(3), np.zeros(3), K,
+                            dist if ncoef else None)[0].reshape(-1, 2)
+    got = cammod.distort_normalised(q, K, dist)
+    # the same ~30 double operations on pixels of magnitude <= 2000: rounding alone is below
+    # 30 * 2000 * 2.2e-16 ~ 1e-11 px (measured: 0 without the tilt terms, 6e-14 px with them)
+    assert np.abs(got - ref).max() <= 1e-9
+    assert np.all(np.isnan(cammod.distort_normalised(np.array([[np.nan, 0.1]]), K, dist)))
+
+
+def test_bad_parameters_at_evaluation_time(cfg):
+    import pickle
+
+    fm = forward.build_forward_model(cfg)
+    with pytest.raises(InputError, match="medium.w_bottom: sucrose mass fraction must lie in"):
+        fm({"w_bottom": 0.9}, 0)
+    with pytest.raises(InputError, match="medium.h0: initial sugar-layer height"):
+        fm({"h0": 0.1}, 0)
+    with pytest.raises(InputError, match="medium.D: must be finite"):
+        fm({"D": float("nan")}, 0)
+    with pytest.raises(InputError, match="origin must be 3 finite"):
+        fm({"laser_dz": float("nan")}, 0)
+    # a laser above the liquid misses it: no centerline, which the likelihood scores as -inf
+    assert fm({"laser_dz": 0.2}, 0).shape == (0, 2)
+    # still picklable for the sampler's process pool, and the copy predicts the same
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(fm))({}, 0), fm({}, 0))
+
+
+def test_liquid_samples_are_uniform_on_each_liquid_piece(cfg):
+    from pipeline import stratified
+
+    fm = forward.build_forward_model(cfg)
+    path, _, _ = fm.laser_path({"D": 3e-10}, 0)
+    ev = path.events
+    # the pieces written out with the structured events: after each event the ray is in
+    # region_to (refraction) or still in region_from (reflection)
+    after = np.where(ev["kind"] == stratified.REFRACT, ev["region_to"], ev["region_from"])
+    ends = np.r_[ev["s"][1:], path.length]
+    inside = (after == sc.LIQUID) & (ends > ev["s"])
+    s, first = fm._samples(path._ev, path.s_start, path.length)
+    starts = np.flatnonzero(first)
+    assert len(starts) == inside.sum() >= 2
+    for piece, a, b in zip(np.split(s, starts[1:]), ev["s"][inside], ends[inside]):
+        assert piece[0] == a and piece[-1] == pytest.approx(b, abs=1e-15)
+        step = np.diff(piece)
+        assert step.max() <= fm.spacing and np.ptp(step) < 1e-15  # uniform within round-off
+        assert len(piece) == max(2, int(np.ceil((b - a) / fm.spacing)) + 1)
+
+
+def test_two_lanes_give_the_one_lane_iterates(cfg):
+    """The refracted projection solves two beam pieces side by side; each point must get the
+    iterates of the piece-after-piece solve, to the bit, failures (NaN) included."""
+    fm = forward.build_forward_model(cfg)
+    tw, ng = fm._glass
+    for theta in ({}, {"laser_tilt": -0.03, "h0": 0.02}):
+        pieces, liquid = fm.beam_pieces(theta, 0)
+        X = np.concatenate(pieces + [pieces[0][::3]])  # a third piece, shorter
+        X[len(pieces[0]) // 2, 2] = 5.0  # a point no camera ray reaches: Newton fails there
+        first = np.zeros(len(X), bool)
+        first[np.r_[0, np.cumsum([len(p) for p in pieces])]] = True
+        out = {}
+        for lanes in (1, 2):
+            q = np.empty((len(X), 2))
+            evals = forward._refracted_normalised(X, first, fm._R, fm._C, tw, ng, liquid.params, liquid.table,
+                                                  fm.RAY_STEPS, fm.NEWTON_TOL, q, lanes)
+            out[lanes] = (evals, q)
+        assert out[1][0] == out[2][0] > 2 * len(X)
+        np.testing.assert_array_equal(out[1][1], out[2][1])
+        assert np.isnan(out[2][1]).sum() == 2 and np.isfinite(out[2][1]).sum() == 2 * len(X) - 2
