@@ -832,10 +832,29 @@ def _leg_invert(kind, par, tab, pan, legrow, q, target):
     width = nxt - base
     frac = want / width if width > 0.0 else 0.5
     a, b = ua, ub                       # bracket in the panel variable
-    x = ua + frac * (ub - ua) if sg > 0 else ub - frac * (ub - ua)
     cell = int(pan[r, P_CELL])
     beta = math.sqrt(beta2)
     dsg = 1.0 if sg > 0 else -1.0       # d(partial)/dx = dsg * integrand
+    ga, na, ca = pan[r, P_GA], pan[r, P_NA], int(pan[r, P_CA])
+    # start from the inverse of the cubic Hermite interpolant of the cumulative integral across
+    # the panel (values and integrands at both ends): off by ~(w / L)^4 / 384 of the panel for
+    # a profile varying on a scale L, so one Newton step usually meets the test below
+    wv = ub - ua
+    if width > 0.0 and 0.0 < frac < 1.0:
+        xl = ua if sg > 0 else ub       # the panel's lower-z end
+        xh = ub if sg > 0 else ua
+        f0 = _integrand(kind, par, tab, za, sg, beta, xl, cell, ga, na, ca)[q] * wv / width
+        f1 = _integrand(kind, par, tab, za, sg, beta, xh, cell, ga, na, ca)[q] * wv / width
+        # h(v) = f0 (v^3 - 2v^2 + v) + (3v^2 - 2v^3) + f1 (v^3 - v^2), h(0) = 0, h(1) = 1
+        c3, c2, c1 = f0 + f1 - 2.0, 3.0 - 2.0 * f0 - f1, f0
+        v = frac
+        for _ in range(4):
+            hv = ((c3 * v + c2) * v + c1) * v - frac
+            dh = (3.0 * c3 * v + 2.0 * c2) * v + c1
+            vn = v - hv / dh if dh > 0.0 else v
+            v = min(max(vn, 0.0), 1.0)
+        frac = v
+    x = ua + frac * wv if sg > 0 else ub - frac * wv
     t = 0.0
     s = 0.0
     o = 0.0
@@ -847,14 +866,13 @@ def _leg_invert(kind, par, tab, pan, legrow, q, target):
             b = x
         else:
             a = x
-        ft, fs, fo = _integrand(kind, par, tab, za, sg, beta, x, cell, pan[r, P_GA],
-                                pan[r, P_NA], int(pan[r, P_CA]))
+        ft, fs, fo = _integrand(kind, par, tab, za, sg, beta, x, cell, ga, na, ca)
         f = ft if q == 0 else (fs if q == 1 else fo)
         xn = x - phi / (dsg * f) if f > 0.0 else 0.5 * (a + b)
-        # Newton converges quadratically: a step of 1e-12 panel widths leaves an error far
-        # below it (z error < 1e-12 * dz); a stricter test only chases rounding noise.  The
-        # integrals at the final point follow to first order (the neglected term is ~1e-24).
-        if abs(xn - x) <= 1e-12 * (ub - ua):
+        # Newton converges quadratically: after a step of 1e-8 panel widths the root is off by
+        # ~(w f'/f) 1e-16 of the panel, at rounding; the integrals at the final point follow
+        # to first order (the neglected term is as small).
+        if abs(xn - x) <= 1e-8 * wv:
             if a <= xn <= b:
                 dx = dsg * (xn - x)
                 t += ft * dx
