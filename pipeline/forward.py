@@ -100,214 +100,184 @@ def _ray_to_plane(q0, q1, R, C, tw, ng, par, tab, y_target, nsteps):
     return x, z
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _spline_n2(par, tab, z):
+    """n, dn/dz and d2n/dz2 of the STRATIFIED spline (the arithmetic of medium._spline_n for n, n')."""
+    k = md._spline_cell(par, z)
+    u = z - (par[0] + k * par[1])
+    c = 4 * k
+    c0, c1, c2, c3 = tab[c], tab[c + 1], tab[c + 2], tab[c + 3]
+    n = c0 + u * (c1 + u * (c2 + u * c3))
+    dn = c1 + u * (2.0 * c2 + 3.0 * u * c3)
+    return n, dn, 2.0 * c2 + 6.0 * u * c3
+
+
 @njit(cache=True, error_model="numpy")
-def _rays_to_plane(qa0, qa1, ya, qb0, qb1, yb, R, C, tw, ng, par, tab, nsteps):
-    """:func:`_ray_to_plane` of two rays, the same operations for each, stepped side by side: one
-    ray's RK4 is a chain of dependent spline look-ups (latency-bound), so a second, independent
-    chain runs in the gaps and two rays cost little more than one."""
-    xa, za, pza, ha, oka = _ray_start(qa0, qa1, ya, R, C, tw, ng, par, tab, nsteps)
-    xb, zb, pzb, hb, okb = _ray_start(qb0, qb1, yb, R, C, tw, ng, par, tab, nsteps)
-    if not oka:
-        za = 0.0  # a harmless stand-in: its result is replaced by NaN below
-    if not okb:
-        zb = 0.0
+def _ray_jacobian(q0, q1, R, C, tw, ng, par, tab, y_target, nsteps):
+    """:func:`_ray_to_plane` (the same operations: x, z are bitwise its result) and its Jacobian
+    d(x, z)/d(q0, q1), carried along by the chain rule (forward-mode differentiation of the same
+    steps, so exact for the discretised ray: tested against finite differences).
+
+    The tangents do not feed back into the ray's own chain of dependent spline look-ups, so the
+    processor runs them in its gaps: ~1.25 plain integrations for the value and the Jacobian,
+    where finite differences cost 3. Returns (x, z, dx/dq0, dx/dq1, dz/dq0, dz/dq1), NaN if the
+    ray cannot enter the liquid."""
+    ax = R[0, 0] * q0 + R[1, 0] * q1 + R[2, 0]
+    ay = R[0, 1] * q0 + R[1, 1] * q1 + R[2, 1]
+    az = R[0, 2] * q0 + R[1, 2] * q1 + R[2, 2]
+    nrm = math.sqrt(ax * ax + ay * ay + az * az)
+    dx, dy, dz = ax / nrm, ay / nrm, az / nrm
+    # tangents of the unit direction: (da - d (d . da)) / nrm, for da = R[0] (q0) and R[1] (q1)
+    pa = dx * R[0, 0] + dy * R[0, 1] + dz * R[0, 2]
+    pb = dx * R[1, 0] + dy * R[1, 1] + dz * R[1, 2]
+    dxa, dya, dza = (R[0, 0] - dx * pa) / nrm, (R[0, 1] - dy * pa) / nrm, (R[0, 2] - dz * pa) / nrm
+    dxb, dyb, dzb = (R[1, 0] - dx * pb) / nrm, (R[1, 1] - dy * pb) / nrm, (R[1, 2] - dz * pb) / nrm
+    t = (-tw - C[1]) / dy
+    ta, tb = -t * dya / dy, -t * dyb / dy
+    x, z = C[0] + t * dx, C[2] + t * dz
+    xa, za = ta * dx + t * dxa, ta * dz + t * dza
+    xb, zb = tb * dx + t * dxb, tb * dz + t * dzb
+    pyg = math.sqrt(ng * ng - dx * dx - dz * dz)
+    pga, pgb = -(dx * dxa + dz * dza) / pyg, -(dx * dxb + dz * dzb) / pyg
+    t = tw / pyg
+    ta, tb = -t * pga / pyg, -t * pgb / pyg
+    x, z = x + t * dx, z + t * dz
+    xa, za = xa + ta * dx + t * dxa, za + ta * dz + t * dza
+    xb, zb = xb + tb * dx + t * dxb, zb + tb * dz + t * dzb
+    n, dn, _ = _spline_n2(par, tab, z)
+    pyl2 = n * n - dx * dx - dz * dz
+    if pyl2 <= 0.0:
+        return np.nan, np.nan, np.nan, np.nan, np.nan, np.nan
+    pyl = math.sqrt(pyl2)
+    pla = (n * dn * za - dx * dxa - dz * dza) / pyl
+    plb = (n * dn * zb - dx * dxb - dz * dzb) / pyl
+    T = y_target / pyl
+    Ta, Tb = -T * pla / pyl, -T * plb / pyl
+    xf = x + dx * T
+    xfa, xfb = xa + dxa * T + dx * Ta, xb + dxb * T + dx * Tb
+    h = T / nsteps
+    ha, hb = Ta / nsteps, Tb / nsteps
+    pz = dz
+    pza, pzb = dza, dzb
     for _ in range(nsteps):
-        za, pza = _rk4_step(za, pza, ha, par, tab)
-        zb, pzb = _rk4_step(zb, pzb, hb, par, tab)
-    if not oka:
-        xa = za = np.nan
-    if not okb:
-        xb = zb = np.nan
-    return xa, za, xb, zb
+        # RK4 on (z, pz), f(z) = n n'; tangents by the chain rule, f'(z) = n'^2 + n n''
+        n1, d1, e1 = _spline_n2(par, tab, z)
+        k1z, k1p = pz, n1 * d1
+        g1 = d1 * d1 + n1 * e1
+        k1za, k1zb = pza, pzb
+        k1pa, k1pb = g1 * za, g1 * zb
+        s2 = z + 0.5 * h * k1z
+        s2a = za + 0.5 * (ha * k1z + h * k1za)
+        s2b = zb + 0.5 * (hb * k1z + h * k1zb)
+        n2, d2, e2 = _spline_n2(par, tab, s2)
+        k2z, k2p = pz + 0.5 * h * k1p, n2 * d2
+        g2 = d2 * d2 + n2 * e2
+        k2za = pza + 0.5 * (ha * k1p + h * k1pa)
+        k2zb = pzb + 0.5 * (hb * k1p + h * k1pb)
+        k2pa, k2pb = g2 * s2a, g2 * s2b
+        s3 = z + 0.5 * h * k2z
+        s3a = za + 0.5 * (ha * k2z + h * k2za)
+        s3b = zb + 0.5 * (hb * k2z + h * k2zb)
+        n3, d3, e3 = _spline_n2(par, tab, s3)
+        k3z, k3p = pz + 0.5 * h * k2p, n3 * d3
+        g3 = d3 * d3 + n3 * e3
+        k3za = pza + 0.5 * (ha * k2p + h * k2pa)
+        k3zb = pzb + 0.5 * (hb * k2p + h * k2pb)
+        k3pa, k3pb = g3 * s3a, g3 * s3b
+        s4 = z + h * k3z
+        s4a = za + ha * k3z + h * k3za
+        s4b = zb + hb * k3z + h * k3zb
+        n4, d4, e4 = _spline_n2(par, tab, s4)
+        k4z, k4p = pz + h * k3p, n4 * d4
+        g4 = d4 * d4 + n4 * e4
+        k4za = pza + ha * k3p + h * k3pa
+        k4zb = pzb + hb * k3p + h * k3pb
+        k4pa, k4pb = g4 * s4a, g4 * s4b
+        sz = k1z + 2 * k2z + 2 * k3z + k4z
+        sp = k1p + 2 * k2p + 2 * k3p + k4p
+        za = za + ha / 6.0 * sz + h / 6.0 * (k1za + 2 * k2za + 2 * k3za + k4za)
+        zb = zb + hb / 6.0 * sz + h / 6.0 * (k1zb + 2 * k2zb + 2 * k3zb + k4zb)
+        pza = pza + ha / 6.0 * sp + h / 6.0 * (k1pa + 2 * k2pa + 2 * k3pa + k4pa)
+        pzb = pzb + hb / 6.0 * sp + h / 6.0 * (k1pb + 2 * k2pb + 2 * k3pb + k4pb)
+        z += h / 6.0 * sz
+        pz += h / 6.0 * sp
+    return xf, z, xfa, xfb, za, zb
 
 
-# The Newton state of a lane of _project_kernel, one tuple kept in registers: the current iterate,
-# the Jacobian, the offsets of the piece's last three points, the last miss, residual and step;
-# then (as floats) the current point, the end of its piece, the iteration, the points converged
-# in this piece so far, whether the Jacobian is valid, the lane's next piece to look at.
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lane_begin(S, q_init):
-    """Start Newton's iteration at the lane's current point: the refraction offset (refracted
-    minus pinhole coordinates) extrapolated (quadratically) from the piece's three previous
-    points, none at a piece start (where the Jacobian is rebuilt too)."""
-    (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
-     pt, end, it, run, have_j, nxt) = S
-    if run >= 3:
-        g0, g1 = 3.0 * (o0 - p0) + u0, 3.0 * (o1 - p1) + u1
-    elif run == 2:
-        g0, g1 = 2.0 * o0 - p0, 2.0 * o1 - p1
-    elif run == 1:
-        g0, g1 = o0, o1
-    else:
-        g0 = g1 = 0.0
-        have_j = 0.0
-    i = int(pt)
-    q0, q1 = q_init[i, 0] + g0, q_init[i, 1] + g1
-    return (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, np.inf, 0.0, 0.0, 0.0, 0.0,
-            pt, end, 0.0, run, have_j, nxt)
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lane_finish(S, ok, lane, q_init, owner, pstart, pend, out):
-    """Store the lane's point (NaN if Newton failed), then start its next point, or its next
-    piece; the current point is -1 when the lane has none left."""
-    (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
-     pt, end, it, run, have_j, nxt) = S
-    i = int(pt)
-    out[i, 0] = q0 if ok else np.nan
-    out[i, 1] = q1 if ok else np.nan
-    if ok:
-        u0, u1 = p0, p1
-        p0, p1 = o0, o1
-        o0, o1 = q0 - q_init[i, 0], q1 - q_init[i, 1]
-        run += 1.0
-    else:
-        run = 0.0
-    i += 1
-    if i == int(end):
-        i = -1
-        for p in range(int(nxt), owner.size):
-            if owner[p] == lane:
-                i, end, nxt, run = pstart[p], float(pend[p]), p + 1.0, 0.0
-                break
-    S = (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
-         float(i), end, it, run, have_j, nxt)
-    return _lane_begin(S, q_init) if i >= 0 else S
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _lane_step(S, lane, x, z, X, R, C, tw, ng, par, tab, q_init, nsteps, tol, owner, pstart, pend, out):
-    """One Newton step of a lane from the ray it asked for, which met y = X[i, 1] at (x, z): the
-    Jacobian refreshed by Broyden's update (a finite-difference one at a piece start or when
-    convergence stalls), then the next iterate, or the point finished. Returns the new state and
-    the extra ray integrations (2 for a finite-difference Jacobian)."""
-    (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
-     pt, end, it, run, have_j, nxt) = S
-    i = int(pt)
-    extra = 0
-    ok = False
-    failed = not (np.isfinite(x) and np.isfinite(z))
-    if not failed:
-        n0, n1 = x - X[i, 0], z - X[i, 2]
-        if it > 0:  # Broyden: J += (dr - J d) d^T / (d . d)
-            dd = d0 * d0 + d1 * d1
-            e0 = (n0 - r0) - (J00 * d0 + J01 * d1)
-            e1 = (n1 - r1) - (J10 * d0 + J11 * d1)
-            J00 += e0 * d0 / dd
-            J01 += e0 * d1 / dd
-            J10 += e1 * d0 / dd
-            J11 += e1 * d1 / dd
-        r0, r1 = n0, n1
-        err = math.sqrt(r0 * r0 + r1 * r1)
-        ok = err < tol
-        if not ok:
-            if have_j == 0.0 or err > 0.25 * prev:
-                hq = 1e-7
-                xa, za, xb, zb = _rays_to_plane(q0 + hq, q1, X[i, 1], q0, q1 + hq, X[i, 1], R, C, tw, ng, par,
-                                                tab, nsteps)
-                extra = 2
-                J00, J10 = (xa - x) / hq, (za - z) / hq
-                J01, J11 = (xb - x) / hq, (zb - z) / hq
-                have_j = 1.0
-            det = J00 * J11 - J01 * J10
-            failed = det == 0.0
-            if not failed:
-                d0 = -(J11 * r0 - J01 * r1) / det
-                d1 = -(-J10 * r0 + J00 * r1) / det
-                q0 += d0
-                q1 += d1
-                prev = err
-                it += 1.0
-                failed = it == 30.0
-    S = (q0, q1, J00, J01, J10, J11, o0, o1, p0, p1, u0, u1, prev, r0, r1, d0, d1,
-         pt, end, it, run, have_j, nxt)
-    if ok or failed:
-        return _lane_finish(S, ok, lane, q_init, owner, pstart, pend, out), extra
-    return S, extra
+#: A Newton step with the exact Jacobian from a miss r leaves a miss of ~kappa r^2. Measured on
+#: the shipped scenes: kappa <= 40 /m; the kernel assumes 100 /m and raises it to any value it
+#: observes within an evaluation.
+_KAPPA0 = 100.0
 
 
 @njit(cache=True, error_model="numpy")
-def _project_kernel(X, first, R, C, tw, ng, par, tab, q_init, nsteps, tol, out, lanes=2):
+def _project_kernel(X, first, R, C, tw, ng, par, tab, q_init, nsteps, tol, out):
     """Normalised image coords whose refracted ray meets each point X (Newton's method).
 
     Points come in beam order, ``first[i]`` marks the start of a liquid piece. The refraction
     offset (refracted minus pinhole coordinates) changes smoothly along a piece, so each point
-    starts from the offset extrapolated (quadratically) from its three predecessors; the Jacobian
-    is kept from point to point and refreshed by Broyden's update after every step (a
-    finite-difference Jacobian only at a piece start or when convergence stalls): ~3 ray
-    integrations a point instead of ~5.
-
-    The pieces are independent, so with ``lanes=2`` two of them (the points split evenly) are
-    solved side by side, their rays integrated in pairs (:func:`_rays_to_plane`); every point
-    gets the same iterates, to the bit, as with ``lanes=1`` (one piece after another). Returns the
-    number of ray integrations."""
-    N = X.shape[0]
-    npieces = 0
-    for i in range(N):
-        if i == 0 or first[i]:
-            npieces += 1
-    pstart = np.empty(npieces, np.int64)
-    pend = np.empty(npieces, np.int64)
-    p = 0
-    for i in range(N):
-        if i == 0 or first[i]:
-            pstart[p] = i
-            if p > 0:
-                pend[p - 1] = i
-            p += 1
-    if npieces:
-        pend[npieces - 1] = N
-    # longest piece first to the less loaded lane (pieces keep their own order within a lane)
-    owner = np.zeros(npieces, np.int64)
-    load = np.zeros(2, np.int64)
-    order = np.argsort(-(pend - pstart), kind="mergesort")
-    for j in range(npieces):
-        pc = order[j]
-        lane = 0 if lanes == 1 or load[0] <= load[1] else 1
-        owner[pc] = lane
-        load[lane] += pend[pc] - pstart[pc]
-    idle = (0.0,) * 17 + (-1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    A = B = idle
-    for pc in range(npieces):
-        if owner[pc] == 0:
-            A = _lane_begin(idle[:17] + (float(pstart[pc]), float(pend[pc]), 0.0, 0.0, 0.0, pc + 1.0), q_init)
-            break
-    for pc in range(npieces):
-        if owner[pc] == 1:
-            B = _lane_begin(idle[:17] + (float(pstart[pc]), float(pend[pc]), 0.0, 0.0, 0.0, pc + 1.0), q_init)
-            break
+    starts from the offset extrapolated (cubically) from its four predecessors, ~1e-6 m from the
+    solution. Every ray integration brings its exact Jacobian (:func:`_ray_jacobian`); Newton's
+    step from a miss r then leaves ~kappa r^2, and once that is below ``tol`` the step is taken
+    without integrating again (kappa: ``_KAPPA0``, raised to any ratio miss / previous miss^2
+    seen). ~1.1 integrations a point; ``test_projection_meets_its_tolerance`` checks the
+    misses of the returned rays. Returns the number of ray integrations."""
+    o = np.zeros((4, 2))  # offsets of the piece's last four points, newest first
+    run = 0
     evals = 0
-    while True:
-        a, b = int(A[17]), int(B[17])
-        if a >= 0 and b >= 0:
-            xa, za, xb, zb = _rays_to_plane(A[0], A[1], X[a, 1], B[0], B[1], X[b, 1], R, C, tw, ng, par, tab,
-                                            nsteps)
-            evals += 2
-        elif a >= 0:
-            xa, za = _ray_to_plane(A[0], A[1], R, C, tw, ng, par, tab, X[a, 1], nsteps)
-            xb = zb = 0.0
-            evals += 1
-        elif b >= 0:
-            xb, zb = _ray_to_plane(B[0], B[1], R, C, tw, ng, par, tab, X[b, 1], nsteps)
-            xa = za = 0.0
-            evals += 1
+    kappa = _KAPPA0
+    for i in range(X.shape[0]):
+        if first[i]:
+            run = 0
+        if run >= 4:
+            g0 = 4.0 * o[0, 0] - 6.0 * o[1, 0] + 4.0 * o[2, 0] - o[3, 0]
+            g1 = 4.0 * o[0, 1] - 6.0 * o[1, 1] + 4.0 * o[2, 1] - o[3, 1]
+        elif run == 3:
+            g0, g1 = 3.0 * (o[0, 0] - o[1, 0]) + o[2, 0], 3.0 * (o[0, 1] - o[1, 1]) + o[2, 1]
+        elif run == 2:
+            g0, g1 = 2.0 * o[0, 0] - o[1, 0], 2.0 * o[0, 1] - o[1, 1]
+        elif run == 1:
+            g0, g1 = o[0, 0], o[0, 1]
         else:
-            break
-        if a >= 0:
-            A, e = _lane_step(A, 0, xa, za, X, R, C, tw, ng, par, tab, q_init, nsteps, tol, owner, pstart,
-                              pend, out)
-            evals += e
-        if b >= 0:
-            B, e = _lane_step(B, 1, xb, zb, X, R, C, tw, ng, par, tab, q_init, nsteps, tol, owner, pstart,
-                              pend, out)
-            evals += e
+            g0 = g1 = 0.0
+        q0, q1 = q_init[i, 0] + g0, q_init[i, 1] + g1
+        ok = False
+        prev = np.inf
+        for _ in range(30):
+            x, z, j00, j01, j10, j11 = _ray_jacobian(q0, q1, R, C, tw, ng, par, tab, X[i, 1], nsteps)
+            evals += 1
+            if not (np.isfinite(x) and np.isfinite(z)):
+                break
+            r0, r1 = x - X[i, 0], z - X[i, 2]
+            err = math.sqrt(r0 * r0 + r1 * r1)
+            if prev < np.inf and prev * prev * kappa < err and prev < 1e-4:
+                kappa = err / (prev * prev)  # a step left more than assumed: assume more from now on
+            if err < tol:
+                ok = True
+                break
+            det = j00 * j11 - j01 * j10
+            if det == 0.0:
+                break
+            q0 -= (j11 * r0 - j01 * r1) / det
+            q1 -= (-j10 * r0 + j00 * r1) / det
+            if kappa * err * err < tol:
+                ok = True
+                break
+            prev = err
+        out[i, 0] = q0 if ok else np.nan
+        out[i, 1] = q1 if ok else np.nan
+        if ok:
+            for k in range(3, 0, -1):
+                o[k, 0], o[k, 1] = o[k - 1, 0], o[k - 1, 1]
+            o[0, 0], o[0, 1] = q0 - q_init[i, 0], q1 - q_init[i, 1]
+            run += 1
+        else:
+            run = 0
     return evals
 
 
 @njit(cache=True, error_model="numpy")
-def _refracted_normalised(X, first, R, C, tw, ng, par, tab, nsteps, tol, out, lanes=2):
+def _refracted_normalised(X, first, R, C, tw, ng, par, tab, nsteps, tol, out):
     """Normalised image coordinates of the camera rays that meet the points X through the glass
     and the graded liquid (:func:`_project_kernel`, started from the pinhole projection); NaN
     where none was found."""
@@ -317,7 +287,7 @@ def _refracted_normalised(X, first, R, C, tw, ng, par, tab, nsteps, tol, out, la
         pz = d0 * R[2, 0] + d1 * R[2, 1] + d2 * R[2, 2]
         q[i, 0] = (d0 * R[0, 0] + d1 * R[0, 1] + d2 * R[0, 2]) / pz
         q[i, 1] = (d0 * R[1, 0] + d1 * R[1, 1] + d2 * R[1, 2]) / pz
-    return _project_kernel(X, first, R, C, tw, ng, par, tab, q, nsteps, tol, out, lanes)
+    return _project_kernel(X, first, R, C, tw, ng, par, tab, q, nsteps, tol, out)
 
 
 @njit(cache=True)

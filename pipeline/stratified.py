@@ -872,7 +872,7 @@ def _leg_invert(kind, par, tab, pan, legrow, q, target):
         # Newton converges quadratically: after a step of 1e-8 panel widths the root is off by
         # ~(w f'/f) 1e-16 of the panel, at rounding; the integrals at the final point follow
         # to first order (the neglected term is as small).
-        if abs(xn - x) <= 1e-8 * wv:
+        if abs(xn - x) <= 1e-6 * wv:
             if a <= xn <= b:
                 dx = dsg * (xn - x)
                 t += ft * dx

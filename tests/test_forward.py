@@ -1,5 +1,7 @@
 """The fit's forward model against the renderer's independent ground truth."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -276,23 +278,53 @@ def test_liquid_samples_are_uniform_on_each_liquid_piece(cfg):
         assert len(piece) == max(2, int(np.ceil((b - a) / fm.spacing)) + 1)
 
 
-def test_two_lanes_give_the_one_lane_iterates(cfg):
-    """The refracted projection solves two beam pieces side by side; each point must get the
-    iterates of the piece-after-piece solve, to the bit, failures (NaN) included."""
+def test_ray_jacobian_is_the_derivative_of_the_ray(cfg):
+    """_ray_jacobian returns _ray_to_plane's x, z to the bit and their derivatives in (q0, q1):
+    against central differences (step 1e-6: truncation ~1e-12 relative, rounding ~1e-10), to
+    1e-7 relative, on rays through the graded layer and through the steep profile's edge."""
     fm = forward.build_forward_model(cfg)
     tw, ng = fm._glass
-    for theta in ({}, {"laser_tilt": -0.03, "h0": 0.02}):
-        pieces, liquid = fm.beam_pieces(theta, 0)
-        X = np.concatenate(pieces + [pieces[0][::3]])  # a third piece, shorter
-        X[len(pieces[0]) // 2, 2] = 5.0  # a point no camera ray reaches: Newton fails there
+    for theta in ({}, {"D": 2e-10, "sigma0": 1e-3}):
+        X, liquid = fm.beam_points(theta, 0)
+        par, tab = liquid.params, liquid.table
+        q = np.empty((len(X), 2))
         first = np.zeros(len(X), bool)
-        first[np.r_[0, np.cumsum([len(p) for p in pieces])]] = True
-        out = {}
-        for lanes in (1, 2):
-            q = np.empty((len(X), 2))
-            evals = forward._refracted_normalised(X, first, fm._R, fm._C, tw, ng, liquid.params, liquid.table,
-                                                  fm.RAY_STEPS, fm.NEWTON_TOL, q, lanes)
-            out[lanes] = (evals, q)
-        assert out[1][0] == out[2][0] > 2 * len(X)
-        np.testing.assert_array_equal(out[1][1], out[2][1])
-        assert np.isnan(out[2][1]).sum() == 2 and np.isfinite(out[2][1]).sum() == 2 * len(X) - 2
+        first[0] = True
+        forward._refracted_normalised(X, first, fm._R, fm._C, tw, ng, par, tab, fm.RAY_STEPS, 1e-12, q)
+        for i in range(0, len(X), 7):
+            q0, q1, y = q[i, 0], q[i, 1], X[i, 1]
+
+            def ray(a, b):
+                return np.array(forward._ray_to_plane(a, b, fm._R, fm._C, tw, ng, par, tab, y, fm.RAY_STEPS))
+
+            x, z, j00, j01, j10, j11 = forward._ray_jacobian(q0, q1, fm._R, fm._C, tw, ng, par, tab, y,
+                                                             fm.RAY_STEPS)
+            assert (x, z) == tuple(ray(q0, q1))
+            h = 1e-6
+            J = np.column_stack([(ray(q0 + h, q1) - ray(q0 - h, q1)) / (2 * h),
+                                 (ray(q0, q1 + h) - ray(q0, q1 - h)) / (2 * h)])
+            np.testing.assert_allclose([[j00, j01], [j10, j11]], J, rtol=0, atol=1e-7 * np.abs(J).max())
+
+
+def test_projection_meets_its_tolerance(cfg):
+    """Newton's last step is taken without a check once kappa r^2 is below the tolerance: the
+    rays through the returned coordinates must still meet their points within NEWTON_TOL, on
+    the default scene and on parameters that bend the beam more."""
+    fm = forward.build_forward_model(cfg)
+    tw, ng = fm._glass
+    for theta in ({}, {"D": 2e-10, "sigma0": 1e-3}, {"laser_tilt": -0.03, "h0": 0.02}, {"camera_dz": 0.01}):
+        pieces, liquid = fm.beam_pieces(theta, 0)
+        X = np.concatenate(pieces)
+        first = np.zeros(len(X), bool)
+        first[np.r_[0, np.cumsum([len(p) for p in pieces])[:-1]]] = True
+        C = fm._C.copy()
+        C[2] += theta.get("camera_dz", 0.0)
+        q = np.empty((len(X), 2))
+        evals = forward._refracted_normalised(X, first, fm._R, C, tw, ng, liquid.params, liquid.table,
+                                              fm.RAY_STEPS, fm.NEWTON_TOL, q)
+        assert np.isfinite(q).all()
+        assert evals < 2 * len(X)  # the point of the exact Jacobian: ~1 integration a point
+        for i in range(len(X)):
+            x, z = forward._ray_to_plane(q[i, 0], q[i, 1], fm._R, C, tw, ng, liquid.params, liquid.table,
+                                         X[i, 1], fm.RAY_STEPS)
+            assert math.hypot(x - X[i, 0], z - X[i, 2]) < fm.NEWTON_TOL
