@@ -112,6 +112,19 @@ def _spline_n2(par, tab, z):
     return n, dn, 2.0 * c2 + 6.0 * u * c3
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _tl_stage(z, za, zb, pz, pza, pzb, c, h, ha, hb, k, par, tab):
+    """The next RK4 stage (z + c h k_z, pz + c h k_p) of :func:`_ray_jacobian` and its tangents,
+    from the previous stage k = (k_z, k_p, dk_z/dq0, dk_z/dq1, dk_p/dq0, dk_p/dq1)."""
+    kz, kp, kza, kzb, kpa, kpb = k
+    s = z + c * h * kz
+    sa = za + c * (ha * kz + h * kza)
+    sb = zb + c * (hb * kz + h * kzb)
+    n, d, e = _spline_n2(par, tab, s)
+    g = d * d + n * e
+    return (pz + c * h * kp, n * d, pza + c * (ha * kp + h * kpa), pzb + c * (hb * kp + h * kpb), g * sa, g * sb)
+
+
 @njit(cache=True, error_model="numpy")
 def _ray_jacobian(q0, q1, R, C, tw, ng, par, tab, y_target, nsteps):
     """:func:`_ray_to_plane` (the same operations: x, z are bitwise its result) and its Jacobian
@@ -162,43 +175,17 @@ def _ray_jacobian(q0, q1, R, C, tw, ng, par, tab, y_target, nsteps):
     for _ in range(nsteps):
         # RK4 on (z, pz), f(z) = n n'; tangents by the chain rule, f'(z) = n'^2 + n n''
         n1, d1, e1 = _spline_n2(par, tab, z)
-        k1z, k1p = pz, n1 * d1
         g1 = d1 * d1 + n1 * e1
-        k1za, k1zb = pza, pzb
-        k1pa, k1pb = g1 * za, g1 * zb
-        s2 = z + 0.5 * h * k1z
-        s2a = za + 0.5 * (ha * k1z + h * k1za)
-        s2b = zb + 0.5 * (hb * k1z + h * k1zb)
-        n2, d2, e2 = _spline_n2(par, tab, s2)
-        k2z, k2p = pz + 0.5 * h * k1p, n2 * d2
-        g2 = d2 * d2 + n2 * e2
-        k2za = pza + 0.5 * (ha * k1p + h * k1pa)
-        k2zb = pzb + 0.5 * (hb * k1p + h * k1pb)
-        k2pa, k2pb = g2 * s2a, g2 * s2b
-        s3 = z + 0.5 * h * k2z
-        s3a = za + 0.5 * (ha * k2z + h * k2za)
-        s3b = zb + 0.5 * (hb * k2z + h * k2zb)
-        n3, d3, e3 = _spline_n2(par, tab, s3)
-        k3z, k3p = pz + 0.5 * h * k2p, n3 * d3
-        g3 = d3 * d3 + n3 * e3
-        k3za = pza + 0.5 * (ha * k2p + h * k2pa)
-        k3zb = pzb + 0.5 * (hb * k2p + h * k2pb)
-        k3pa, k3pb = g3 * s3a, g3 * s3b
-        s4 = z + h * k3z
-        s4a = za + ha * k3z + h * k3za
-        s4b = zb + hb * k3z + h * k3zb
-        n4, d4, e4 = _spline_n2(par, tab, s4)
-        k4z, k4p = pz + h * k3p, n4 * d4
-        g4 = d4 * d4 + n4 * e4
-        k4za = pza + ha * k3p + h * k3pa
-        k4zb = pzb + hb * k3p + h * k3pb
-        k4pa, k4pb = g4 * s4a, g4 * s4b
-        sz = k1z + 2 * k2z + 2 * k3z + k4z
-        sp = k1p + 2 * k2p + 2 * k3p + k4p
-        za = za + ha / 6.0 * sz + h / 6.0 * (k1za + 2 * k2za + 2 * k3za + k4za)
-        zb = zb + hb / 6.0 * sz + h / 6.0 * (k1zb + 2 * k2zb + 2 * k3zb + k4zb)
-        pza = pza + ha / 6.0 * sp + h / 6.0 * (k1pa + 2 * k2pa + 2 * k3pa + k4pa)
-        pzb = pzb + hb / 6.0 * sp + h / 6.0 * (k1pb + 2 * k2pb + 2 * k3pb + k4pb)
+        k1 = (pz, n1 * d1, pza, pzb, g1 * za, g1 * zb)
+        k2 = _tl_stage(z, za, zb, pz, pza, pzb, 0.5, h, ha, hb, k1, par, tab)
+        k3 = _tl_stage(z, za, zb, pz, pza, pzb, 0.5, h, ha, hb, k2, par, tab)
+        k4 = _tl_stage(z, za, zb, pz, pza, pzb, 1.0, h, ha, hb, k3, par, tab)
+        sz = k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]
+        sp = k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]
+        za = za + ha / 6.0 * sz + h / 6.0 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        zb = zb + hb / 6.0 * sz + h / 6.0 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        pza = pza + ha / 6.0 * sp + h / 6.0 * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
+        pzb = pzb + hb / 6.0 * sp + h / 6.0 * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
         z += h / 6.0 * sz
         pz += h / 6.0 * sp
     return xf, z, xfa, xfb, za, zb
