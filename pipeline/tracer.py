@@ -80,7 +80,13 @@ NY = 9  # state: x, y, z, px, py, pz, s, opl, t (the Sharma parameter, for exact
 # step on the sucrose spline).
 @njit(cache=True, inline="always", error_model="numpy")
 def _rhs(kind, par, tab, y):
-    n2, gx, gy, gz = md.n2_half_grad(kind, par, tab, y[0], y[1], y[2])
+    if kind == md.STRATIFIED:
+        # the sucrose tank's medium, inlined: n2_half_grad's general evaluator (3D branches) is
+        # not inlined and costs ~25 ns a call; same formulas as its STRATIFIED branch, same bits
+        n, dn = md._spline_n(par, tab, y[2])
+        n2, gx, gy, gz = n * n, 0.0, 0.0, n * dn
+    else:
+        n2, gx, gy, gz = md.n2_half_grad(kind, par, tab, y[0], y[1], y[2])
     # ds/dt = |p|; dOPL/dt = n |p| = n^2 on the exact solution (|p| = n), which saves a sqrt
     return (y[3], y[4], y[5], gx, gy, gz, math.sqrt(y[3] * y[3] + y[4] * y[4] + y[5] * y[5]), n2, 1.0)
 
