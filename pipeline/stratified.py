@@ -341,10 +341,10 @@ _BLOCK = 64
 
 
 @njit(cache=True, error_model="numpy")
-def _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, xs, ws, W, out):
+def _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, xs, ws, W):
     """Gauss rule (nodes ``xs``, weights ``ws`` on [-1, 1]) over the spline cells of a half leg
     beyond the anchor's cell: row j spans [U[j], U[j + 1]] in u (the knots, then um).  Sums
-    rows j0..j1-1 (at most ``W.shape[1]``) into out[j] = (T, S, O).
+    rows j0..j1-1 (at most ``W.shape[1]``) into W[8:11, j - j0] = (T, S, O).
 
     The same integrand as :func:`_integrand` off the anchor's cell.  The node loop is outside
     and the loop over cells inside, on per-cell arrays gathered into the scratch ``W`` first:
@@ -389,10 +389,6 @@ def _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, xs, ws, W, out):
             T[q] += f
             S[q] += f * n
             O[q] += f * (n * n)
-    for q in range(m):
-        out[j0 + q, 0] = T[q]
-        out[j0 + q, 1] = S[q]
-        out[j0 + q, 2] = O[q]
 
 
 @njit(cache=True)
@@ -420,13 +416,12 @@ def _cell_rows(par, tab, za, sg, beta2, um, kfirst, M, nodes, ga, na, ca, want_e
         U[j] = math.sqrt(sg * (par[0] + (kfirst + isg * j) * par[1] - za))
     U[M] = um
     W = np.empty((11, min(M, _BLOCK)))
-    out = np.empty((M, 3))
     xs, ws = _GLX[nodes, :nodes], _GLW[nodes, :nodes]
     m1 = nodes - 1
     done = M
     for j0 in range(0, M, _BLOCK):
         j1 = min(j0 + _BLOCK, M)
-        _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, xs, ws, W, out)
+        _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, xs, ws, W)
         for j in range(j0, j1):
             ua = U[j]
             ub = U[j + 1]
@@ -435,19 +430,19 @@ def _cell_rows(par, tab, za, sg, beta2, um, kfirst, M, nodes, ga, na, ca, want_e
                 k -= 1
             q = i + j if top < 0 else top - j
             pan[q, P_UA], pan[q, P_UB], pan[q, P_ZA], pan[q, P_SG], pan[q, P_NN] = ua, ub, za, sg, nodes
-            pan[q, P_T], pan[q, P_S], pan[q, P_O] = out[j, 0], out[j, 1], out[j, 2]
+            pan[q, P_T], pan[q, P_S], pan[q, P_O] = W[8, j - j0], W[9, j - j0], W[10, j - j0]
             pan[q, P_ZL] = za + ua * ua if sg > 0 else za - ub * ub
             pan[q, P_CELL] = min(max(k, 0), nseg - 1)
             pan[q, P_GA], pan[q, P_NA], pan[q, P_CA] = ga, na, ca
-            budget[0] -= out[j, 0]
-            budget[1] -= out[j, 1]
+            budget[0] -= W[8, j - j0]
+            budget[1] -= W[9, j - j0]
         if want_err:
-            _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, _GLX[m1, :m1], _GLW[m1, :m1], W, out)
+            _cell_rules(par, tab, za, sg, beta, kfirst, j0, j1, U, _GLX[m1, :m1], _GLW[m1, :m1], W)
             for j in range(j0, j1):
                 q = i + j if top < 0 else top - j
-                err[0] += abs(pan[q, P_T] - out[j, 0])
-                err[1] += abs(pan[q, P_S] - out[j, 1])
-                err[2] += abs(pan[q, P_O] - out[j, 2])
+                err[0] += abs(pan[q, P_T] - W[8, j - j0])
+                err[1] += abs(pan[q, P_S] - W[9, j - j0])
+                err[2] += abs(pan[q, P_O] - W[10, j - j0])
         if j1 < M and (budget[0] < 0.0 or budget[1] < 0.0):
             done = j1
             break
