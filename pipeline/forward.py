@@ -540,12 +540,11 @@ class ForwardModel:
         nk = n_top + np.r_[np.cumsum(steps[::-1])[::-1], 0.0]
         return PchipInterpolator(zk, nk)(self.z)
 
-    def _laser_ray(self, theta: Mapping[str, float], k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Origin and unit direction of the laser of photo k."""
+    def _laser_ray(self, dz: float, tilt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Origin and unit direction of the laser, raised by ``dz`` and tilted by ``tilt``."""
         o0, d = self._laser
         o = o0.copy()
-        o[2] += self._value(theta, "laser_dz", k, 0.0)
-        tilt = self._value(theta, "laser_tilt", k, 0.0)
+        o[2] += dz
         if tilt:
             h = math.hypot(d[0], d[1])
             el = math.atan2(d[2], h) + tilt
@@ -558,7 +557,7 @@ class ForwardModel:
         liquid = md.stratified(z, n, clamped=self._clamped)
         base = self._scene  # the tank's boxes do not change with theta: only the liquid does
         scene = sc.Scene(base.boxes, base.box_medium, [liquid] + base.media[1:], base.names)
-        o, d = self._laser_ray(theta, k)
+        o, d = self._laser_ray(self._value(theta, "laser_dz", k, 0.0), self._value(theta, "laser_tilt", k, 0.0))
         opts = self._trace_opts
         path = stratified.trace_stratified(scene, o, d, frac_s=opts["frac_s"], max_length=opts["max_length"],
                                            error_estimate=False)
@@ -584,10 +583,10 @@ class ForwardModel:
         pieces, liquid = self.beam_pieces(theta, k)
         return (np.concatenate(pieces) if pieces else np.zeros((0, 3))), liquid
 
-    def _camera_center(self, theta: Mapping[str, float], k: int) -> np.ndarray:
+    def _camera_center(self, dx: float, dz: float) -> np.ndarray:
         C = self._C.copy()
-        C[0] += self._value(theta, "camera_dx", k, 0.0)
-        C[2] += self._value(theta, "camera_dz", k, 0.0)
+        C[0] += dx
+        C[2] += dz
         return C
 
     def _pixels(self, X: np.ndarray, first: np.ndarray, params: np.ndarray, table: np.ndarray,
@@ -614,7 +613,8 @@ class ForwardModel:
             first = np.zeros(len(X), np.bool_)
             first[:1] = True
         return self._pixels(X, np.ascontiguousarray(first, np.bool_), liquid.params, liquid.table,
-                            self._camera_center(theta, k))
+                            self._camera_center(self._value(theta, "camera_dx", k, 0.0),
+                                                self._value(theta, "camera_dz", k, 0.0)))
 
     def _liquid_table(self, theta: Mapping[str, float], k: int, values: tuple) -> np.ndarray:
         """The packed scene's spline table with photo k's liquid in front."""
@@ -637,13 +637,9 @@ class ForwardModel:
         values = self._values(theta, k)
         tab = self._liquid_table(theta, k, values)
         boxes, box_medium, kind, par, _, off = self._packed
-        o0, d = self._laser
-        o = o0.copy()
-        o[2] += values[4]
-        if values[5]:
-            o, d = self._laser_ray(theta, k)
-            if not math.isfinite(float(d @ d)):
-                raise InputError("trace_stratified: direction must be 3 finite numbers, not all zero.")
+        o, d = self._laser_ray(values[4], values[5])
+        if not math.isfinite(float(d @ d)):
+            raise InputError("trace_stratified: direction must be 3 finite numbers, not all zero.")
         if not math.isfinite(o[2]):
             raise InputError("trace_stratified: origin must be 3 finite coordinates.")
         r0 = stratified._region_of(boxes, o)
@@ -658,9 +654,7 @@ class ForwardModel:
             return np.zeros((0, 2))
         X = np.empty((n, 3))
         stratified._eval_kernel(pie, leg, pan, kind, par, tab, off, s, X, np.empty((n, 3)), np.empty(n))
-        C = self._C.copy()
-        C[0] += values[6]
-        C[2] += values[7]
+        C = self._camera_center(values[6], values[7])
         return _visible_densified(self._pixels(X, first, par[0], tab, C), first, self.densify)
 
 
