@@ -1917,7 +1917,8 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
             own = np.where(mm > 0, vr[:, 0] / mm, np.nan)
         local = np.where(glow_pt & np.isfinite(own), np.maximum(local, own), local)
     var = sandwich_variance(*args, params, stats, rho, vcoef, local, max_pix)
-    sigma_perp = np.sqrt(np.where(np.isfinite(var), var, np.nan))
+    # a non-finite or negative sandwich variance is a failed fit (flagged below), not a warning
+    sigma_perp = np.sqrt(np.where(np.isfinite(var) & (var >= 0), var, np.nan))
     floor = _scatter_floor(new, sigma_perp, (fl & FLAG_INVALID) == 0, nrm, piece, step)
     sigma_perp = np.sqrt(sigma_perp ** 2 + floor ** 2)
     fl[~np.isfinite(sigma_perp) & ((fl & FLAG_INVALID) == 0)] |= FLAG_FIT_FAILED
