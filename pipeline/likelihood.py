@@ -17,7 +17,8 @@ separated along the curve by far more than the window, so a point at a crossing 
 branch; because the window follows the previous match instead of a global map ``s -> S``, the
 arc-length inflation of a noisy observed polyline (a few % per pixel of jitter) and gaps in the
 observation do not accumulate into a drift. ``factor > 1`` allows for gaps whose chord is shorter
-than the arc they skip.
+than the arc they skip. Past the ends of the predicted polyline the end segments continue as
+straight lines, so that a residual stays continuous as the predicted end moves.
 
 Noise models
 ------------
@@ -168,9 +169,12 @@ def track_residuals(points, s_obs, sigma_xy, poly, back, factor, fwd, first_wind
             if ln <= 0.0:
                 continue
             t = ((px - ax) * dx + (py - ay) * dy) / (ln * ln)
-            # clamp to the segment and to the window
-            tlo = max(0.0, (lo - S[j]) / ln)
-            thi = min(1.0, (hi - S[j]) / ln)
+            # clamp to the segment and to the window; past the polyline's ends (when the window
+            # reaches them) the end segments go on as straight lines: a point beyond an end is
+            # measured across the extended line, because the distance to the end vertex flips sign
+            # as the end sweeps past the point's normal, a jump of twice the overshoot
+            tlo = -np.inf if (j == 0 and lo <= 0.0) else max(0.0, (lo - S[j]) / ln)
+            thi = np.inf if (j == m - 2 and hi >= S[m - 1]) else min(1.0, (hi - S[j]) / ln)
             if thi < tlo:
                 continue
             if t < tlo:

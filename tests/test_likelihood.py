@@ -15,11 +15,15 @@ from pipeline.toy_curves import ToyBounce, simulate_observation
 
 
 def brute_force_distance(points: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance of every point to every segment (vectorised NumPy); returns (min distance, its sign)."""
+    """Distance of every point to every segment (vectorised NumPy), the first and last segments
+    extended to straight lines beyond the polyline's ends; returns (min distance, its sign)."""
     a = poly[:-1][None, :, :]
     d = np.diff(poly, axis=0)[None, :, :]
     p = points[:, None, :]
-    t = np.clip(np.sum((p - a) * d, axis=2) / np.sum(d * d, axis=2), 0.0, 1.0)
+    lo = np.zeros(len(poly) - 1)
+    hi = np.ones(len(poly) - 1)
+    lo[0], hi[-1] = -np.inf, np.inf
+    t = np.clip(np.sum((p - a) * d, axis=2) / np.sum(d * d, axis=2), lo, hi)
     q = a + t[..., None] * d - p
     dist = np.hypot(q[..., 0], q[..., 1])
     j = np.argmin(dist, axis=1)
@@ -43,6 +47,25 @@ def test_distance_matches_brute_force_with_open_window():
     far = dist > 1e-6  # the sign is meaningless for points on the curve
     assert np.all(np.sign(r[far]) == sign[far])
     np.testing.assert_allclose(sg, 0.5, rtol=1e-12)  # isotropic error projects to itself
+
+
+def test_points_beyond_the_ends_are_measured_across_the_extended_end_segments():
+    # a point 1 px past the end of a horizontal polyline and 0.01 px above its line: its residual is
+    # +0.01 px (not the 1.00005 px to the end vertex), and it stays continuous, sign included, as
+    # the end sweeps past the point's normal; the same before the start
+    pts = np.array([[-1.0, -0.02], [5.0, 0.3], [11.0, 0.01]])
+    s = np.array([0.0, 6.0, 12.0])
+    sig = np.full((3, 2), 0.5)
+    for end in (9.0, 10.9999, 11.0001, 13.0):
+        poly = np.array([[0.0, 0.0], [5.0, 0.0], [end, 0.0]])
+        r, _, pos = track_residuals(pts, s, sig, poly, 20.0, 1.5, 20.0, 0.25 * end)
+        np.testing.assert_allclose(r, [-0.02, 0.3, 0.01], atol=1e-12)
+        np.testing.assert_allclose(pos, [-1.0, 5.0, 11.0], atol=1e-12)
+    # a window that stops short of the end still clamps to the window
+    poly = np.array([[0.0, 0.0], [5.0, 0.0], [40.0, 0.0]])
+    far = np.array([[-1.0, -0.02], [5.0, 0.3], [14.0, 0.01]])
+    r, _, pos = track_residuals(far, s, sig, poly, 0.5, 1.0, 0.5, 10.0)
+    assert pos[2] == pytest.approx(5.0 + 6.0 + 0.5) and r[2] == pytest.approx(math.hypot(2.5, 0.01))
 
 
 def test_projected_standard_error_uses_the_normal():
