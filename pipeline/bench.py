@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import os
 import platform
 import time
@@ -237,10 +238,17 @@ def command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _sbc_one(args) -> tuple[float, float, float, float, int]:
-    """One simulation-based-calibration draw with the physical forward model: (true ln D,
-    MAP ln D, Laplace sd of ln D, seconds, evaluations)."""
-    seed, config_path, sigma_px = args
+def _sbc_one(args) -> tuple[float, float, float, float, int, float, float]:
+    """One simulation-based-calibration draw with the physical forward model: (true ln D, MAP ln D,
+    Laplace sd of ln D, seconds, evaluations, log error of the estimated correlation length and of
+    the estimated error scale; NaN when not estimated).
+
+    ``args`` is ``(seed, config path, sigma_px, plugin)``. Without ``plugin``: independent noise of
+    ``sigma_px``, reported exactly, independent-points likelihood. With it, the noise handling of ``rrte fit``'s defaults is tested instead: the
+    noise is an Ornstein-Uhlenbeck process along the beam with a correlation length drawn
+    log-uniform in 2-20 px, its standard errors are reported wrong by a factor ``k`` drawn
+    log-uniform in 1/2-2, and :func:`pipeline.fit.fit_with_correlation` estimates both."""
+    seed, config_path, sigma_px, plugin = args
     from . import fit as fitmod, forward
     from .likelihood import CenterlineData, Likelihood, LogPosterior
     from .priors import ParameterSet
@@ -252,17 +260,54 @@ def _sbc_one(args) -> tuple[float, float, float, float, int]:
     x_true = params.sample_prior(1, rng)[0]
     truth = params.to_dict(x_true)
     curve = fm(truth, 0)
-    obs = curve + rng.normal(0.0, sigma_px, curve.shape)
+    if plugin:
+        lam = math.exp(rng.uniform(math.log(2.0), math.log(20.0)))
+        k = math.exp(rng.uniform(-math.log(2.0), math.log(2.0)))
+        s_true = np.r_[0.0, np.cumsum(np.hypot(*np.diff(curve, axis=0).T))]
+        obs = curve + k * sigma_px * np.column_stack([_ou_noise(s_true, lam, rng), _ou_noise(s_true, lam, rng)])
+        like_kw = {"correlation": "ar1", "corr_length_px": None, "sigma_scale": None}
+    else:
+        obs = curve + rng.normal(0.0, sigma_px, curve.shape)
+        like_kw = {"correlation": "none"}
     s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(obs, axis=0).T))]
     data = CenterlineData(obs, np.full(len(obs), sigma_px), s, f"sbc{seed}")
-    like = Likelihood([data], fm, correlation="none")
+    like = Likelihood([data], fm, **like_kw)
     t0 = time.perf_counter()
-    res = fitmod.fit_map(LogPosterior(params, like), params, n_starts=1, maxeval=1500, seed=seed)
+    kw = dict(n_starts=1, maxeval=1500, seed=seed)
+    res = (fitmod.fit_with_correlation(like, params, **kw) if plugin else
+           fitmod.fit_map(LogPosterior(params, like), params, **kw))
     dt = time.perf_counter() - t0
+    noise = ((math.log(like.corr_length_px[0] / lam), math.log(like.sigma_scale[0] / k)) if plugin
+             else (math.nan, math.nan))
     if not res.converged or res.laplace_sd is None:
-        return float(np.log(truth["D"])), np.nan, np.nan, dt, res.evaluations["total"]
+        return float(np.log(truth["D"])), np.nan, np.nan, dt, res.evaluations["total"], *noise
     return (float(np.log(truth["D"])), float(np.log(res.estimates["D"])), float(res.laplace_sd["D"]), dt,
-            res.evaluations["total"])
+            res.evaluations["total"], *noise)
+
+
+def _ou_noise(s: np.ndarray, corr_length: float, rng: np.random.Generator) -> np.ndarray:
+    """Unit-variance Ornstein-Uhlenbeck process sampled at the arc lengths ``s``."""
+    e = np.empty(len(s))
+    e[0] = rng.normal()
+    phi = np.exp(-np.diff(s) / corr_length)
+    w = rng.normal(size=len(s) - 1) * np.sqrt(1.0 - phi**2)
+    for i in range(1, len(s)):
+        e[i] = phi[i - 1] * e[i - 1] + w[i - 1]
+    return e
+
+
+def _coverage(rows: list) -> dict:
+    """Coverage of the MAP +- Laplace intervals of ln D over the rows of :func:`_sbc_one`."""
+    from scipy.stats import norm
+
+    r = np.array(rows, float)
+    ok = np.isfinite(r[:, 1])
+    z = (r[ok, 1] - r[ok, 0]) / r[ok, 2]
+    return {"sbc_datasets": len(r), "sbc_converged": int(ok.sum()),
+            "sbc_map_fit_s": float(np.median(r[:, 3])), "sbc_map_fit_evaluations": float(np.median(r[:, 4])),
+            "sbc_d_rel_error": float(np.median(np.abs(np.expm1(r[ok, 1] - r[ok, 0])))),
+            "coverage_68": float(np.mean(np.abs(z) < norm.ppf(0.84))),
+            "coverage_95": float(np.mean(np.abs(z) < norm.ppf(0.975)))}
 
 
 # priors of the simulation-based calibration; s_extra is fixed so the likelihood is the model
@@ -334,11 +379,10 @@ def bench_one_photo(workers: int | None = None) -> dict:
 def bench_infer(config_path: str = DEFAULT_CONFIG, n_sbc: int = 100, sigma_px: float = 0.3,
                 toy: bool = True) -> dict:
     """Inference figures with the physical forward model (forward evaluation, MAP fit, a
-    simulation-based calibration of the MAP + Laplace intervals of D over ``n_sbc`` prior draws),
+    simulation-based calibration of the MAP + Laplace intervals of D over ``n_sbc`` prior draws,
+    and the same with ``rrte fit``'s default noise estimation under ``plugin``: :func:`_sbc_one`),
     beside the toy-model posterior calibration of ``pipeline.sample.bench_infer``."""
     from concurrent.futures import ProcessPoolExecutor
-
-    from scipy.stats import norm as _norm
 
     from . import forward
     from .sample import bench_infer as toy_bench
@@ -349,20 +393,17 @@ def bench_infer(config_path: str = DEFAULT_CONFIG, n_sbc: int = 100, sigma_px: f
     out: dict = {"forward_model": "physical (stratified solver + refracted projection)",
                  "forward_eval_us": _best_time(lambda: fm({}, 0)) * 1e6}
     with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as ex:
-        rows = list(ex.map(_sbc_one, [(s, config_path, sigma_px) for s in range(n_sbc)]))
-    r = np.array(rows)
-    ok = np.isfinite(r[:, 1])
-    z = (r[ok, 1] - r[ok, 0]) / r[ok, 2]
+        rows = list(ex.map(_sbc_one, [(s, config_path, sigma_px, False) for s in range(n_sbc)]))
+        plugin = list(ex.map(_sbc_one, [(s, config_path, sigma_px, True) for s in range(n_sbc)]))
     one = bench_one_photo()
     out.update({k: one[k] for k in ("map_fit_s", "posterior_s", "tau_max", "n_eff_min", "d_rel_error")})
     out["one_photo"] = one
-    out.update(
-        sbc_datasets=int(n_sbc), sbc_converged=int(ok.sum()), sbc_noise_px=sigma_px,
-        sbc_map_fit_s=float(np.median(r[:, 3])), sbc_map_fit_evaluations=float(np.median(r[:, 4])),
-        sbc_d_rel_error=float(np.median(np.abs(np.expm1(r[ok, 1] - r[ok, 0])))),
-        coverage_68=float(np.mean(np.abs(z) < _norm.ppf(0.84))),
-        coverage_95=float(np.mean(np.abs(z) < _norm.ppf(0.975))),
-        interval="MAP +- Laplace sd of ln D (posterior sampling per dataset is too slow for 100 draws)")
+    out.update(_coverage(rows), sbc_noise_px=sigma_px,
+               interval="MAP +- Laplace sd of ln D (posterior sampling per dataset is too slow for 100 draws)")
+    noise = np.array(plugin, float)[:, 5:]
+    out["plugin"] = {**_coverage(plugin), "noise": "OU, correlation length 2-20 px, errors misreported by 1/2-2x",
+                     "median_abs_log_error_corr_length": float(np.nanmedian(np.abs(noise[:, 0]))),
+                     "median_abs_log_error_sigma_scale": float(np.nanmedian(np.abs(noise[:, 1])))}
     if toy:
         out["toy"] = toy_bench()
     return out

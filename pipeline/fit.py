@@ -24,10 +24,11 @@ import jsonschema
 import nlopt
 import numpy as np
 
+from . import config
 from .atomic import atomic_path, check_writable
 from .errors import InputError, NotBuiltError
-from .likelihood import CORRELATION, NOISE, CenterlineData, Likelihood, LogPosterior
-from .priors import PARAMETER_SCHEMA, ParameterSet
+from .likelihood import CenterlineData, Likelihood, LogPosterior
+from .priors import ParameterSet
 
 #: a local polish is restarted from its result at most this often, while it gains more than
 #: _POLISH_GAIN in log posterior (a hundredth of the 0.5 that one standard deviation is worth)
@@ -48,65 +49,8 @@ CSV_COLUMNS = ("s_px", "x_px", "y_px", "x_undist_px", "y_undist_px", "sx_px", "s
 #: MASKED, OVERLAP); kept here as numbers so reading a CSV needs no image libraries
 FLAG_INVALID = 8 | 16 | 32 | 64 | 128  # pipeline.centerline: fit failed, outlier, masked, overlap, predicted
 
-#: JSON Schema of the config's ``fit`` section (for the lead to merge into configs/schema.json).
-FIT_SCHEMA: dict = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["parameters"],
-    "properties": {
-        "parameters": {"type": "object", "minProperties": 1, "additionalProperties": PARAMETER_SCHEMA},
-        "profile": {"enum": ["physical", "spline"], "default": "physical",
-                    "description": "physical: the medium's diffusion model (series, erf, fick); spline: a "
-                                   "free-form monotone n(z) through spline_knots heights (model checking), "
-                                   "parameters spline_n_top and spline_dn_0..K-2 (index steps, >= 0)"},
-        "spline_knots": {"type": "integer", "minimum": 3, "maximum": 64, "default": 8,
-                         "description": "knots of the free-form profile, evenly spaced from bottom to surface"},
-        "start_time": {"type": "string", "description": "ISO 8601 time the layer was poured; with no "
-                       "fit.times, each photo's elapsed time is its EXIF capture time minus this"},
-        "times": {"type": "array", "minItems": 1, "items": {"type": "number", "minimum": 0, "maximum": 1e9},
-                  "description": "elapsed diffusion time of each photo, s, in the order of the centerline "
-                                 "files (default: [medium.time])"},
-        "likelihood": {
-            "type": "object", "additionalProperties": False,
-            "properties": {
-                "noise": {"enum": list(NOISE), "default": "gaussian"},
-                "nu": {"type": "number", "exclusiveMinimum": 0, "default": 4.0},
-                "correlation": {"enum": list(CORRELATION), "default": "ar1"},
-                "corr_length_px": {"type": ["number", "null"], "minimum": 0, "default": None},
-                "window_back_px": {"type": "number", "exclusiveMinimum": 0, "default": 20.0},
-                "window_factor": {"type": "number", "minimum": 1, "default": 1.5},
-                "window_fwd_px": {"type": "number", "exclusiveMinimum": 0, "default": 20.0},
-                "first_window": {"type": "number", "exclusiveMinimum": 0, "maximum": 1, "default": 0.25},
-                "coordinates": {"enum": ["seen", "undistorted"], "default": "seen",
-                                "description": "compare the forward model with x_px/y_px or x_undist_px/y_undist_px"},
-            },
-        },
-        "optimizer": {
-            "type": "object", "additionalProperties": False,
-            "properties": {
-                "global": {"enum": list(GLOBAL_ALGS), "default": "GN_DIRECT_L"},
-                "local": {"enum": list(LOCAL_ALGS), "default": "LN_BOBYQA"},
-                "n_starts": {"type": "integer", "minimum": 1, "maximum": 1000, "default": 4},
-                "maxeval": {"type": "integer", "minimum": 1, "default": 3000},
-                "seed": {"type": "integer", "minimum": 0, "default": 0},
-            },
-        },
-        "sampler": {
-            "type": "object", "additionalProperties": False,
-            "properties": {
-                "nwalkers": {"type": ["integer", "null"], "minimum": 2, "default": None},
-                "max_steps": {"type": "integer", "minimum": 1, "default": 20000},
-                "check_every": {"type": "integer", "minimum": 1, "default": 100},
-                "target_tau": {"type": "number", "exclusiveMinimum": 0, "default": 50},
-                "tau_rtol": {"type": "number", "exclusiveMinimum": 0, "maximum": 1, "default": 0.01,
-                             "description": "converged when tau changed by less than this fraction between "
-                                            "two checks (emcee's monitoring tutorial uses 0.01)"},
-                "seed": {"type": "integer", "minimum": 0, "default": 0},
-                "workers": {"type": ["integer", "null"], "minimum": 1, "default": None},
-            },
-        },
-    },
-}
+#: JSON Schema of the config's ``fit`` section: the one in configs/schema.json (its single source).
+FIT_SCHEMA: dict = config.schema()["properties"]["fit"]
 
 
 # ----------------------------------------------------------------------------- result
@@ -496,37 +440,89 @@ def fit_map(logpost: Callable[[np.ndarray], float], params: ParameterSet, *, glo
     )
 
 
-def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any) -> FitResult:
-    """MAP fit that first estimates the residual correlation length when it is not a parameter.
+#: Rounds of noise estimation and fit, and the change (in log) of every setting at which they stop.
+NOISE_ROUNDS = 10
+NOISE_RTOL = 0.02
 
-    With ``correlation`` 'ar1' or 'thin', no fixed ``corr_length_px`` and no ``corr_length_px``
-    parameter, a first fit treats the points as independent (still a consistent estimator of the
-    curve), the correlation length is estimated from its residuals, and a second fit, started from
-    the first, uses it. The estimate is stored in the likelihood and reported in ``extra``.
+
+def _noise_settings(likelihood: Likelihood, names: Sequence[str]) -> list[float]:
+    return [v for name in names for v in getattr(likelihood, name)]
+
+
+def _set_noise_settings(likelihood: Likelihood, names: Sequence[str], values: Sequence[float]) -> None:
+    n = len(likelihood.datasets)
+    for j, name in enumerate(names):
+        setattr(likelihood, name, list(values[j * n:(j + 1) * n]))
+
+
+def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any) -> FitResult:
+    """MAP fit that first estimates the noise settings (correlation length, error scale) it lacks.
+
+    When the likelihood has no fixed ``corr_length_px`` (with ``correlation`` 'ar1' or 'thin') or
+    no fixed ``sigma_scale``, and the parameter set does not fit them, a first fit treats the points
+    as independent with the reported errors (still a consistent estimator of the curve), the
+    missing settings are estimated from its residuals by maximum likelihood
+    (:meth:`~pipeline.likelihood.Likelihood.estimate_noise`), and a second fit, started from the
+    first, uses them; estimation and fit alternate until no setting changes by more than
+    :data:`NOISE_RTOL` (at most :data:`NOISE_ROUNDS` fits; a fit whose settings did not settle is
+    reported as not converged). The estimates are stored in the likelihood and reported in
+    ``extra`` (``noise_rounds``: the fits after the first).
     """
-    need = (likelihood.correlation != "none" and likelihood.corr_length_px is None
-            and "corr_length_px" not in params)
+    need = likelihood.noise_to_estimate(params.names)
     if need:
-        corr = likelihood.correlation
+        corr, scale = likelihood.correlation, likelihood.sigma_scale
         likelihood.correlation = "none"
+        if "sigma_scale" in need:
+            likelihood.sigma_scale = [1.0] * len(likelihood.datasets)
         try:
             first = fit_map(LogPosterior(params, likelihood), params, **kw)
         finally:
-            likelihood.correlation = corr
+            likelihood.correlation, likelihood.sigma_scale = corr, scale
         if math.isfinite(first.objective):
-            likelihood.estimate_correlation_length(first.last_point)
+            likelihood.estimate_noise(first.last_point)
         else:
-            likelihood.corr_length_px = [0.0] * len(likelihood.datasets)
-        # The correlation only reweights the residuals, so the optimum moves by a fraction of its
-        # error bar: the second fit polishes from the first one's optimum, whose global stage and
-        # multi-start agreement already answered the question of the global mode.
-        kw = dict(kw, x0=np.asarray(first.theta), global_maxeval=0, n_starts=1)
-        res = fit_map(LogPosterior(params, likelihood), params, **kw)
+            if "corr_length_px" in need:
+                likelihood.corr_length_px = [0.0] * len(likelihood.datasets)
+            if "sigma_scale" in need:
+                likelihood.sigma_scale = [1.0] * len(likelihood.datasets)
+        # The noise settings only reweight the residuals, so the optimum moves by a fraction of its
+        # error bar: the later fits polish from the first one's optimum, whose global stage and
+        # multi-start agreement already answered the question of the global mode. The settings are
+        # re-estimated at each polished optimum until they settle (a fixed point of curve and noise
+        # is a stationary point of their joint likelihood): the first fit's residuals still hold
+        # the slow trends a correlated fit removes, and on a clean render they overstate the
+        # correlation length by a factor 40.
+        rounds, change = 0, math.inf
+        evaluations, seconds = first.evaluations["total"], first.time_s
+        x0 = np.asarray(first.theta)
+        while True:
+            res = fit_map(LogPosterior(params, likelihood), params, **dict(kw, x0=x0, global_maxeval=0, n_starts=1))
+            rounds += 1
+            evaluations += res.evaluations["total"]
+            seconds += res.time_s
+            if not (res.converged and math.isfinite(res.objective)) or rounds >= NOISE_ROUNDS:
+                break
+            used = _noise_settings(likelihood, need)
+            for name in need:
+                setattr(likelihood, name, None)
+            likelihood.estimate_noise(res.last_point)
+            change = max(abs(math.log(max(b, 1e-300) / max(a, 1e-300)))
+                         for a, b in zip(used, _noise_settings(likelihood, need)))
+            if change < NOISE_RTOL:
+                _set_noise_settings(likelihood, need, used)  # the ones this fit used, within NOISE_RTOL
+                break
+            x0 = np.asarray(res.theta)
+        res.extra["noise_rounds"] = rounds
+        if res.converged and change >= NOISE_RTOL:
+            res.converged = False
+            res.estimates = None
+            res.reason = (f"the noise settings ({', '.join(need)}) did not settle in {NOISE_ROUNDS} rounds of "
+                          f"estimation and fit (last change {100 * change:.0f} %)")
+        res.evaluations["total"] = evaluations
+        res.time_s = seconds
         res.extra["first_stage"] = {"correlation": "none", "objective": first.objective,
                                     "converged": first.converged, "evaluations": first.evaluations["total"],
                                     "agreement": first.agreement, "starts": len(first.starts)}
-        res.evaluations["total"] += first.evaluations["total"]
-        res.time_s += first.time_s
         res.agreement = first.agreement
         res.starts = first.starts + res.starts
         if res.converged and not first.converged:
@@ -761,7 +757,7 @@ def build_problem(csv_paths: Sequence[str | Path], config_path: str | Path,
     if forward is None:
         forward = get_forward_model(cfg)
     like = Likelihood(datasets, forward, noise=lk["noise"], nu=lk["nu"], correlation=lk["correlation"],
-                      corr_length_px=lk["corr_length_px"], window_back_px=lk["window_back_px"],
+                      corr_length_px=lk["corr_length_px"], sigma_scale=lk["sigma_scale"], window_back_px=lk["window_back_px"],
                       window_factor=lk["window_factor"], window_fwd_px=lk["window_fwd_px"],
                       first_window=lk["first_window"])
     return cfg, fs, params, like

@@ -22,10 +22,10 @@ straight lines, so that a residual stays continuous as the predicted end moves.
 
 Noise models
 ------------
-Total variance of point ``i``: ``v_i = sigma_i^2 + s_extra^2``, with ``sigma_i`` the extraction's
-standard error projected on the predicted normal and ``s_extra`` a fitted scatter (parameter
-``s_extra_px``, 0 if absent). Neighbouring points are correlated (the extraction smooths along the
-beam); ``correlation`` selects how that is handled:
+Total variance of point ``i``: ``v_i = (k sigma_i)^2 + s_extra^2``, with ``sigma_i`` the extraction's
+standard error projected on the predicted normal, ``k`` a scale on those errors (``sigma_scale``)
+and ``s_extra`` a fitted scatter (parameter ``s_extra_px``, 0 if absent). Neighbouring points are
+correlated (the extraction smooths along the beam); ``correlation`` selects how that is handled:
 
 ``'ar1'`` (default)  exact Gaussian likelihood of a stationary Ornstein-Uhlenbeck (continuous AR(1))
                      process sampled at the observed arc lengths: ``Corr(r_i, r_j) =
@@ -35,12 +35,22 @@ beam); ``correlation`` selects how that is handled:
                      ``(1 + rho) / (1 - rho)`` in points, and treat them as independent.
 ``'none'``           independent points (overconfident when neighbours are correlated).
 
-``lambda`` (``corr_length_px``) is a fitted parameter if the :class:`~pipeline.priors.ParameterSet`
-contains ``corr_length_px``; otherwise it is estimated from the residuals at a point estimate
-(:meth:`Likelihood.estimate_correlation_length`, the lag-1 autocorrelation of the standardised
-residuals) and held fixed. The coverage test (tests/test_sample.py) and ``bench_infer`` compare the
-options on AR(1)-correlated synthetic data; ``'ar1'`` is the default because its intervals are the
-honest ones there.
+``lambda`` (``corr_length_px``) and ``k`` (``sigma_scale``) are fitted parameters if the
+:class:`~pipeline.priors.ParameterSet` contains them; otherwise they are fixed, or estimated by
+maximum likelihood from the residuals at a point estimate and then held fixed
+(:meth:`Likelihood.estimate_noise`; :func:`pipeline.fit.fit_with_correlation` alternates it with
+the fit until both settle). The estimate maximises the same likelihood the fit uses, jointly in
+``lambda`` and ``k``, because the two trade off: on a clean render the residuals are the
+extraction's systematic errors (pixel locking, a few hundredths of a pixel in waves of 10-20 px,
+and slower drifts), both larger and longer-ranged than the standard errors and the lag-1
+autocorrelation suggest. On the test chain's clean render (tests/test_chain.py) the lag-1
+estimate (5.2 px, ``k = 1``) gave a 95 % interval of D that missed the truth by 2.8 sd; the joint
+estimate (11.7 px, ``k = 1.62``) puts it 1.6 sd away. On photo-like images, whose residuals are
+the camera noise smoothed by the extraction, both agree (1.9 and 2.1 px; ``k`` 1.04, and 0.99-1.20 on
+the committed photo series). ``rrte bench infer`` checks the coverage of this plug-in under
+``plugin``. The coverage test (tests/test_sample.py) and ``bench_infer``
+compare the options on AR(1)-correlated synthetic data; ``'ar1'`` is the default because its
+intervals are the honest ones there.
 """
 
 from __future__ import annotations
@@ -310,13 +320,16 @@ class Likelihood:
         See the module docstring.
     corr_length_px : float or sequence of float, optional
         Fixed correlation length per dataset (px); estimated later if None and not a parameter.
+    sigma_scale : float or sequence of float, optional
+        Fixed scale ``k`` on each dataset's standard errors (1: as the extraction reports them);
+        estimated later if None and not a parameter.
     window_back_px, window_factor, window_fwd_px, first_window : float
         The tracking window; ``first_window`` is a fraction of the predicted length.
     """
 
     def __init__(self, datasets: Sequence[CenterlineData], forward: ForwardModel, *, noise: str = "gaussian",
                  nu: float = 4.0, correlation: str = "ar1", corr_length_px: float | Sequence[float] | None = None,
-                 window_back_px: float = 20.0, window_factor: float = 1.5, window_fwd_px: float = 20.0,
+                 sigma_scale: float | Sequence[float] | None = 1.0, window_back_px: float = 20.0, window_factor: float = 1.5, window_fwd_px: float = 20.0,
                  first_window: float = 0.25):
         if noise not in NOISE:
             raise InputError(f"fit.likelihood.noise = {noise!r} must be one of {', '.join(NOISE)}.")
@@ -331,16 +344,22 @@ class Likelihood:
         self.noise = noise
         self.nu = float(nu)
         self.correlation = correlation
-        n = len(self.datasets)
-        if corr_length_px is None:
-            self.corr_length_px: list[float] | None = None
-        elif np.ndim(corr_length_px) == 0:
-            self.corr_length_px = [float(corr_length_px)] * n
-        else:
-            self.corr_length_px = [float(c) for c in corr_length_px]
+        self.corr_length_px = self._per_dataset(corr_length_px, "corr_length_px")
+        self.sigma_scale = self._per_dataset(sigma_scale, "sigma_scale")
+        if self.sigma_scale is not None and not all(k > 0 for k in self.sigma_scale):
+            raise InputError(f"fit.likelihood.sigma_scale = {sigma_scale} must be > 0.")
         self.window = (float(window_back_px), float(window_factor), float(window_fwd_px), float(first_window))
         self._log_norm = student_log_norm(self.nu)
         self._spacing = [float(np.median(np.diff(d.s))) for d in self.datasets]
+
+    def _per_dataset(self, value: float | Sequence[float] | None, name: str) -> list[float] | None:
+        if value is None:
+            return None
+        if np.ndim(value) == 0:
+            return [float(value)] * len(self.datasets)
+        if len(value) != len(self.datasets):
+            raise InputError(f"fit.likelihood.{name} has {len(value)} values for {len(self.datasets)} centerlines.")
+        return [float(c) for c in value]
 
     def residuals(self, theta: Mapping[str, float], index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(r, sigma_perp, predicted arc length)`` of dataset ``index`` at ``theta``."""
@@ -363,22 +382,32 @@ class Likelihood:
                                "or make corr_length_px a parameter")
         return self.corr_length_px[index]
 
-    def loglike_one(self, theta: Mapping[str, float], index: int) -> float:
-        """Log-likelihood of dataset ``index``."""
-        r, sig, _ = self.residuals(theta, index)
-        if not np.all(np.isfinite(r)):
-            return -math.inf
-        s_extra = float(theta.get("s_extra_px", 0.0))
-        v = sig * sig + s_extra * s_extra
-        s = self.datasets[index].s
-        lam = self._corr(theta, index)
-        if self.correlation == "thin":
+    def _scale(self, theta: Mapping[str, float], index: int) -> float:
+        if "sigma_scale" in theta:
+            return float(theta["sigma_scale"])
+        if self.sigma_scale is None:
+            raise RuntimeError("sigma_scale not set: call estimate_noise first or make sigma_scale a parameter")
+        return self.sigma_scale[index]
+
+    def _noise_loglike(self, r: np.ndarray, v: np.ndarray, s: np.ndarray, lam: float, index: int,
+                       thin: bool = True) -> float:
+        if thin and self.correlation == "thin":
             k = thinning_step(lam, self._spacing[index])
             r, v, s = r[::k], v[::k], s[::k]
             lam = 0.0
         if self.noise == "gaussian":
             return float(ar1_gaussian_loglike(r, v, s, lam))
         return float(ar1_student_loglike(r, v, s, lam, self.nu, self._log_norm))
+
+    def loglike_one(self, theta: Mapping[str, float], index: int) -> float:
+        """Log-likelihood of dataset ``index``."""
+        r, sig, _ = self.residuals(theta, index)
+        if not np.all(np.isfinite(r)):
+            return -math.inf
+        s_extra = float(theta.get("s_extra_px", 0.0))
+        k = self._scale(theta, index)
+        v = (k * sig) ** 2 + s_extra * s_extra
+        return self._noise_loglike(r, v, self.datasets[index].s, self._corr(theta, index), index)
 
     def __call__(self, theta: Mapping[str, float]) -> float:
         """Total log-likelihood: the sum over the datasets."""
@@ -389,21 +418,78 @@ class Likelihood:
                 return -math.inf
         return total
 
-    def estimate_correlation_length(self, theta: Mapping[str, float]) -> list[float]:
-        """Estimate and store each dataset's residual correlation length at ``theta`` (px)."""
+    def noise_to_estimate(self, names: Sequence[str]) -> tuple[str, ...]:
+        """Which of ``corr_length_px`` and ``sigma_scale`` are neither fixed nor in ``names`` (the free
+        parameters), so that :meth:`estimate_noise` must supply them."""
         out = []
+        if self.correlation != "none" and self.corr_length_px is None and "corr_length_px" not in names:
+            out.append("corr_length_px")
+        if self.sigma_scale is None and "sigma_scale" not in names:
+            out.append("sigma_scale")
+        return tuple(out)
+
+    def estimate_noise(self, theta: Mapping[str, float]) -> dict[str, list[float]]:
+        """Estimate and store the noise settings not fixed or in ``theta``, by maximum likelihood at ``theta``.
+
+        Each dataset's correlation length and error scale maximise this likelihood with the curve held
+        at ``theta`` (jointly: module docstring), starting from the lag-1 estimate of the correlation
+        length and ``k = 1``. A fixed or fitted one is held at its value.
+
+        Returns
+        -------
+        dict
+            ``{'corr_length_px': [...], 'sigma_scale': [...]}``, one value per dataset (px, 1).
+        """
+        from scipy import optimize
+
+        lam_known = self.correlation == "none" or "corr_length_px" in theta or self.corr_length_px is not None
+        k_known = "sigma_scale" in theta or self.sigma_scale is not None
         s_extra = float(theta.get("s_extra_px", 0.0))
+        lams, ks = [], []
         for i, d in enumerate(self.datasets):
+            lam = self._corr(theta, i) if lam_known else 0.0
+            k = self._scale(theta, i) if k_known else 1.0
             r, sig, _ = self.residuals(theta, i)
-            out.append(estimate_correlation_length(r, sig**2 + s_extra**2, d.s) if np.all(np.isfinite(r)) else 0.0)
-        self.corr_length_px = out
-        return out
+            if not np.all(np.isfinite(r)):
+                lams.append(lam)
+                ks.append(k)
+                continue
+            if not lam_known:
+                lam = estimate_correlation_length(r, sig**2 + s_extra**2, d.s)
+            # the correlation length lies between a hundredth of a point spacing (independent points)
+            # and half the beam; the error scale within a factor 1000 either way
+            lo = np.array([math.log(0.01 * self._spacing[i]), math.log(1e-3)])
+            hi = np.array([math.log(0.5 * max(d.s[-1] - d.s[0], self._spacing[i])), math.log(1e3)])
+            free = np.array([not lam_known, not k_known])
+            if free.any():
+                x0 = np.clip([math.log(max(lam, 1e-300)), math.log(k)], lo, hi)
+
+                def settings(x, lam=lam, k=k, x0=x0):
+                    y = x0.copy()
+                    y[free] = x
+                    return (math.exp(y[0]) if free[0] else lam), (math.exp(y[1]) if free[1] else k)
+
+                def nll(x, r=r, sig=sig, s=d.s, i=i):
+                    lam_x, k_x = settings(x)
+                    # thinning's likelihood is a step function of lambda: estimate on the full AR(1) one
+                    return -self._noise_loglike(r, (k_x * sig) ** 2 + s_extra * s_extra, s, lam_x, i, thin=False)
+
+                best = optimize.minimize(nll, x0[free], method="Nelder-Mead", bounds=list(zip(lo[free], hi[free])),
+                                         options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 2000})
+                lam, k = settings(best.x)
+            lams.append(lam)
+            ks.append(k)
+        if not lam_known:
+            self.corr_length_px = lams
+        if not k_known:
+            self.sigma_scale = ks
+        return {"corr_length_px": lams, "sigma_scale": ks}
 
     def settings(self) -> dict:
         """JSON-ready description of the likelihood options."""
         back, factor, fwd, first = self.window
         return {"noise": self.noise, "nu": self.nu, "correlation": self.correlation,
-                "corr_length_px": self.corr_length_px, "window_back_px": back, "window_factor": factor,
+                "corr_length_px": self.corr_length_px, "sigma_scale": self.sigma_scale, "window_back_px": back, "window_factor": factor,
                 "window_fwd_px": fwd, "first_window": first,
                 "n_points": [len(d) for d in self.datasets], "datasets": [d.name for d in self.datasets]}
 

@@ -29,6 +29,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 from scipy import special, stats
 
+from . import config
 from .errors import InputError
 
 PRIORS = ("uniform", "normal", "lognormal", "loguniform")
@@ -36,25 +37,8 @@ SCALES = ("linear", "log")
 #: Smallest prior probability the bounds must contain (issue 5, "bounds exclude the prior mass").
 MIN_PRIOR_MASS = 1e-3
 
-#: JSON Schema of one ``fit.parameters`` entry, for the lead to merge into configs/schema.json.
-PARAMETER_SCHEMA: dict = {
-    "type": "object",
-    "additionalProperties": False,
-    "required": ["lower", "upper"],
-    "properties": {
-        "prior": {"enum": list(PRIORS), "default": "uniform"},
-        "lower": {"type": "number", "description": "lower bound, in the parameter's unit"},
-        "upper": {"type": "number", "description": "upper bound, in the parameter's unit"},
-        "mu": {"type": "number", "description": "normal: mean; lognormal: median"},
-        "sigma": {"type": "number", "exclusiveMinimum": 0,
-                  "description": "normal: standard deviation; lognormal: sd of ln x"},
-        "fixed": {"type": ["number", "null"], "default": None,
-                  "description": "hold the parameter at this value instead of fitting it"},
-        "scale": {"enum": list(SCALES), "default": "linear",
-                  "description": "coordinate the optimiser and sampler move in"},
-        "unit": {"type": "string", "default": ""},
-    },
-}
+#: JSON Schema of one ``fit.parameters`` entry: the one in configs/schema.json (its single source).
+PARAMETER_SCHEMA: dict = config.schema()["properties"]["fit"]["properties"]["parameters"]["additionalProperties"]
 
 
 def _phi(x: float) -> float:

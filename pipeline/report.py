@@ -48,7 +48,7 @@ from .errors import InputError, RrteError
 
 #: Parameters the forward model understands (``pipeline.forward``), with their units.
 KNOWN_UNITS = {"D": "m^2/s", "sigma0": "m", "h0": "m", "w_bottom": "1 (mass fraction)", "laser_dz": "m",
-               "laser_tilt": "rad", "camera_dx": "m", "camera_dz": "m", "s_extra_px": "px",
+               "laser_tilt": "rad", "camera_dx": "m", "camera_dz": "m", "s_extra_px": "px", "sigma_scale": "1",
                "corr_length_px": "px"}
 NUISANCE = ("laser_dz", "laser_tilt", "camera_dx", "camera_dz")
 #: D is shown in these units too (typical sucrose-water values are 2-7 x 1e-10 m^2/s, REFERENCES.md 2).

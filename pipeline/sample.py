@@ -353,9 +353,11 @@ def command(args: argparse.Namespace) -> int:
             raise InputError(f"{args.fit}: the fit did not converge ({fit.get('reason')}); refit before sampling.")
         if fit.get("free") != params.names:
             raise InputError(f"{args.fit}: fitted parameters {fit.get('free')} differ from the config's {params.names}.")
-        cl = (fit.get("extra", {}).get("likelihood") or {}).get("corr_length_px")
-        if cl is not None and like.corr_length_px is None:
-            like.corr_length_px = cl
+        fitted = fit.get("extra", {}).get("likelihood") or {}
+        if fitted.get("corr_length_px") is not None and like.corr_length_px is None:
+            like.corr_length_px = fitted["corr_length_px"]
+        if fitted.get("sigma_scale") is not None and like.sigma_scale is None:
+            like.sigma_scale = fitted["sigma_scale"]
         start = params.from_dict(fit["estimates"])
         sd = fit.get("laplace_sd")
     else:
@@ -363,8 +365,8 @@ def command(args: argparse.Namespace) -> int:
         if not res.converged:
             raise InputError(f"{args.config}: the MAP fit did not converge ({res.reason}); cannot start the sampler.")
         start, sd = np.asarray(res.theta), res.laplace_sd
-    if like.correlation != "none" and like.corr_length_px is None and "corr_length_px" not in params:
-        like.estimate_correlation_length(params.to_dict(start))
+    if like.noise_to_estimate(params.names):
+        like.estimate_noise(params.to_dict(start))
     start_sd = None if not sd else np.array([sd[n] for n in params.names])
     workers = args.workers or sm.get("workers") or _available_cores()
     post = sample_posterior(LogPosterior(params, like), params, start,

@@ -34,14 +34,7 @@ def experiment(tmp_path_factory):
     return d
 
 
-@pytest.mark.parametrize("image", [
-    pytest.param("img.exr", marks=pytest.mark.xfail(
-        strict=False, reason="clean render: D is 3.9e-4 from the truth (well within 1 %) but the Laplace sd is "
-        "1.4e-4, so the 95 % interval misses it (2.8 sd; it passed with the package versions of the previous "
-        "CI run). On clean renders the residuals are smoother than an AR(1) process (standardised sd 1.4, "
-        "integrated autocorrelation 23 points against AR(1)'s 15) and s_extra_px goes to its lower bound: "
-        "the error model is overconfident there (issue 5 note)")),
-    "photo.jpg"])
+@pytest.mark.parametrize("image", ["img.exr", "photo.jpg"])
 def test_D_recovered_within_one_percent(experiment, image):
     d = experiment
     _rrte("extract", image, "-c", "exp.yaml", "-o", f"{image}.csv", cwd=d)

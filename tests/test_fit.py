@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from pipeline.errors import InputError
-from pipeline.fit import (GLOBAL_ALGS, build_problem, fit_map, fit_with_correlation, read_centerline_csv,
+from pipeline.fit import (GLOBAL_ALGS, NOISE_ROUNDS, NOISE_RTOL, build_problem, fit_map, fit_with_correlation, read_centerline_csv,
                           write_centerline_csv)
 from pipeline.likelihood import CenterlineData, Likelihood, LogPosterior
 from pipeline.priors import Parameter, ParameterSet
@@ -199,6 +199,14 @@ def test_cli_path_with_toy_forward_time_series(tmp_path):
     assert "first_stage" in res.extra  # correlation length estimated from a first, independent-points fit
     lam = res.extra["likelihood"]["corr_length_px"]
     assert all(3 < c < 60 for c in lam)
+    # the noise settings the fit used are a fixed point: estimated again at its optimum they move
+    # by less than the rule that stopped the rounds
+    used = {n: res.extra["likelihood"][n] for n in ("corr_length_px", "sigma_scale")}
+    like.corr_length_px = like.sigma_scale = None
+    again = like.estimate_noise(res.last_point)
+    for n in used:
+        assert np.all(np.abs(np.log(np.divide(again[n], used[n]))) < NOISE_RTOL), (n, again, used)
+    assert 1 <= res.extra["noise_rounds"] < NOISE_ROUNDS
     # D to within 5 Laplace sd of the truth (ell in log coordinates)
     assert abs(math.log(res.estimates["ell"] / TRUTH["ell"])) < 5 * res.laplace_sd["ell"]
 
@@ -240,3 +248,18 @@ def test_elapsed_times_from_exif_in_the_sidecars(tmp_path):
     (tmp_path / "c1.json").write_text(json.dumps({"image": {"capture_time": None}}))
     with pytest.raises(InputError, match="no capture time"):
         elapsed_times(paths, "2024-03-01T09:00:00")
+
+
+def test_schema_enums_are_the_choices_the_code_accepts():
+    # configs/schema.json is the single source of the fit section; the code's own lists of choices
+    # (which name the allowed values in its error messages) must be the schema's
+    from pipeline import config, fit, likelihood, priors
+
+    fs = config.schema()["properties"]["fit"]["properties"]
+    par = fs["parameters"]["additionalProperties"]["properties"]
+    assert fit.FIT_SCHEMA is config.schema()["properties"]["fit"]
+    assert tuple(fs["optimizer"]["properties"]["global"]["enum"]) == fit.GLOBAL_ALGS
+    assert tuple(fs["optimizer"]["properties"]["local"]["enum"]) == fit.LOCAL_ALGS
+    assert tuple(fs["likelihood"]["properties"]["noise"]["enum"]) == likelihood.NOISE
+    assert tuple(fs["likelihood"]["properties"]["correlation"]["enum"]) == likelihood.CORRELATION
+    assert tuple(par["prior"]["enum"]) == priors.PRIORS and tuple(par["scale"]["enum"]) == priors.SCALES

@@ -194,3 +194,34 @@ def test_bad_inputs():
     d = CenterlineData(np.zeros((4, 2)), np.ones(4), np.arange(4.0))
     with pytest.raises(InputError, match="correlation"):
         Likelihood([d], ToyBounce(), correlation="ar2")
+
+
+def test_noise_estimate_recovers_correlation_length_and_error_scale():
+    # OU residuals whose reported standard errors are 1.6x too small: over replicate datasets the
+    # joint maximum-likelihood estimate of (lambda, k) must be centred on the truth, within 4
+    # standard errors of the replicate mean (the spread of the replicates measures that error)
+    m = ToyBounce()
+    th = {"ell": 0.009, "h": 0.03, "z0": 0.033, "theta0": 0.0}
+    lam_true, k_true = 18.0, 1.6
+    est = []
+    for seed in range(24):
+        o = simulate_observation(m, th, seed, spacing_px=3.0, corr_length_px=lam_true)
+        L = Likelihood([CenterlineData(o.points, o.sigma / k_true, o.s)], m, correlation="ar1", sigma_scale=None)
+        assert L.noise_to_estimate([]) == ("corr_length_px", "sigma_scale")
+        got = L.estimate_noise(th)
+        assert L.corr_length_px == got["corr_length_px"] and L.sigma_scale == got["sigma_scale"]
+        est.append((math.log(got["corr_length_px"][0]), math.log(got["sigma_scale"][0])))
+    est = np.array(est)
+    se = est.std(axis=0, ddof=1) / math.sqrt(len(est))
+    assert np.all(np.abs(est.mean(axis=0) - np.log([lam_true, k_true])) < 4 * se), (est.mean(axis=0), se)
+    # the error scale alone, with the correlation length fixed; and nothing to do when both are fixed
+    L = Likelihood([CenterlineData(o.points, o.sigma / k_true, o.s)], m, correlation="ar1",
+                   corr_length_px=lam_true, sigma_scale=None)
+    assert L.noise_to_estimate([]) == ("sigma_scale",) and L.noise_to_estimate(["sigma_scale"]) == ()
+    assert L.estimate_noise(th)["corr_length_px"] == [lam_true]
+    assert abs(math.log(L.sigma_scale[0] / k_true)) < 4 * est[:, 1].std(ddof=1)
+    # a fitted scale is read from theta; the stored one then plays no part
+    assert L({**th, "sigma_scale": 2.0}) != L(th)
+    L2 = Likelihood([CenterlineData(o.points, o.sigma / k_true * 2.0, o.s)], m, correlation="ar1",
+                    corr_length_px=lam_true)
+    assert L({**th, "sigma_scale": 2.0}) == pytest.approx(L2(th), rel=1e-12)

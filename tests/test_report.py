@@ -99,7 +99,7 @@ def inputs(tmp_path_factory):
     raw["render"] = {"sub_rays": 16}
     raw["fit"] = {"parameters": {"D": {"lower": 1e-10, "upper": 1.5e-9, "prior": "loguniform", "scale": "log"},
                                  "h0": {"lower": 0.02, "upper": 0.04}},
-                  "times": TIMES, "likelihood": {"correlation": "none"}}
+                  "times": TIMES, "likelihood": {"correlation": "none", "sigma_scale": 1.0}}
     cfgp = out / "exp.yaml"
     cfgp.write_text(yaml.safe_dump(raw))
     cfg = cfgmod.load(cfgp)
