@@ -345,7 +345,8 @@ def _visible_densified(px, first, passes):
                 nxt = np.empty((2 * buf.shape[0] - 1, 2))
                 _midpoints(buf, nxt)
                 buf = nxt
-        out[pos:pos + buf.shape[0]] = buf
+        for k in range(buf.shape[0]):  # not a slice assignment: its error formatting costs ~4 s of compile
+            out[pos + k, 0], out[pos + k, 1] = buf[k, 0], buf[k, 1]
         pos += buf.shape[0]
     return out
 

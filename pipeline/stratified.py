@@ -634,10 +634,10 @@ def _half(kind, par, tab, za, zm, sg, beta2, turn, nodes, du, want_err, pan, i0,
         budget[1] -= pan[i_first, P_S]
         if down:
             pan, first, uend = _cell_rows(par, tab, za, sg, beta2, um, kfirst, M, nodes, gstore, na, ca,
-                                          want_err, pan, 0, i_first - 1, err, budget)
+                                          want_err, pan, np.int64(0), i_first - 1, err, budget)
         else:
             pan, i, uend = _cell_rows(par, tab, za, sg, beta2, um, kfirst, M, nodes, gstore, na, ca,
-                                      want_err, pan, i, -1, err, budget)
+                                      want_err, pan, i, np.int64(-1), err, budget)
     elif kind == _STRAT and merge_nodes > 0 and u1 < um:
         pan, i = _merged_rows(par, tab, za, sg, beta2, um, kfirst, merge_nodes, gstore, na,
                               ca, want_err, pan, i, err)
@@ -650,7 +650,10 @@ def _grow(a, need):
         return a
     cap = max(need, 2 * a.shape[0])
     b = np.empty((cap, a.shape[1]))
-    b[: a.shape[0]] = a
+    # element loops: a slice assignment drags in Numba's broadcast-error formatting (~5 s of compile)
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            b[i, j] = a[i, j]
     return b
 
 
@@ -1101,13 +1104,13 @@ def _n2_at(kinds, pars, tab, off, m, z):
 def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r0, w0, s0, opl0,
                   frac_s, policy, max_events, max_length, nodes, du, want_err, max_legs, merge_nodes):
     pie = np.empty((32, NPIEC))
-    npie = 0
+    npie = np.int64(0)
     ev = np.empty((min(max_events, 64) + 1, NEVC))
     nev = 0
     leg = np.empty((8, NLEGC))
     nleg = 0
     pan = np.empty((64, NPANC))  # grown per leg to its cell count
-    npan = 0
+    npan = np.int64(0)
     cache = np.empty((16, 7))   # z_start, sigma, beta2, region, start_turn, z_end / is_turn, leg
     ncache = 0
     P = origin.copy()
