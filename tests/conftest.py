@@ -13,3 +13,17 @@ os.environ.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba_cache"))
 @pytest.fixture
 def default_config_text() -> str:
     return (CONFIGS / "bouncing_330.yaml").read_text()
+
+
+# The slowest files (warm, one core: workflow ~150 s, sample ~80 s, chain ~55 s) go first, so that
+# pytest-xdist (--dist loadfile, in pyproject.toml's addopts) starts them at once instead of
+# leaving one to run alone at the end. The sort is stable: each file keeps its own order.
+SLOW_FILES_FIRST = ("test_workflow.py", "test_sample.py", "test_chain.py")
+
+
+def pytest_collection_modifyitems(items: list) -> None:
+    def rank(item) -> int:
+        name = item.path.name
+        return SLOW_FILES_FIRST.index(name) if name in SLOW_FILES_FIRST else len(SLOW_FILES_FIRST)
+
+    items.sort(key=rank)
