@@ -26,6 +26,7 @@ COMMANDS = {
     "sample": ("pipeline.sample", "posterior of the diffusion-profile parameters (emcee)"),
     "report": ("pipeline.report", "HTML beam-fit report"),
     "bench": ("pipeline.bench", "measure a hot path against its baseline; prints JSON"),
+    "compile": ("pipeline.warmup", "compile the Numba kernels into their cache before parallel work"),
 }
 
 

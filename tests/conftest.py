@@ -27,3 +27,24 @@ def pytest_collection_modifyitems(items: list) -> None:
         return SLOW_FILES_FIRST.index(name) if name in SLOW_FILES_FIRST else len(SLOW_FILES_FIRST)
 
     items.sort(key=rank)
+
+
+def pytest_sessionstart(session) -> None:
+    """Under pytest-xdist, compile the Numba kernels once (``rrte compile``) before the workers start.
+
+    Otherwise, on a fresh clone every worker, and every CLI subprocess the tests start before a
+    cache file is written, compiles the same kernels: ~300 s of the suite's wall time there,
+    against ~80 s for the two compile processes. Runs only in the controlling process; a
+    failure is reported and the tests, which will meet it again, go on.
+    """
+    config = session.config
+    if hasattr(config, "workerinput") or not config.getoption("numprocesses", None):
+        return
+    from pipeline import warmup
+
+    tw = config.get_terminal_writer()
+    try:
+        took = warmup.compile_kernels()
+        tw.line(f"rrte compile: Numba kernels cached ({', '.join(f'{k} {v:.0f} s' for k, v in took.items())})")
+    except Exception as exc:  # the tests that use the failing stage report it properly
+        tw.line(f"rrte compile failed ({exc.__class__.__name__}: {exc}); the tests compile as they go", red=True)

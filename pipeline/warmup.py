@@ -1,0 +1,101 @@
+"""``rrte compile``: compile the Numba kernels into their on-disk cache before parallel work.
+
+Every kernel is compiled with ``cache=True``, so a machine compiles it once. But on a fresh
+machine, processes that start together (the jobs of a Snakemake sweep, pytest-xdist workers,
+cluster jobs on a shared file system) each compile the same kernels before any of them has
+written the cache: the forward model alone takes ~45 s of one core, the laser path ~45 s,
+rendering and extraction ~20 s each. ``rrte compile`` runs small cases through every stage,
+spread over a few processes, so that the work that follows only loads the cache.
+
+Each task exercises a stage through its public entry point (the same code paths as the CLI), on
+the default config with a tiny camera, in a temporary directory that is removed afterwards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import config
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "bouncing_330.yaml"
+
+
+def _cli(*argv: str) -> None:
+    import contextlib
+    import io
+
+    from . import cli
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = cli.main(list(argv))
+    if code != 0:
+        raise RuntimeError(f"rrte compile: 'rrte {' '.join(argv)}' exited with {code}")
+
+
+def _trace_and_render(tmp: Path) -> None:
+    """The laser path (ODE tracer, interfaces, every Fresnel branch), a 320 x 200 render and the
+    extraction of its photo."""
+    import yaml
+
+    _cli("trace", str(DEFAULT_CONFIG), "-o", str(tmp / "path.csv"))
+    raw, _ = config.read_yaml(DEFAULT_CONFIG)
+    raw["camera"] = {"width": 320, "height": 200, "fx": 375.0}
+    raw["render"] = {"sub_rays": 4}
+    (tmp / "tiny.yaml").write_text(yaml.safe_dump(raw))
+    _cli("simulate", str(tmp / "tiny.yaml"), "-o", str(tmp / "tiny.exr"), "--photo", str(tmp / "tiny.jpg"), "--quiet")
+    _cli("extract", str(tmp / "tiny.jpg"), "-c", str(tmp / "tiny.yaml"), "-o", str(tmp / "tiny.csv"))
+
+
+def _forward(tmp: Path) -> None:
+    """The fitting forward model and the likelihood's kernels."""
+    from . import forward
+    from .likelihood import CenterlineData, Likelihood
+
+    fm = forward.build_forward_model(config.load(DEFAULT_CONFIG))
+    curve = fm({}, 0)
+    s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(curve, axis=0).T))]
+    data = CenterlineData(curve + 0.1, np.full(len(curve), 0.3), s)
+    for noise in ("gaussian", "student_t"):
+        Likelihood([data], fm, noise=noise, corr_length_px=5.0)({})
+
+
+#: name -> task; each runs in its own process (roughly a minute of compiling each on a fresh machine)
+TASKS: dict[str, Callable[[Path], None]] = {"trace, render, extract": _trace_and_render, "forward model": _forward}
+
+
+def _run(name: str) -> tuple[str, float]:
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="rrte-compile-") as tmp:
+        TASKS[name](Path(tmp))
+    return name, time.perf_counter() - t0
+
+
+def compile_kernels(workers: int | None = None) -> dict[str, float]:
+    """Run every task of :data:`TASKS`, in parallel processes; returns the seconds each took.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Processes to use (default: one per task).
+    """
+    with ProcessPoolExecutor(max_workers=workers or len(TASKS)) as ex:
+        return dict(ex.map(_run, TASKS))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--workers", type=int, default=None, help="processes (default: one per task)")
+
+
+def command(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    for name, seconds in compile_kernels(args.workers).items():
+        print(f"rrte compile: {name}: {seconds:.1f} s")
+    print(f"rrte compile: kernels cached in {time.perf_counter() - t0:.1f} s")
+    return 0
