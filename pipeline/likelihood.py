@@ -146,13 +146,17 @@ def track_residuals(points, s_obs, sigma_xy, poly, back, factor, fwd, first_wind
     for j in range(1, m):
         S[j] = S[j - 1] + math.hypot(poly[j, 0] - poly[j - 1, 0], poly[j, 1] - poly[j - 1, 1])
     cur = 0.0
+    top = -np.inf
     for i in range(n):
         if i == 0:
             lo = 0.0
             hi = first_window
         else:
-            lo = cur - back
-            hi = cur + factor * (s_obs[i] - s_obs[i - 1]) + fwd
+            # around the furthest match so far, not the previous one: where a reflected branch runs
+            # back within a few px of the incoming one, a noisy point may match the incoming branch,
+            # and the window would then follow it back, never to reach the point's own branch again
+            lo = top - back
+            hi = top + factor * (s_obs[i] - s_obs[i - 1]) + fwd
         # segments [j, j+1] overlapping [lo, hi]
         j0 = np.searchsorted(S, lo, side="right") - 1
         if j0 < 0:
@@ -208,6 +212,7 @@ def track_residuals(points, s_obs, sigma_xy, poly, back, factor, fwd, first_wind
         sig[i] = math.sqrt((bnx * sigma_xy[i, 0]) ** 2 + (bny * sigma_xy[i, 1]) ** 2)
         pos[i] = bpos
         cur = bpos
+        top = max(top, bpos)
     return r, sig, pos
 
 

@@ -68,6 +68,26 @@ def test_points_beyond_the_ends_are_measured_across_the_extended_end_segments():
     assert pos[2] == pytest.approx(5.0 + 6.0 + 0.5) and r[2] == pytest.approx(math.hypot(2.5, 0.01))
 
 
+def test_tracking_follows_a_branch_that_folds_back_over_the_incoming_one():
+    # dataset 22 of the toy calibration in `rrte bench infer` (seed 1): a sharp profile (ell 4.9 mm)
+    # whose beam comes back from the far wall 1-3 px above its incoming path. Tracked from the
+    # previous match, one noisy return point matched the incoming branch and the window then
+    # followed that branch backwards: 59 residuals over 5 sd at the truth, log likelihood -4.8e4.
+    # Around the furthest match the return points keep to their own branch.
+    from pipeline.sample import toy_problem
+
+    model, params = toy_problem(None, corr_parameter=True)
+    rng = np.random.default_rng(1)
+    for _ in range(23):
+        truth = params.to_dict(params.sample_prior(1, rng)[0])
+        obs = simulate_observation(model, truth, rng, spacing_px=6.0, corr_length_px=truth["corr_length_px"])
+    L = Likelihood([CenterlineData(obs.points, obs.sigma, obs.s)], model, corr_length_px=truth["corr_length_px"])
+    r, sig, pos = L.residuals(truth, 0)
+    e = r / np.sqrt(sig**2 + truth["s_extra_px"] ** 2)
+    assert np.all(np.diff(pos) > -20.0)  # never further back than the window's reach
+    assert np.max(np.abs(e)) < 5.0, np.sum(np.abs(e) > 5.0)  # 255 unit-variance residuals: P(any > 5) ~ 1e-4
+
+
 def test_projected_standard_error_uses_the_normal():
     poly = np.array([[0.0, 0.0], [100.0, 0.0]])  # horizontal: normal is y
     pts = np.array([[10.0, 1.0], [20.0, -2.0], [30.0, 0.5]])
