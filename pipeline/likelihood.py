@@ -9,14 +9,16 @@ wrong branch. The observed points come in beam order with an arc length ``s``; t
 them along the predicted curve: point ``i`` may only match the part of the predicted polyline
 whose arc length lies in the window
 
-    [S_{i-1} - back,  S_{i-1} + factor * (s_i - s_{i-1}) + fwd]
+    [T_{i-1} - back,  T_{i-1} + factor * (s_i - s_{i-1}) + fwd]
 
-around the predicted arc length ``S_{i-1}`` of the previous point's match (the first point
-searches ``[0, first_window * total length]``, i.e. near the laser entry). Branches that cross are
-separated along the curve by far more than the window, so a point at a crossing keeps to its own
-branch; because the window follows the previous match instead of a global map ``s -> S``, the
-arc-length inflation of a noisy observed polyline (a few % per pixel of jitter) and gaps in the
-observation do not accumulate into a drift. ``factor > 1`` allows for gaps whose chord is shorter
+around ``T_{i-1}``, the furthest predicted arc length matched by the points before ``i`` (the first
+point searches ``[0, first_window * total length]``, i.e. near the laser entry). Branches that
+cross are separated along the curve by far more than the window, so a point at a crossing keeps
+to its own branch; a noisy point that matches a branch running close beside its own (a reflection
+folding back over the incoming beam) does not drag the window back with it, because the window
+follows the furthest match. And because the window follows the matches instead of a global map
+``s -> S``, the arc-length inflation of a noisy observed polyline (a few % per pixel of jitter) and
+gaps in the observation do not accumulate into a drift. ``factor > 1`` allows for gaps whose chord is shorter
 than the arc they skip. Past the ends of the predicted polyline the end segments continue as
 straight lines, so that a residual stays continuous as the predicted end moves.
 
@@ -145,7 +147,6 @@ def track_residuals(points, s_obs, sigma_xy, poly, back, factor, fwd, first_wind
     S[0] = 0.0
     for j in range(1, m):
         S[j] = S[j - 1] + math.hypot(poly[j, 0] - poly[j - 1, 0], poly[j, 1] - poly[j - 1, 1])
-    cur = 0.0
     top = -np.inf
     for i in range(n):
         if i == 0:
@@ -211,7 +212,6 @@ def track_residuals(points, s_obs, sigma_xy, poly, back, factor, fwd, first_wind
         r[i] = bsign * math.sqrt(best)
         sig[i] = math.sqrt((bnx * sigma_xy[i, 0]) ** 2 + (bny * sigma_xy[i, 1]) ** 2)
         pos[i] = bpos
-        cur = bpos
         top = max(top, bpos)
     return r, sig, pos
 
