@@ -252,6 +252,7 @@ def _sbc_one(args) -> tuple[float, float, float, float, int, float, float]:
     from . import fit as fitmod, forward
     from .likelihood import CenterlineData, Likelihood, LogPosterior
     from .priors import ParameterSet
+    from .toy_curves import ar1_noise
 
     cfg = config.load(config_path)
     fm = forward.build_forward_model(cfg)
@@ -264,7 +265,9 @@ def _sbc_one(args) -> tuple[float, float, float, float, int, float, float]:
         lam = math.exp(rng.uniform(math.log(2.0), math.log(20.0)))
         k = math.exp(rng.uniform(-math.log(2.0), math.log(2.0)))
         s_true = np.r_[0.0, np.cumsum(np.hypot(*np.diff(curve, axis=0).T))]
-        obs = curve + k * sigma_px * np.column_stack([_ou_noise(s_true, lam, rng), _ou_noise(s_true, lam, rng)])
+        rho = np.exp(-np.diff(s_true) / lam)  # Ornstein-Uhlenbeck along the beam
+        obs = curve + k * sigma_px * np.column_stack([ar1_noise(len(s_true), rho, rng),
+                                                      ar1_noise(len(s_true), rho, rng)])
         like_kw = {"correlation": "ar1", "corr_length_px": None, "sigma_scale": None}
     else:
         obs = curve + rng.normal(0.0, sigma_px, curve.shape)
@@ -283,17 +286,6 @@ def _sbc_one(args) -> tuple[float, float, float, float, int, float, float]:
         return float(np.log(truth["D"])), np.nan, np.nan, dt, res.evaluations["total"], *noise
     return (float(np.log(truth["D"])), float(np.log(res.estimates["D"])), float(res.laplace_sd["D"]), dt,
             res.evaluations["total"], *noise)
-
-
-def _ou_noise(s: np.ndarray, corr_length: float, rng: np.random.Generator) -> np.ndarray:
-    """Unit-variance Ornstein-Uhlenbeck process sampled at the arc lengths ``s``."""
-    e = np.empty(len(s))
-    e[0] = rng.normal()
-    phi = np.exp(-np.diff(s) / corr_length)
-    w = rng.normal(size=len(s) - 1) * np.sqrt(1.0 - phi**2)
-    for i in range(1, len(s)):
-        e[i] = phi[i - 1] * e[i - 1] + w[i - 1]
-    return e
 
 
 def _coverage(rows: list) -> dict:

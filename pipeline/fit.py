@@ -445,16 +445,6 @@ NOISE_ROUNDS = 10
 NOISE_RTOL = 0.02
 
 
-def _noise_settings(likelihood: Likelihood, names: Sequence[str]) -> list[float]:
-    return [v for name in names for v in getattr(likelihood, name)]
-
-
-def _set_noise_settings(likelihood: Likelihood, names: Sequence[str], values: Sequence[float]) -> None:
-    n = len(likelihood.datasets)
-    for j, name in enumerate(names):
-        setattr(likelihood, name, list(values[j * n:(j + 1) * n]))
-
-
 def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any) -> FitResult:
     """MAP fit that first estimates the noise settings (correlation length, error scale) it lacks.
 
@@ -502,14 +492,15 @@ def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any
             seconds += res.time_s
             if not (res.converged and math.isfinite(res.objective)) or rounds >= NOISE_ROUNDS:
                 break
-            used = _noise_settings(likelihood, need)
+            used = {name: getattr(likelihood, name) for name in need}
             for name in need:
                 setattr(likelihood, name, None)
-            likelihood.estimate_noise(res.last_point)
+            new = likelihood.estimate_noise(res.last_point)
             change = max(abs(math.log(max(b, 1e-300) / max(a, 1e-300)))
-                         for a, b in zip(used, _noise_settings(likelihood, need)))
+                         for name in need for a, b in zip(used[name], new[name]))
             if change < NOISE_RTOL:
-                _set_noise_settings(likelihood, need, used)  # the ones this fit used, within NOISE_RTOL
+                for name in need:  # the ones this fit used, within NOISE_RTOL
+                    setattr(likelihood, name, used[name])
                 break
             x0 = np.asarray(res.theta)
         res.extra["noise_rounds"] = rounds

@@ -18,8 +18,8 @@ to its own branch; a noisy point that matches a branch running close beside its 
 folding back over the incoming beam) does not drag the window back with it, because the window
 follows the furthest match. And because the window follows the matches instead of a global map
 ``s -> S``, the arc-length inflation of a noisy observed polyline (a few % per pixel of jitter) and
-gaps in the observation do not accumulate into a drift. ``factor > 1`` allows for gaps whose chord is shorter
-than the arc they skip. Past the ends of the predicted polyline the end segments continue as
+gaps in the observation do not accumulate into a drift. ``factor > 1`` allows for gaps whose
+chord is shorter than the arc they skip. Past the ends of the predicted polyline the end segments continue as
 straight lines, so that a residual stays continuous as the predicted end moves.
 
 Noise models
@@ -48,11 +48,11 @@ and slower drifts), both larger and longer-ranged than the standard errors and t
 autocorrelation suggest. On the test chain's clean render (tests/test_chain.py) the lag-1
 estimate (5.2 px, ``k = 1``) gave a 95 % interval of D that missed the truth by 2.8 sd; the joint
 estimate (11.7 px, ``k = 1.62``) puts it 1.6 sd away. On photo-like images, whose residuals are
-the camera noise smoothed by the extraction, both agree (1.9 and 2.1 px; ``k`` 1.04, and 0.99-1.20 on
-the committed photo series). ``rrte bench infer`` checks the coverage of this plug-in under
-``plugin``. The coverage test (tests/test_sample.py) and ``bench_infer``
-compare the options on AR(1)-correlated synthetic data; ``'ar1'`` is the default because its
-intervals are the honest ones there.
+the camera noise smoothed by the extraction, both agree (1.9 and 2.1 px; ``k`` 1.04, and
+0.99-1.20 on the committed photo series). ``rrte bench infer`` checks the coverage of this
+plug-in under ``plugin``. The coverage test (tests/test_sample.py) and ``bench_infer`` compare the
+options on AR(1)-correlated synthetic data; ``'ar1'`` is the default because its intervals are
+the honest ones there.
 """
 
 from __future__ import annotations

@@ -268,14 +268,19 @@ class SyntheticObservation:
                 "intensity": np.ones(n), "flags": self.outlier.astype(int)}
 
 
-def ar1_noise(n: int, rho: float, rng: np.random.Generator) -> np.ndarray:
-    """Stationary AR(1) sequence of unit variance: ``e_i = rho e_{i-1} + sqrt(1 - rho^2) w_i``."""
+def ar1_noise(n: int, rho: float | np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Stationary AR(1) sequence of unit variance: ``e_i = rho_i e_{i-1} + sqrt(1 - rho_i^2) w_i``.
+
+    ``rho`` is one value, or one per step (``n - 1`` values, e.g. ``exp(-diff(s) / lambda)`` for an
+    Ornstein-Uhlenbeck process sampled at unevenly spaced arc lengths ``s``).
+    """
     w = rng.standard_normal(n)
+    rho = np.broadcast_to(np.asarray(rho, float), (max(n - 1, 0),))
+    q = np.sqrt(1.0 - rho * rho)
     e = np.empty(n)
     e[0] = w[0]
-    q = math.sqrt(1.0 - rho * rho)
     for i in range(1, n):
-        e[i] = rho * e[i - 1] + q * w[i]
+        e[i] = rho[i - 1] * e[i - 1] + q[i - 1] * w[i]
     return e
 
 
