@@ -3,7 +3,7 @@
 #   snakemake --cores 2                       the default: the paper's scenes rendered, the photo
 #                                             series of data_synthetic/ extracted, fitted, sampled
 #                                             and reported into results/
-#   snakemake --cores 2 synthetic             regenerate data_synthetic/ (pipeline/synthetic.py)
+#   snakemake --cores 2 synthetic             regenerate data_synthetic/ (pipeline/workflow/synthetic.py)
 #   snakemake --cores 2 --keep-going --config sweeps='[d_three]'
 #                                             a parameter sweep (configs/sweeps/d_three.yaml)
 #   snakemake --profile profiles/slurm ...    scale out (profiles/*/config.v9+.yaml)
@@ -20,7 +20,7 @@ from snakemake.utils import validate
 
 from pipeline.config import SCHEMA_PATH, load as load_config
 from pipeline.errors import InputError
-from pipeline import sweep as sweepmod
+from pipeline.workflow import sweep as sweepmod
 
 REPO = Path(workflow.basedir)
 
@@ -273,7 +273,7 @@ rule sweep_config:
         mem_mb=500,
         runtime=5,
     shell:
-        "python -m pipeline.sweep config {input.sweep} {wildcards.point} -o {output} > {log} 2>&1"
+        "python -m pipeline.workflow.sweep config {input.sweep} {wildcards.point} -o {output} > {log} 2>&1"
 
 
 rule sweep_simulate:
@@ -368,7 +368,7 @@ rule sweep_summary:
         mem_mb=1000,
         runtime=10,
     shell:
-        "python -m pipeline.sweep summarise {params.sweep} --results {params.results} --csv {output.csv} --html {output.html} > {log} 2>&1"
+        "python -m pipeline.workflow.sweep summarise {params.sweep} --results {params.results} --csv {output.csv} --html {output.html} > {log} 2>&1"
 
 
 def _summarise_after_failure():
@@ -411,7 +411,7 @@ rule synthetic_setup:
     log:
         f"{RESULTS}/synthetic/logs/setup.log",
     shell:
-        f"python -m pipeline.synthetic setup {SYN} > {{log}} 2>&1"
+        f"python -m pipeline.workflow.synthetic setup {SYN} > {{log}} 2>&1"
 
 
 rule synthetic_photo:
@@ -435,4 +435,4 @@ rule synthetic_charuco:
     log:
         f"{RESULTS}/synthetic/logs/charuco.log",
     shell:
-        f"python -m pipeline.synthetic charuco {SYN} --views {N_SYN_VIEWS} > {{log}} 2>&1"
+        f"python -m pipeline.workflow.synthetic charuco {SYN} --views {N_SYN_VIEWS} > {{log}} 2>&1"

@@ -18,15 +18,15 @@ from .errors import NotBuiltError, RrteError
 # subcommand -> (module, one-line help). Each module provides add_arguments(parser) and
 # command(args) -> int; a module that does not exist yet makes its subcommand say so.
 COMMANDS = {
-    "simulate": ("pipeline.render", "render an OpenEXR image of a config's scene (RRTE photon mapping)"),
-    "trace": ("pipeline.trace_cmd", "write the laser path through the tank for a config as CSV"),
-    "calibrate": ("pipeline.calibration", "camera intrinsics from ChArUco board photos"),
-    "extract": ("pipeline.centerline", "sub-pixel beam centerline from an image"),
-    "fit": ("pipeline.fit", "maximum a posteriori diffusion-profile parameters (nlopt)"),
-    "sample": ("pipeline.sample", "posterior of the diffusion-profile parameters (emcee)"),
-    "report": ("pipeline.report", "HTML beam-fit report"),
-    "bench": ("pipeline.bench", "measure a hot path against its baseline; prints JSON"),
-    "compile": ("pipeline.warmup", "compile the Numba kernels into their cache before parallel work"),
+    "simulate": ("pipeline.render.render", "render an OpenEXR image of a config's scene (RRTE photon mapping)"),
+    "trace": ("pipeline.workflow.trace", "write the laser path through the tank for a config as CSV"),
+    "calibrate": ("pipeline.measure.calibration", "camera intrinsics from ChArUco board photos"),
+    "extract": ("pipeline.measure.centerline", "sub-pixel beam centerline from an image"),
+    "fit": ("pipeline.infer.fit", "maximum a posteriori diffusion-profile parameters (nlopt)"),
+    "sample": ("pipeline.infer.sample", "posterior of the diffusion-profile parameters (emcee)"),
+    "report": ("pipeline.workflow.report", "HTML beam-fit report"),
+    "bench": ("pipeline.workflow.bench", "measure a hot path against its baseline; prints JSON"),
+    "compile": ("pipeline.workflow.compile", "compile the Numba kernels into their cache before parallel work"),
 }
 
 

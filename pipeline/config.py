@@ -22,7 +22,11 @@ import yaml
 
 from .errors import InputError
 
-SCHEMA_PATH = Path(__file__).resolve().parent.parent / "configs" / "schema.json"
+#: the repository root: configs/ and data_synthetic/ sit beside the package
+ROOT = Path(__file__).resolve().parent.parent
+SCHEMA_PATH = ROOT / "configs" / "schema.json"
+#: the default scene (laser at 3.30 cm), used by the benches and `rrte compile`
+DEFAULT_CONFIG = ROOT / "configs" / "bouncing_330.yaml"
 
 
 class _Loader(yaml.SafeLoader):

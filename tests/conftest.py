@@ -40,11 +40,11 @@ def pytest_sessionstart(session) -> None:
     config = session.config
     if hasattr(config, "workerinput") or not config.getoption("numprocesses", None):
         return
-    from pipeline import warmup
+    from pipeline.workflow import compile as compile_cmd
 
     tw = config.get_terminal_writer()
     try:
-        took = warmup.compile_kernels()
+        took = compile_cmd.compile_kernels()
         tw.line(f"rrte compile: Numba kernels cached ({', '.join(f'{k} {v:.0f} s' for k, v in took.items())})")
     except Exception as exc:  # the tests that use the failing stage report it properly
         tw.line(f"rrte compile failed ({exc.__class__.__name__}: {exc}); the tests compile as they go", red=True)

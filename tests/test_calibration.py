@@ -2,12 +2,17 @@
 
 import numpy as np
 import pytest
-
-from pipeline.calibration import (BOARD_DEFAULTS, calibrate, calibrate_files, make_board, markers_from_config,
-                                  pose_from_markers)
-from pipeline.camera import look_at, read_camera_yaml
-from pipeline.errors import InputError
 from synth_images import charuco_views, marker_corners_world, marker_plane_scene
+
+from pipeline.errors import InputError
+from pipeline.measure.calibration import (
+    BOARD_DEFAULTS,
+    calibrate,
+    calibrate_files,
+    make_board,
+)
+from pipeline.measure.markers import markers_from_config, pose_from_markers
+from pipeline.optics.camera import look_at, read_camera_yaml
 
 K_TRUE = np.array([[1400.0, 0.0, 805.3], [0.0, 1395.0, 497.1], [0.0, 0.0, 1.0]])
 DIST_TRUE = np.array([-0.12, 0.05, 0.0, 0.0, 0.0])

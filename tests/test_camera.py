@@ -4,8 +4,8 @@ rays through pixels, look_at conventions, YAML round trip, bad input."""
 import numpy as np
 import pytest
 
-from pipeline.camera import Camera, camera_from_config, look_at, read_camera_yaml, write_camera_yaml
 from pipeline.errors import InputError
+from pipeline.optics.camera import Camera, camera_from_config, look_at, read_camera_yaml, write_camera_yaml
 
 
 def _manual_project(X, K, dist, R, t):

@@ -1,7 +1,7 @@
 """Beam centerline extraction against analytic truth (issue 4 acceptance figures).
 
 The synthetic beam's cross-section is an exact pixel-integrated Gaussian centred on the analytic
-curve (see pipeline.synthetic_beam), so the RMS perpendicular distance measures the extractor.
+curve (see pipeline.workflow.synthetic_beam), so the RMS perpendicular distance measures the extractor.
 Thresholds are the issue's acceptance figures, not fitted to the results.
 """
 
@@ -10,13 +10,22 @@ import json
 
 import numpy as np
 import pytest
+from synth_images import (
+    BeamScene,
+    compare_to_truth,
+    distance_to_polyline,
+    photo_jpeg,
+    photo_scene,
+    render_clean,
+    render_photo_linear,
+    sensor,
+    visible_truth,
+)
 
-from pipeline import centerline as C
-from pipeline.camera import look_at
 from pipeline.errors import InputError, NoBeamError
 from pipeline.imageio import read_image
-from synth_images import (BeamScene, compare_to_truth, distance_to_polyline, photo_jpeg, photo_scene, render_clean,
-                          render_photo_linear, sensor, visible_truth)
+from pipeline.measure import centerline as C
+from pipeline.optics.camera import look_at
 
 SEEDS = (3, 11, 13)
 

@@ -7,7 +7,6 @@ import sys
 
 import pytest
 import yaml
-
 from conftest import CONFIGS
 
 TRUE_D = 4.6e-10
@@ -54,7 +53,7 @@ def test_one_photo_posterior_with_cli_defaults():
     extracted, fitted and sampled with the CLI's default optimizer and sampler settings. The chain
     must converge on its own criterion (> 50 tau, tau settled), and D must be within 1 % of the
     truth with the truth inside the 95 % interval; speed is reported by the bench, not tested."""
-    from pipeline import bench
+    from pipeline.workflow import bench
 
     r = bench.bench_one_photo()
     assert r["map_converged"] and r["posterior_converged"]

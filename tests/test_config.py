@@ -6,11 +6,10 @@ import sys
 
 import pytest
 import yaml
+from conftest import CONFIGS
 
 from pipeline import config
 from pipeline.errors import InputError
-
-from conftest import CONFIGS
 
 
 @pytest.mark.parametrize("name", ["bouncing_330", "bouncing_258", "bending"])

@@ -1,4 +1,4 @@
-"""Tests for pipeline.diffusion: exact series, erf approximation, numerical Fick solver, dispatch."""
+"""Tests for pipeline.physics.diffusion: exact series, erf approximation, numerical Fick solver, dispatch."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ from scipy.integrate import quad
 from scipy.interpolate import CubicSpline
 from scipy.special import erfc
 
-from pipeline import diffusion, sucrose
 from pipeline.errors import InputError
+from pipeline.physics import diffusion, sucrose
 
 # the realistic tank of the issue
 H, H0, SIGMA0, D, WB, WT = 0.08, 0.03, 0.002, 4.6e-10, 0.6, 0.0

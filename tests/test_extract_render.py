@@ -6,7 +6,7 @@ into a temporary folder; the clean EXR and the photo-like JPEG (Bayer, shot/read
 core, JPEG 70) are extracted through ``extract_file`` with the scene config and no extract
 settings (the defaults must work), and compared to the render's ground truth: the main branch's
 projected centerline in the EXR header, and the other Fresnel branches traced and projected the
-same way (pipeline.centerline.render_truth).
+same way (pipeline.measure.centerline.render_truth).
 
 Thresholds are the issue's acceptance figures, not fitted to the results.  The comparison's own
 error is negligible against them: the truth is sampled every ~1 px on curves of radius >~ 300 px,
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import centerline as C
+from pipeline.measure import centerline as C
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "bouncing_330.yaml"
 
@@ -55,7 +55,7 @@ def test_one_ordered_curve_through_the_bounce(case, kind):
     assert np.hypot(*(xy[-1] - pieces[-1][-1])) < 5.0
     assert np.all(np.diff(cl.s) >= 0)
     # every valid point before the jump lies on the down-leg, every one after on the up-leg
-    from pipeline.synthetic_beam import distance_to_polyline
+    from pipeline.workflow.synthetic_beam import distance_to_polyline
     d0 = distance_to_polyline(xy, pieces[0])[0]
     d1 = distance_to_polyline(xy, pieces[1])[0]
     leg = np.where(d0 < d1, 0, 1)
@@ -104,7 +104,7 @@ def bright(tmp_path_factory):
     The beam is narrow (sigma ~1 px) and bright (full well 20000 e-: shot noise ~1 %), so the
     position error of the photo-like JPEG is dominated by demosaicing and JPEG quantisation, which
     the pixel noise model does not describe: the error floor estimated from the curve's local
-    scatter (pipeline.centerline._scatter_floor) must account for it.
+    scatter (pipeline.measure.centerline._scatter_floor) must account for it.
     """
     from pipeline import config
     name = CONFIG.with_name("bouncing_258.yaml")

@@ -1,4 +1,4 @@
-"""Tests of pipeline.fit and pipeline.priors: recovery on the toy model, bad input, honest status."""
+"""Tests of pipeline.infer.fit and pipeline.infer.priors: recovery on the toy model, bad input, honest status."""
 
 from __future__ import annotations
 
@@ -11,11 +11,19 @@ import pytest
 import yaml
 
 from pipeline.errors import InputError
-from pipeline.fit import (GLOBAL_ALGS, NOISE_ROUNDS, NOISE_RTOL, build_problem, fit_map, fit_with_correlation, read_centerline_csv,
-                          write_centerline_csv)
-from pipeline.likelihood import CenterlineData, Likelihood, LogPosterior
-from pipeline.priors import Parameter, ParameterSet
-from pipeline.toy_curves import ToyBounce, simulate_observation
+from pipeline.infer.fit import (
+    GLOBAL_ALGS,
+    NOISE_ROUNDS,
+    NOISE_RTOL,
+    build_problem,
+    fit_map,
+    fit_with_correlation,
+    read_centerline_csv,
+    write_centerline_csv,
+)
+from pipeline.infer.likelihood import CenterlineData, Likelihood, LogPosterior
+from pipeline.infer.priors import Parameter, ParameterSet
+from pipeline.infer.toy_curves import ToyBounce, simulate_observation
 
 ROOT = Path(__file__).resolve().parent.parent
 TRUTH = {"ell": math.sqrt(2 * 4.6e-10 * 86400.0), "h": 0.030, "z0": 0.033, "theta0": 0.002, "s_extra_px": 0.1}
@@ -235,7 +243,7 @@ def test_time_series_of_different_experiments(tmp_path):
 
 
 def test_elapsed_times_from_exif_in_the_sidecars(tmp_path):
-    from pipeline.fit import elapsed_times
+    from pipeline.infer.fit import elapsed_times
     paths = []
     for k, stamp in enumerate(["2024-03-02T09:00:00", "2024-03-02T21:00:00"]):
         p = tmp_path / f"c{k}.csv"
@@ -253,7 +261,8 @@ def test_elapsed_times_from_exif_in_the_sidecars(tmp_path):
 def test_schema_enums_are_the_choices_the_code_accepts():
     # configs/schema.json is the single source of the fit section; the code's own lists of choices
     # (which name the allowed values in its error messages) must be the schema's
-    from pipeline import config, fit, likelihood, priors
+    from pipeline import config
+    from pipeline.infer import fit, likelihood, priors
 
     fs = config.schema()["properties"]["fit"]["properties"]
     par = fs["parameters"]["additionalProperties"]["properties"]

@@ -4,13 +4,16 @@ import math
 
 import numpy as np
 import pytest
-
-from pipeline import camera as cammod, config, fit, forward, scene as sc, truth
-from pipeline.errors import InputError
-from pipeline.likelihood import CenterlineData, Likelihood, LogPosterior
-from pipeline.priors import ParameterSet
-
 from conftest import CONFIGS
+
+from pipeline import config
+from pipeline.errors import InputError
+from pipeline.infer import fit, forward
+from pipeline.infer.likelihood import CenterlineData, Likelihood, LogPosterior
+from pipeline.infer.priors import ParameterSet
+from pipeline.optics import camera as cammod
+from pipeline.optics import scene as sc
+from pipeline.render import truth
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +52,7 @@ def test_densify_error_is_the_cubic_interpolation_bound():
 def test_fast_polyline_matches_an_exact_fine_projection(cfg):
     """What the likelihood sees (exact projections every 4 mm, two midpoint passes, 6 RK4 steps a
     camera ray) against exact projections every 0.25 mm (64 RK4 steps, Newton to 1e-12 m)."""
-    from pipeline.synthetic_beam import distance_to_polyline
+    from pipeline.workflow.synthetic_beam import distance_to_polyline
 
     ref = forward.ForwardModel(cfg, spacing=0.25e-3, densify=0)
     ref.RAY_STEPS, ref.NEWTON_TOL = 64, 1e-12
@@ -172,7 +175,7 @@ def test_fast_evaluation_equals_the_general_steps(cfg, variant):
 
 
 def test_fast_series_profile_equals_index_profile(cfg):
-    from pipeline import diffusion
+    from pipeline.physics import diffusion
 
     med, H = cfg["medium"], cfg["tank"]["liquid_height"]
     z = np.linspace(0.0, H, 257)
@@ -194,7 +197,7 @@ def test_fast_series_profile_equals_index_profile(cfg):
 
 
 def test_one_tau_cosine_sum_is_the_per_point_sum():
-    from pipeline import diffusion
+    from pipeline.physics import diffusion
 
     H = 0.08
     x = np.linspace(0.0, H, 257)
@@ -210,7 +213,7 @@ def test_one_tau_cosine_sum_is_the_per_point_sum():
 
 
 def test_numba_refractive_index_is_the_scipy_pchip():
-    from pipeline import sucrose
+    from pipeline.physics import sucrose
 
     rng = np.random.default_rng(3)
     w = np.r_[rng.uniform(0.0, 0.85, 2000), sucrose.W_NODES, -1e-10, 0.85 + 1e-10, np.nextafter(0.05, 0)]
@@ -258,7 +261,7 @@ def test_bad_parameters_at_evaluation_time(cfg):
 
 
 def test_liquid_samples_are_uniform_on_each_liquid_piece(cfg):
-    from pipeline import stratified
+    from pipeline.optics import stratified
 
     fm = forward.build_forward_model(cfg)
     path, _, _ = fm.laser_path({"D": 3e-10}, 0)

@@ -1,4 +1,4 @@
-"""Tests of pipeline.likelihood against independent computations (NumPy brute force, SciPy)."""
+"""Tests of pipeline.infer.likelihood against independent computations (NumPy brute force, SciPy)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,17 @@ import pytest
 from scipy import stats
 
 from pipeline.errors import InputError
-from pipeline.likelihood import (CenterlineData, Likelihood, ar1_gaussian_loglike, ar1_student_loglike,
-                                 estimate_correlation_length, student_log_norm, thinning_step, track_residuals)
-from pipeline.toy_curves import ToyBounce, simulate_observation
+from pipeline.infer.likelihood import (
+    CenterlineData,
+    Likelihood,
+    ar1_gaussian_loglike,
+    ar1_student_loglike,
+    estimate_correlation_length,
+    student_log_norm,
+    thinning_step,
+    track_residuals,
+)
+from pipeline.infer.toy_curves import ToyBounce, simulate_observation
 
 
 def brute_force_distance(points: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -74,7 +82,7 @@ def test_tracking_follows_a_branch_that_folds_back_over_the_incoming_one():
     # previous match, one noisy return point matched the incoming branch and the window then
     # followed that branch backwards: 59 residuals over 5 sd at the truth, log likelihood -4.8e4.
     # Around the furthest match the return points keep to their own branch.
-    from pipeline.sample import toy_problem
+    from pipeline.infer.sample import toy_problem
 
     model, params = toy_problem(None, corr_parameter=True)
     rng = np.random.default_rng(1)

@@ -3,11 +3,12 @@ voxel splines against scipy.ndimage, config-built media against the diffusion pr
 
 import numpy as np
 import pytest
+from conftest import CONFIGS
 from scipy.ndimage import map_coordinates
 
-from pipeline import config, diffusion, medium as md
-
-from conftest import CONFIGS
+from pipeline import config
+from pipeline.physics import diffusion
+from pipeline.physics import medium as md
 
 RNG = np.random.default_rng(7)
 

@@ -6,10 +6,14 @@ import sys
 
 import numpy as np
 import pytest
-
-from pipeline import config, fresnel, imageio, photons as ph, render, scene as sc, tracer as tr
-
 from conftest import CONFIGS
+
+from pipeline import config, imageio
+from pipeline.optics import scene as sc
+from pipeline.optics import tracer as tr
+from pipeline.physics import fresnel
+from pipeline.render import photons as ph
+from pipeline.render import render
 
 
 def _cfg(**camera):
@@ -216,7 +220,7 @@ def test_simulate_writes_exr_with_truth_preview_and_photo(tmp_path):
 
 
 def test_photo_like_keeps_colours_and_clips_the_core():
-    from pipeline import photo
+    from pipeline.render import photo
     cfg = {"photo": dict(seed=0, full_well=20000.0, saturation=0.5, ambient=0.0, read_noise=0.0)}
     for ch in range(3):
         rgb = np.zeros((40, 40, 3))
@@ -232,7 +236,7 @@ def test_photo_like_keeps_colours_and_clips_the_core():
 def _board_hit(scene, cam, uv, plane_y):
     from scipy.optimize import brentq
 
-    from pipeline import stratified
+    from pipeline.optics import stratified
     o, d = cam.pixel_rays(np.asarray(uv, float)[None])
     p = stratified.trace_stratified(scene, o[0], d[0], max_length=3.0, error_estimate=False)
     pos, s, _ = p.sample(2e-3)
@@ -267,7 +271,7 @@ def _predict_corner(scene, cam, xz, plane_y):
 def test_checkerboard_corners_land_where_the_stratified_solver_predicts():
     import cv2
 
-    from pipeline import medium as md
+    from pipeline.physics import medium as md
     cfg = config.load(CONFIGS / "checkerboard.yaml")
     cfg["camera"].update(width=320, height=200, fx=1500.0, cx=159.5, cy=199.5, target=[0.2, 0.05, 0.03])
     cfg["render"]["supersample"] = 2
@@ -294,7 +298,8 @@ def test_checkerboard_corners_land_where_the_stratified_solver_predicts():
 
 
 def test_rendered_aruco_markers_give_back_the_camera_pose():
-    from pipeline import calibration, photo
+    from pipeline.measure import markers
+    from pipeline.render import photo
     cfg = _cfg()
     cfg["render"].update(laser=False, supersample=1)
     cfg["markers"] = {"dictionary": "DICT_4X4_50", "size": 0.02, "items": [
@@ -303,7 +308,7 @@ def test_rendered_aruco_markers_give_back_the_camera_pose():
     res = render.render(cfg, progress=False)
     cam = res["camera"]
     img8 = photo.to_srgb8(res["rgb"], exposure=10)
-    rvec, tvec, rms = calibration.pose_from_markers(img8, cam, calibration.markers_from_config(cfg["markers"]),
+    rvec, tvec, rms = markers.pose_from_markers(img8, cam, markers.markers_from_config(cfg["markers"]),
                                                     "DICT_4X4_50")
     found = cam.with_pose(rvec, tvec)
     # corners located to ~0.3 px; the pitch is set by the 88 mm (~220 px) vertical spread of
@@ -319,7 +324,7 @@ def test_a_uniform_wall_seen_from_inside_the_graded_liquid_obeys_the_n2_law(z_ca
     """A submerged camera looking out through the front glass at a uniform diffuse wall sees
     n(z_cam)^2 T_liquid->glass T_glass->air L_wall: basic radiance L/n^2 is what crosses the
     interfaces and the curved path unchanged (Fresnel aside)."""
-    from pipeline import medium as md
+    from pipeline.physics import medium as md
     cfg = _cfg(width=9, height=9, fx=4000.0, position=[0.2, 0.01, z_cam], target=[0.2, -1.0, z_cam])
     cfg["render"].update(laser=False)
     cfg["render"]["background"].update(type="wall", plane_y=-0.3, wall=0.01)

@@ -1,9 +1,9 @@
-"""Tests of the beam-fit report (``rrte report``, pipeline/report.py).
+"""Tests of the beam-fit report (``rrte report``, pipeline/workflow/report.py).
 
 Real inputs, built quickly: two renders of the paper's bouncing scene (320x200 px, 16 sub-rays)
 at two diffusion times; centerlines from the forward model at the truth plus Gaussian noise of
 known sigma (extraction on images this small is unreliable, so the CSVs are synthetic, written
-with ``pipeline.fit.write_centerline_csv``); a MAP fit of D and h0 with NLopt; a short emcee run.
+with ``pipeline.infer.fit.write_centerline_csv``); a MAP fit of D and h0 with NLopt; a short emcee run.
 The HTML is parsed with ``html.parser`` for the elements the report promises.
 """
 
@@ -21,14 +21,15 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import __version__, cli, config as cfgmod, imageio, render
+from pipeline import __version__, cli, imageio
+from pipeline import config as cfgmod
 from pipeline.errors import InputError
-from pipeline.fit import build_problem, fit_map, write_centerline_csv
-from pipeline.forward import build_forward_model
-from pipeline.likelihood import LogPosterior
-from pipeline.sample import sample_posterior
-
-from pipeline import report
+from pipeline.infer.fit import build_problem, fit_map, write_centerline_csv
+from pipeline.infer.forward import build_forward_model
+from pipeline.infer.likelihood import LogPosterior
+from pipeline.infer.sample import sample_posterior
+from pipeline.render import render
+from pipeline.workflow import report
 
 ROOT = Path(__file__).resolve().parent.parent
 TIMES = [43200.0, 86400.0]
@@ -266,7 +267,7 @@ def test_report_numbers_against_independent_answers(inputs, full):
         assert abs(ph.stats["chi2_per_point"] - 1.0) < 4 * math.sqrt(2.0 / n)
         assert ph.stats["rms_px"] == pytest.approx(SIGMA_PX, rel=4 / math.sqrt(2 * n))
     for k, pr in enumerate(data.profiles):
-        # the report's profile is the fitted forward model's (pipeline.forward.profile on its grid of
+        # the report's profile is the fitted forward model's (pipeline.infer.forward.profile on its grid of
         # 2^k + 1 nodes): they share the nodes z = i H / 8 (i = 0..8), where both are the same closed form
         z_fm, n_fm = fm.profile(data.fit["estimates"], k)
         common = np.arange(0, 201, 25)
@@ -351,7 +352,7 @@ def test_bad_inputs_name_the_file_and_leave_nothing(inputs, tmp_path, capsys):
 
 def test_reads_rrte_extract_csv_with_flagged_rows(inputs, tmp_path):
     """The extraction's own CSV format (sigma_x_px, ..., NaN in flagged rows) and its sidecar."""
-    from pipeline import centerline as clmod
+    from pipeline.measure import centerline as clmod
 
     src = clmod.read_centerline_csv(inputs["csvs"][0])  # the fit-format CSV of photo 0
     n = len(src["s_px"])

@@ -1,4 +1,4 @@
-"""Tests of pipeline.sample: correctness on a known Gaussian, resumable backend, status, calibration."""
+"""Tests of pipeline.infer.sample: correctness on a known Gaussian, resumable backend, status, calibration."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 from scipy import stats
 
 from pipeline.errors import InputError
-from pipeline.priors import Parameter, ParameterSet
-from pipeline.sample import calibration_run, sample_posterior
+from pipeline.infer.priors import Parameter, ParameterSet
+from pipeline.infer.sample import calibration_run, sample_posterior
 
 MEAN = np.array([1.0, -2.0, 0.5])
 COV = np.array([[1.0, 0.8, 0.1], [0.8, 1.0, 0.0], [0.1, 0.0, 0.25]])
@@ -97,7 +97,7 @@ def binomial_region(n: int, p: float, alpha: float = 1e-3) -> tuple[float, float
 
 
 def test_simulation_based_calibration_small():
-    # small version of the bench (pipeline.sample.bench_infer runs >= 100 datasets, all parameters
+    # small version of the bench (pipeline.infer.sample.bench_infer runs >= 100 datasets, all parameters
     # free): 20 prior draws, laser height and angle fixed, 12 px point spacing, 16 walkers, chains
     # of 50 tau with a 5 % tau-change rule. The tolerance is the binomial region for 20 datasets at
     # a 1e-3 false-alarm rate, e.g. [0.35, 0.95] for 68 %; it still catches the typical failure,

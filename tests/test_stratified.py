@@ -1,4 +1,4 @@
-"""Exact stratified-medium solver (pipeline.stratified) against closed-form answers.
+"""Exact stratified-medium solver (pipeline.optics.stratified) against closed-form answers.
 
 Tolerances: the quadrature is exact to rounding once converged (~1e-15 relative per leg, see the
 convergence test), so positions over ~1 m of path carry ~1e-15 m of rounding per leg and the
@@ -17,10 +17,10 @@ import pytest
 from scipy.integrate import quad, solve_ivp
 from scipy.special import erfc
 
-from pipeline import medium as md
-from pipeline import scene as sc
-from pipeline import stratified as st
 from pipeline.errors import InputError
+from pipeline.optics import scene as sc
+from pipeline.optics import stratified as st
+from pipeline.physics import medium as md
 
 TOL = 1e-11  # m (see module docstring)
 NG = 1.5168
@@ -36,7 +36,7 @@ def tank_cfg(L=1.0, laser=(-0.05, 0.05, 0.02), d=(1.0, 0.0, 0.0)):
 
 def fresnel_angles(n1, n2, cos_i, frac_s=0.5):
     """Fresnel reflectance from the sine and tangent laws (Born & Wolf 1.5.3), independent of
-    the amplitude form in pipeline.fresnel."""
+    the amplitude form in pipeline.physics.fresnel."""
     ti = math.acos(min(cos_i, 1.0))
     st_ = n1 / n2 * math.sin(ti)
     if st_ >= 1.0:
@@ -610,7 +610,7 @@ def test_merged_panels_agree_with_one_cell_panels_on_the_sucrose_bounce(erf_scen
     of the configured sucrose profile (whose n(w) table leaves kinks in n(z)).  Both carry their
     own error estimate; the difference must lie within them (plus rounding, ~1e-14 m) and TOL."""
     from pipeline import config
-    from pipeline.bench import DEFAULT_CONFIG
+    from pipeline.workflow.bench import DEFAULT_CONFIG
 
     cfg = config.load(DEFAULT_CONFIG)
     scenes = [(erf_scene[1], erf_scene[0]["laser"]), (sc.tank_scene(cfg), cfg["laser"])]

@@ -1,4 +1,4 @@
-"""Tests for pipeline.sucrose against the sources of REFERENCES.md §1a and §2.
+"""Tests for pipeline.physics.sucrose against the sources of REFERENCES.md §1a and §2.
 
 Independent data used here (not the model's nodes):
 * OIV-MA-AS2-02 Table II, every 1 % from 10 to 30 % plus 10.1 %, as reprinted in French law
@@ -15,8 +15,8 @@ import pytest
 from scipy.interpolate import CubicSpline
 from scipy.optimize import brentq
 
-from pipeline import sucrose
 from pipeline.errors import InputError
+from pipeline.physics import sucrose
 
 # OIV table II, % m/m -> n_D(20 °C, 589.3 nm), 5 decimals.
 OIV = {

@@ -1,4 +1,4 @@
-"""Tests of pipeline.sweep: expansion of sweep files into validated per-point configs, dotted keys,
+"""Tests of pipeline.workflow.sweep: expansion of sweep files into validated per-point configs, dotted keys,
 clear errors, and the summary from a sweep's result files (no Snakemake run here; the workflow
 tests run real sweeps)."""
 
@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import sweep as sw
 from pipeline.config import load, read_yaml
 from pipeline.errors import InputError
+from pipeline.workflow import sweep as sw
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = ROOT / "configs" / "bouncing_330.yaml"

@@ -6,7 +6,10 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.special import erfc
 
-from pipeline import fresnel, medium as md, scene as sc, tracer as tr
+from pipeline.optics import scene as sc
+from pipeline.optics import tracer as tr
+from pipeline.physics import fresnel
+from pipeline.physics import medium as md
 
 TIGHT = dict(method="dp45", rtol=1e-14, atol=1e-16, step=1e-3)
 
@@ -233,9 +236,10 @@ def test_brewster_and_total_internal_reflection():
 
 
 def test_ode_tracer_agrees_with_the_exact_invariant_solver_over_the_bouncing_path():
-    from pipeline import config, stratified
-
     from conftest import CONFIGS
+
+    from pipeline import config
+    from pipeline.optics import stratified
     cfg = config.load(CONFIGS / "bouncing_330.yaml")
     S = sc.tank_scene(cfg)
     o, d = cfg["laser"]["position"], cfg["laser"]["direction"]

@@ -29,8 +29,8 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 from scipy import special, stats
 
-from . import config
-from .errors import InputError
+from .. import config
+from ..errors import InputError
 
 PRIORS = ("uniform", "normal", "lognormal", "loguniform")
 SCALES = ("linear", "log")

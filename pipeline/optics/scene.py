@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import medium as md
+from ..physics import medium as md
 
 
 @dataclass

@@ -15,7 +15,7 @@ scatters (W), its position and its incoming direction:
 
 Either way the density of stored power is sigma_s times the fluence, so the beam radiance
 estimate of the seed, L = sum_j K(d_j) DeltaPhi_j P(omega_j, omega) tau_j / n(u_j)^2, needs no
-further factors (``pipeline.render`` gathers it). :class:`PhotonGrid` sorts photons into cells for
+further factors (``pipeline.render.render`` gathers it). :class:`PhotonGrid` sorts photons into cells for
 that gather.
 """
 
@@ -30,8 +30,8 @@ import numpy as np
 from numba import njit
 from scipy.stats import norm, qmc
 
-from . import tracer as tr
-from .scene import LIQUID, Scene
+from ..optics import tracer as tr
+from ..optics.scene import LIQUID, Scene
 
 
 @dataclass

@@ -1,7 +1,7 @@
 """``rrte simulate``: render a laser-through-sugar scene by non-linear photon mapping.
 
 Light transport follows the seed (DESIGN.md "Physics"): photons from the laser travel on curved
-paths (``pipeline.photons``); camera rays, traced backwards through the front glass and the
+paths (``pipeline.render.photons``); camera rays, traced backwards through the front glass and the
 graded liquid on curved paths too (so the camera sees the beam displaced, as a real camera does),
 gather the beam radiance estimate
 
@@ -31,9 +31,14 @@ import numba as nb
 import numpy as np
 from numba import njit
 
-from . import __version__, camera as cammod, config, medium as md, photons as ph, scene as sc, tracer as tr
-from .atomic import check_writable
-from .errors import InputError
+from .. import __version__, config
+from ..atomic import check_writable
+from ..errors import InputError
+from ..optics import camera as cammod
+from ..optics import scene as sc
+from ..optics import tracer as tr
+from ..physics import medium as md
+from . import photons as ph
 
 _INV_4PI = 1.0 / (4.0 * math.pi)
 
@@ -377,7 +382,7 @@ def _marker_params(cfg: dict) -> tuple[np.ndarray, np.ndarray]:
     size, white margin) and their bit images from cv2.aruco, for the kernel."""
     import cv2
 
-    from .calibration import markers_from_config
+    from ..measure.markers import markers_from_config
 
     sec = cfg.get("markers") or {}
     if not sec.get("items"):
@@ -422,7 +427,8 @@ def command(args: argparse.Namespace) -> int:
         if p:
             check_writable(p)
     res = render(cfg, progress=not args.quiet)
-    from . import imageio, photo
+    from .. import imageio
+    from . import photo
     header = dict(config=json.dumps(cfg), truth=json.dumps(res["truth"]), software=f"rrte {__version__}",
                   units="W m^-2 sr^-1 (linear radiance)")
     chans = {"R": res["rgb"][..., 0], "G": res["rgb"][..., 1], "B": res["rgb"][..., 2],
@@ -492,7 +498,7 @@ def bench_render(config_path: str | None = None) -> dict:
     import copy
     from pathlib import Path
 
-    path = config_path or str(Path(__file__).resolve().parent.parent / "configs" / "bouncing_330.yaml")
+    path = config_path or str(config.DEFAULT_CONFIG)
     cfg = config.load(path)
     cfg["camera"].update(width=1280, height=800)
     small = copy.deepcopy(cfg)

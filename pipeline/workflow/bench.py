@@ -21,10 +21,13 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.interpolate import CubicSpline
 
-from . import __version__, config, medium as md, scene as sc, tracer as tr
-from .errors import NotBuiltError
+from .. import __version__, config
+from ..errors import NotBuiltError
+from ..optics import scene as sc
+from ..optics import tracer as tr
+from ..physics import medium as md
 
-DEFAULT_CONFIG = os.path.join(os.path.dirname(__file__), "..", "configs", "bouncing_330.yaml")
+DEFAULT_CONFIG = str(config.DEFAULT_CONFIG)
 
 
 def _best_time(fn: Callable[[], object], repeat: int = 5, min_time: float = 0.2) -> float:
@@ -44,7 +47,7 @@ def _best_time(fn: Callable[[], object], repeat: int = 5, min_time: float = 0.2)
 
 
 def _sucrose_liquid(cfg: dict) -> tuple[md.Medium, CubicSpline]:
-    from . import diffusion
+    from ..physics import diffusion
 
     H = cfg["tank"]["liquid_height"]
     z = np.linspace(0.0, H, cfg["medium"]["grid_nodes"])
@@ -136,7 +139,7 @@ def bench_tracer(config_path: str = DEFAULT_CONFIG, target_error: float = 1e-9) 
     )
 
     # 3. the exact invariant solver on the same ray (quadrature of n cos(elevation) = const)
-    from . import stratified
+    from ..optics import stratified
 
     def inv():
         p = stratified.trace_stratified(ray_scene, x0, d0, max_length=L, error_estimate=False)
@@ -208,10 +211,10 @@ def bench_tracer(config_path: str = DEFAULT_CONFIG, target_error: float = 1e-9) 
 
 
 BENCHES: dict[str, tuple[str, str]] = {
-    "tracer": ("pipeline.bench", "bench_tracer"),
-    "extract": ("pipeline.centerline", "bench_extract"),
-    "infer": ("pipeline.bench", "bench_infer"),
-    "render": ("pipeline.render", "bench_render"),
+    "tracer": ("pipeline.workflow.bench", "bench_tracer"),
+    "extract": ("pipeline.measure.centerline", "bench_extract"),
+    "infer": ("pipeline.workflow.bench", "bench_infer"),
+    "render": ("pipeline.render.render", "bench_render"),
 }
 
 
@@ -233,7 +236,7 @@ def command(args: argparse.Namespace) -> int:
     text = json.dumps(res, indent=None if args.json else 1, default=float)
     print(text)
     if args.output:
-        from .atomic import write_text
+        from ..atomic import write_text
         write_text(args.output, text + "\n")
     return 0
 
@@ -247,12 +250,13 @@ def _sbc_one(args) -> tuple[float, float, float, float, int, float, float]:
     ``sigma_px``, reported exactly, independent-points likelihood. With it, the noise handling of ``rrte fit``'s defaults is tested instead: the
     noise is an Ornstein-Uhlenbeck process along the beam with a correlation length drawn
     log-uniform in 2-20 px, its standard errors are reported wrong by a factor ``k`` drawn
-    log-uniform in 1/2-2, and :func:`pipeline.fit.fit_with_correlation` estimates both."""
+    log-uniform in 1/2-2, and :func:`pipeline.infer.fit.fit_with_correlation` estimates both."""
     seed, config_path, sigma_px, plugin = args
-    from . import fit as fitmod, forward
-    from .likelihood import CenterlineData, Likelihood, LogPosterior
-    from .priors import ParameterSet
-    from .toy_curves import ar1_noise
+    from ..infer import fit as fitmod
+    from ..infer import forward
+    from ..infer.likelihood import CenterlineData, Likelihood, LogPosterior
+    from ..infer.priors import ParameterSet
+    from ..infer.toy_curves import ar1_noise
 
     cfg = config.load(config_path)
     fm = forward.build_forward_model(cfg)
@@ -325,10 +329,12 @@ def bench_one_photo(workers: int | None = None) -> dict:
 
     import yaml
 
-    from . import centerline, fit as fitmod, sample as samplemod
-    from .likelihood import LogPosterior
+    from ..infer import fit as fitmod
+    from ..infer import sample as samplemod
+    from ..infer.likelihood import LogPosterior
+    from ..measure import centerline
 
-    data = Path(__file__).resolve().parent.parent / "data_synthetic" / "bouncing_series"
+    data = config.ROOT / "data_synthetic" / "bouncing_series"
     truth = json.loads((data / "truth.json").read_text())
     one = copy.deepcopy(config.read_yaml(data / "experiment.yaml")[0])
     one["fit"]["times"] = one["fit"]["times"][:1]
@@ -373,11 +379,11 @@ def bench_infer(config_path: str = DEFAULT_CONFIG, n_sbc: int = 100, sigma_px: f
     """Inference figures with the physical forward model (forward evaluation, MAP fit, a
     simulation-based calibration of the MAP + Laplace intervals of D over ``n_sbc`` prior draws,
     and the same with ``rrte fit``'s default noise estimation under ``plugin``: :func:`_sbc_one`),
-    beside the toy-model posterior calibration of ``pipeline.sample.bench_infer``."""
+    beside the toy-model posterior calibration of ``pipeline.infer.sample.bench_infer``."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from . import forward
-    from .sample import bench_infer as toy_bench
+    from ..infer import forward
+    from ..infer.sample import bench_infer as toy_bench
 
     cfg = config.load(config_path)
     fm = forward.build_forward_model(cfg)

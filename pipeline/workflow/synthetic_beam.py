@@ -1,6 +1,6 @@
 """Synthetic images with known truth for the extraction and calibration stages.
 
-Used by the tests and by :func:`pipeline.centerline.bench_extract`, so that both measure the same
+Used by the tests and by :func:`pipeline.measure.centerline.bench_extract`, so that both measure the same
 thing.  Everything is drawn from analytic geometry:
 
 * a laser beam along a chain of parabolic arcs that bounce off the tank bottom (the shape of the
@@ -27,8 +27,8 @@ import cv2
 import numpy as np
 from numba import njit
 
-from .camera import Camera
-from .imageio import linear_to_srgb
+from ..imageio import linear_to_srgb
+from ..optics.camera import Camera
 
 
 # -- the beam -----------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ base64 PNG (matplotlib, ``corner``), no external files. It shows
   posterior-predictive curves (the forward model at up to ``max_draws`` posterior samples) and
   the MAP curve;
 * residuals vs arc length: the signed perpendicular distance of each point to the MAP curve,
-  tracked along the curve exactly as the likelihood does (``pipeline.likelihood``), with the
+  tracked along the curve exactly as the likelihood does (``pipeline.infer.likelihood``), with the
   per-point standard errors projected on the curve's normal as error bars;
 * n(z) and w(z) with 68 % / 95 % posterior bands, and the truth where known;
 * a corner plot, a parameter table (MAP, median, 68 % / 95 % intervals, units, truth);
@@ -16,7 +16,7 @@ base64 PNG (matplotlib, ``corner``), no external files. It shows
   (tau per parameter, chain length in tau, acceptance fraction, n_eff, cap hit) with a trace
   plot. A fit or posterior that did not converge is shown as NOT CONVERGED in red and every
   number that depends on it is marked as not trustworthy;
-* the reproduction: each photo beside a render of the fitted experiment (``pipeline.render``)
+* the reproduction: each photo beside a render of the fitted experiment (``pipeline.render.render``)
   from the same camera at the photo's time, and the differences between the photo's centerline
   and the MAP forward-model curve and the render's true beam projection.
 
@@ -42,11 +42,11 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from . import __version__
-from .atomic import atomic_path, check_writable
-from .errors import InputError, RrteError
+from .. import __version__
+from ..atomic import atomic_path, check_writable
+from ..errors import InputError, RrteError
 
-#: Parameters the forward model understands (``pipeline.forward``), with their units.
+#: Parameters the forward model understands (``pipeline.infer.forward``), with their units.
 KNOWN_UNITS = {"D": "m^2/s", "sigma0": "m", "h0": "m", "w_bottom": "1 (mass fraction)", "laser_dz": "m",
                "laser_tilt": "rad", "camera_dx": "m", "camera_dz": "m", "s_extra_px": "px", "sigma_scale": "1",
                "corr_length_px": "px"}
@@ -144,10 +144,10 @@ def _sidecar_path(csv_path: Path) -> Path | None:
 
 
 def read_centerline(path: str | Path, coordinates: str = "seen") -> PhotoCenterline:
-    """Read a centerline CSV (``rrte extract``'s or ``pipeline.fit.write_centerline_csv``'s columns).
+    """Read a centerline CSV (``rrte extract``'s or ``pipeline.infer.fit.write_centerline_csv``'s columns).
 
     Rows whose ``flags`` carry an invalidating bit (the sidecar's ``invalid_mask``, else
-    ``pipeline.centerline.FLAG_INVALID``) are kept apart as flagged points; the rest are the
+    ``pipeline.measure.centerline.FLAG_INVALID``) are kept apart as flagged points; the rest are the
     measurements the fit uses.
 
     Parameters
@@ -163,7 +163,7 @@ def read_centerline(path: str | Path, coordinates: str = "seen") -> PhotoCenterl
         Missing or unreadable file, missing columns, non-finite values in a valid row, arc length
         out of order, fewer than 3 valid points, a malformed sidecar.
     """
-    from . import centerline as clmod
+    from ..measure import centerline as clmod
 
     path = Path(path)
     if not path.is_file():
@@ -236,7 +236,7 @@ def load_truth(path: str | Path) -> dict[str, float]:
 
     Accepted forms: ``{"parameters": {"D": 4.6e-10, ...}}``, a flat ``{"D": 4.6e-10, ...}``, or a
     scene config (or ``{"config": {...}}``) whose ``medium`` section holds D, sigma0, h0 and
-    w_bottom. Names are those of the forward model (``pipeline.forward``), per-photo ``_k`` allowed.
+    w_bottom. Names are those of the forward model (``pipeline.infer.forward``), per-photo ``_k`` allowed.
     """
     data = _read_json(path, "truth file")
     if not isinstance(data, dict):
@@ -251,7 +251,7 @@ def load_truth(path: str | Path) -> dict[str, float]:
     for k, v in data.items():
         if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(float(v)):
             out[str(k)] = float(v)
-    from .forward import PHYSICAL
+    from ..infer.forward import PHYSICAL
     known = set(PHYSICAL) | set(KNOWN_UNITS)
     if not any((k in known) or (_PER_PHOTO.match(k) and _PER_PHOTO.match(k).group(1) in known) for k in out):
         raise InputError(f"{path}: truth file names none of the parameters {', '.join(sorted(known))}.")
@@ -265,7 +265,7 @@ def _elevation(d: Sequence[float]) -> float:
 
 def truth_from_render_config(hdr: dict, cfg: dict) -> dict[str, float]:
     """True parameter values of a rendered photo: its scene config vs the fit's config."""
-    from .forward import PHYSICAL
+    from ..infer.forward import PHYSICAL
 
     out: dict[str, float] = {}
     med = hdr.get("medium") or {}
@@ -311,7 +311,7 @@ def load_posterior(path: str | Path, params: Any, summary_path: str | Path | Non
     import emcee
     import h5py
 
-    from .sample import integrated_time
+    from ..infer.sample import integrated_time
 
     path = Path(path)
     if not path.is_file():
@@ -373,7 +373,7 @@ def _display_image(img: np.ndarray) -> np.ndarray:
     """8-bit sRGB of a linear image, at most EMBED_MAX_WIDTH wide (the caller keeps pixel extents)."""
     import cv2
 
-    from .photo import to_srgb8
+    from ..render.photo import to_srgb8
 
     rgb = img if img.ndim == 3 else np.repeat(img[..., None], 3, axis=2)
     out = to_srgb8(np.asarray(rgb, np.float32))
@@ -646,14 +646,14 @@ def _camera_section_for_render(cfg: dict, k_theta: Mapping[str, float], k: int, 
 
 def render_config(cfg: dict, theta: Mapping[str, float], k: int, time_s: float, cam, *,
                   scale: float = 1.0, sub_rays: int = 16) -> dict:
-    """A copy of ``cfg`` describing the fitted experiment of photo ``k`` for ``pipeline.render``.
+    """A copy of ``cfg`` describing the fitted experiment of photo ``k`` for ``pipeline.render.render``.
 
     The medium takes the fitted physical parameters (D, sigma0, h0, w_bottom) at the photo's
     time, the laser its fitted height offset and tilt, the camera its fitted centre offsets, as
-    the forward model applies them (``pipeline.forward``); the image is ``scale`` times the
+    the forward model applies them (``pipeline.infer.forward``); the image is ``scale`` times the
     photo's size with ``sub_rays`` laser sub-rays.
     """
-    from .forward import PHYSICAL
+    from ..infer.forward import PHYSICAL
 
     c = copy.deepcopy(cfg)
     for p in PHYSICAL:
@@ -677,7 +677,7 @@ def render_config(cfg: dict, theta: Mapping[str, float], k: int, time_s: float, 
 
 
 def _medium_for(cfg: dict, theta: Mapping[str, float], k: int, time_s: float) -> dict:
-    from .forward import PHYSICAL
+    from ..infer.forward import PHYSICAL
 
     med = dict(cfg["medium"])
     for p in PHYSICAL:
@@ -687,7 +687,7 @@ def _medium_for(cfg: dict, theta: Mapping[str, float], k: int, time_s: float) ->
 
 
 def _profile(z: np.ndarray, med: dict, H: float) -> tuple[np.ndarray, np.ndarray]:
-    from . import diffusion, sucrose
+    from ..physics import diffusion, sucrose
 
     w = diffusion.concentration(z, med, H)
     return sucrose.refractive_index(w), w
@@ -695,7 +695,7 @@ def _profile(z: np.ndarray, med: dict, H: float) -> tuple[np.ndarray, np.ndarray
 
 def _residuals(points, s, sigma, poly, window) -> tuple[np.ndarray, np.ndarray]:
     """Signed perpendicular distances to ``poly``, tracked as ``Likelihood.residuals`` does."""
-    from .likelihood import track_residuals
+    from ..infer.likelihood import track_residuals
 
     poly = np.ascontiguousarray(poly, float)
     poly = poly[np.isfinite(poly).all(1)]
@@ -783,11 +783,11 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     """
     from tqdm import tqdm
 
-    from . import imageio
-    from .camera import camera_from_config
-    from .fit import load_inference_config
-    from .forward import PHYSICAL, build_forward_model, derived_quantities
-    from .priors import ParameterSet
+    from .. import imageio
+    from ..infer.fit import load_inference_config
+    from ..infer.forward import PHYSICAL, build_forward_model, derived_quantities
+    from ..infer.priors import ParameterSet
+    from ..optics.camera import camera_from_config
 
     t_start = time.perf_counter()
     config = Path(config)
@@ -1041,7 +1041,7 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     # --- reproduction
     reproductions = []
     if reproduce:
-        from . import render as rmod
+        from ..render import render as rmod
 
         scale = min(1.0, math.sqrt(render_max_pixels / float(cam_cfg.width * cam_cfg.height)))
         for k, ph in enumerate(photos):

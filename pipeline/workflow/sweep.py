@@ -27,7 +27,7 @@ job; :func:`summarise` then writes ``summary.csv`` (recovered vs true per fitted
 interval coverage when sampled, timings from Snakemake's benchmark files, a status column marking
 failed points) and ``report.html`` (matplotlib figures embedded as PNG).
 
-CLI (``python -m pipeline.sweep``): ``list SWEEP``, ``config SWEEP POINT -o config.yaml``,
+CLI (``python -m pipeline.workflow.sweep``): ``list SWEEP``, ``config SWEEP POINT -o config.yaml``,
 ``summarise SWEEP --results DIR``.
 """
 
@@ -52,9 +52,9 @@ import jsonschema
 import numpy as np
 import yaml
 
-from .atomic import atomic_path, write_text
-from .config import read_yaml, schema, validate
-from .errors import InputError
+from ..atomic import atomic_path, write_text
+from ..config import read_yaml, schema, validate
+from ..errors import InputError
 
 #: JSON Schema of a sweep file.
 SWEEP_SCHEMA: dict = {
@@ -342,7 +342,7 @@ def write_point_config(sweep: Sweep, point: str, out: str | Path) -> Path:
     if point not in sweep.configs:
         raise InputError(f"{sweep.path}: no point '{point}'; the sweep has {', '.join(sweep.configs) or 'no points'}.")
     vals = ", ".join(f"{k} = {v!r}" for k, v in sweep.points[point].items())
-    text = (f"# sweep {sweep.name}, point {point}: {vals}\n# generated from {sweep.path} by pipeline.sweep; base {sweep.base_path}\n"
+    text = (f"# sweep {sweep.name}, point {point}: {vals}\n# generated from {sweep.path} by pipeline.workflow.sweep; base {sweep.base_path}\n"
             + yaml.safe_dump(sweep.configs[point], sort_keys=False, default_flow_style=None, width=110))
     out = Path(out)
     with atomic_path(out) as tmp:
@@ -605,10 +605,10 @@ def summarise(sweep: Sweep, results: str | Path, csv_out: str | Path | None = No
 
 # ----------------------------------------------------------------------------- CLI
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m pipeline.sweep {list,config,summarise} ...``; exit 2 on bad input."""
-    from .errors import RrteError
+    """``python -m pipeline.workflow.sweep {list,config,summarise} ...``; exit 2 on bad input."""
+    from ..errors import RrteError
 
-    ap = argparse.ArgumentParser(prog="python -m pipeline.sweep", description="parameter sweeps of rrte configs")
+    ap = argparse.ArgumentParser(prog="python -m pipeline.workflow.sweep", description="parameter sweeps of rrte configs")
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("list", help="print the points and their swept values")
     p.add_argument("sweep")
@@ -633,7 +633,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             c, h = summarise(sw, args.results, args.csv, args.html)
             print(f"{c}\n{h}")
     except RrteError as exc:
-        print(f"pipeline.sweep {args.cmd}: {exc}", file=sys.stderr)
+        print(f"pipeline.workflow.sweep {args.cmd}: {exc}", file=sys.stderr)
         return exc.exit_code
     return 0
 

@@ -41,7 +41,7 @@ such a cut leg is the ray's own and is never reused.  A trace
 of the paper's bouncing beam through the whole tank plus 500 points sampled on it takes ~0.13 ms
 (``bench_invariant``).
 
-Scenes are the axis-aligned boxes of :mod:`pipeline.scene`.  A box filled with a z-only graded
+Scenes are the axis-aligned boxes of :mod:`pipeline.optics.scene`.  A box filled with a z-only graded
 medium (STRATIFIED, LINEAR_N2, SECH) must not be overlapped by a box of higher priority (true of
 the tank's liquid); homogeneous boxes hold straight segments.
 """
@@ -56,9 +56,9 @@ from functools import cached_property
 import numpy as np
 from numba import njit, prange
 
-from . import medium as md
-from .errors import InputError
-from .fresnel import fresnel, reflectance
+from ..errors import InputError
+from ..physics import medium as md
+from ..physics.fresnel import fresnel, reflectance
 from .scene import Scene
 
 # --------------------------------------------------------------------------- public constants
@@ -133,7 +133,7 @@ _HOM = md.HOMOGENEOUS
 def _nz(kind, par, tab, z):
     """(n^2, d(n^2/2)/dz, n) of a z-only medium.
 
-    The same formulas as :func:`pipeline.medium.n2_half_grad` (and the same ``_spline_n``), so
+    The same formulas as :func:`pipeline.physics.medium.n2_half_grad` (and the same ``_spline_n``), so
     the values agree bitwise (tested); inlined here because the general evaluator, with its 3D
     branches, is not inlined by Numba and costs ~25 ns a call against ~4 ns.
     """
@@ -156,7 +156,7 @@ def _nz_cell(kind, par, tab, cell, z):
     """(n^2, n) with the spline cell known in advance (no floor division per node).
 
     The arithmetic is that of ``medium._spline_n`` for the same cell, so the values are
-    bitwise those of :func:`pipeline.medium.n2_half_grad` (tested).
+    bitwise those of :func:`pipeline.physics.medium.n2_half_grad` (tested).
     """
     if cell >= 0:
         u = z - (par[0] + cell * par[1])
@@ -1846,7 +1846,7 @@ def trace_stratified(scene: Scene, origin: np.ndarray, direction: np.ndarray, *,
     Parameters
     ----------
     scene : Scene
-        Boxes and media (:func:`pipeline.scene.tank_scene`).  Its checked, packed arrays are
+        Boxes and media (:func:`pipeline.optics.scene.tank_scene`).  Its checked, packed arrays are
         cached on it (see :func:`_packed`): build a new Scene rather than editing its arrays.
     origin, direction : array_like (3,)
         Start point (inside the world box) and direction (any length > 0).
@@ -2090,12 +2090,11 @@ def trace_alternative(scene: Scene, path: StratifiedPath, event: int, **kwargs) 
 
 def _bench_scene():
     """The paper's bouncing beam (configs/bouncing_330.yaml) with its sucrose profile."""
-    from pathlib import Path
 
-    from . import config
+    from .. import config
     from . import scene as sc
 
-    cfg = config.load(Path(__file__).resolve().parent.parent / "configs" / "bouncing_330.yaml")
+    cfg = config.load(config.DEFAULT_CONFIG)
     try:
         liquid = md.liquid_from_config(cfg)
         profile = cfg["medium"]["model"]

@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 from numba import njit
 
-from .atomic import atomic_path
-from .errors import InputError
+from ..atomic import atomic_path
+from ..errors import InputError
 
 #: Iterative undistortion: OpenCV's default (5 iterations) leaves ~0.1 px errors at the corners
 #: of a strongly distorted lens; 100 iterations to 1e-14 make undistort(project(X)) exact.
@@ -355,7 +355,7 @@ def camera_from_config(section: dict, base_dir: str | os.PathLike | None = None)
     Intrinsics come from ``calibration_file`` when given (a ``rrte calibrate`` output, path relative
     to ``base_dir``), else from ``fx, fy, cx, cy, dist``.  The pose is ``look_at``
     (``position``, ``target``, ``up``) or ``rvec_tvec``; ``markers`` means the pose is solved per
-    image by :func:`pipeline.calibration.pose_from_markers`, so a placeholder identity pose is
+    image by :func:`pipeline.measure.markers.pose_from_markers`, so a placeholder identity pose is
     returned here.
     """
     sec = dict(section or {})

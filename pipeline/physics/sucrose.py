@@ -26,7 +26,7 @@ from numba import njit
 from numpy.typing import ArrayLike
 from scipy.interpolate import PchipInterpolator
 
-from .errors import InputError
+from ..errors import InputError
 
 W_MIN = 0.0
 W_MAX = 0.85

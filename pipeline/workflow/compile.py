@@ -22,16 +22,16 @@ from typing import Callable
 
 import numpy as np
 
-from . import config
+from .. import config
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "bouncing_330.yaml"
+DEFAULT_CONFIG = config.DEFAULT_CONFIG
 
 
 def _cli(*argv: str) -> None:
     import contextlib
     import io
 
-    from . import cli
+    from .. import cli
 
     with contextlib.redirect_stdout(io.StringIO()):
         code = cli.main(list(argv))
@@ -55,8 +55,8 @@ def _trace_and_render(tmp: Path) -> None:
 
 def _forward(tmp: Path) -> None:
     """The fitting forward model and the likelihood's kernels."""
-    from . import forward
-    from .likelihood import CenterlineData, Likelihood
+    from ..infer import forward
+    from ..infer.likelihood import CenterlineData, Likelihood
 
     fm = forward.build_forward_model(config.load(DEFAULT_CONFIG))
     curve = fm({}, 0)

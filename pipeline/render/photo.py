@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 from PIL import Image
 
-from .atomic import atomic_path
-from .imageio import linear_to_srgb
+from ..atomic import atomic_path
+from ..imageio import linear_to_srgb
 
 
 def auto_exposure(rgb: np.ndarray, white: float = 0.9, percentile: float = 99.95) -> float:

@@ -29,8 +29,8 @@ from typing import Any, Callable, Mapping
 import emcee
 import numpy as np
 
-from .atomic import check_writable
-from .errors import InputError
+from ..atomic import check_writable
+from ..errors import InputError
 from .fit import _json_safe, write_json
 from .priors import ParameterSet
 
@@ -385,13 +385,13 @@ def command(args: argparse.Namespace) -> int:
 
 
 def _config_derived(cfg: dict) -> Callable | None:
-    """Derived quantities the physical forward model offers (``pipeline.forward.derived``), if any."""
+    """Derived quantities the physical forward model offers (``pipeline.infer.forward.derived``), if any."""
     import importlib
 
     try:
-        forward = importlib.import_module("pipeline.forward")
+        forward = importlib.import_module("pipeline.infer.forward")
     except ModuleNotFoundError as exc:
-        if exc.name == "pipeline.forward":
+        if exc.name == "pipeline.infer.forward":
             return None
         raise
     fn = getattr(forward, "derived_quantities", None)
@@ -426,7 +426,7 @@ def calibration_run(n_datasets: int = 100, *, seed: int = 0, correlation: str = 
     likelihood does not fit it), simulates an AR(1)-correlated centerline, fits the MAP and samples
     the posterior; a parameter is covered when its truth lies inside the central interval.
     ``correlation='ar1'`` fits ``corr_length_px``; ``'thin'`` and ``'none'`` use the two-stage
-    plug-in of :func:`pipeline.fit.fit_with_correlation`.
+    plug-in of :func:`pipeline.infer.fit.fit_with_correlation`.
     """
     from .fit import fit_map, fit_with_correlation
     from .likelihood import CenterlineData, Likelihood, LogPosterior

@@ -4,16 +4,16 @@ For a parameter vector (diffusion coefficient D, initial mixing width sigma0, la
 bottom concentration w_bottom, and nuisance offsets of the laser and the camera) and a photo's
 elapsed time t:
 
-1. the index profile n(z) = n_sucrose(w(z, t)) (``pipeline.diffusion``, the config's profile
+1. the index profile n(z) = n_sucrose(w(z, t)) (``pipeline.physics.diffusion``, the config's profile
    model) on a C2 spline;
-2. the laser path through the tank by the exact stratified solver (``pipeline.stratified``):
+2. the laser path through the tank by the exact stratified solver (``pipeline.optics.stratified``):
    side-wall refraction, the curved legs, the bounces through the bottom glass;
 3. each point of the path as the camera sees it: through the front glass AND through the graded
    liquid between the beam and the glass (camera rays bend by millimetres there; ignoring it
    biases D). In a z-only medium a camera ray keeps its horizontal momentum, so only its height
    needs integrating (z'' = (n^2)'/2 in Sharma's parameter, RK4); the pixel whose ray passes
    through the point is found by Newton's method in normalised image coordinates, then the
-   lens distortion is applied (OpenCV's model, ``pipeline.camera``).
+   lens distortion is applied (OpenCV's model, ``pipeline.optics.camera``).
 
 One evaluation (:meth:`ForwardModel.__call__`) is a handful of Numba calls: the profile
 (``diffusion.SeriesIndexProfile`` for the 'series' model) straight into the packed scene's
@@ -39,8 +39,12 @@ from typing import Mapping
 import numpy as np
 from numba import njit
 
-from . import camera as cammod, diffusion, medium as md, scene as sc, stratified
-from .errors import InputError
+from ..errors import InputError
+from ..optics import camera as cammod
+from ..optics import scene as sc
+from ..optics import stratified
+from ..physics import diffusion
+from ..physics import medium as md
 
 PHYSICAL = ("D", "sigma0", "h0", "w_bottom")
 NUISANCE = ("laser_dz", "laser_tilt", "camera_dx", "camera_dz")
@@ -280,7 +284,7 @@ def _refracted_normalised(X, first, R, C, tw, ng, par, tab, nsteps, tol, out):
 @njit(cache=True)
 def _liquid_samples(ev, s_start, length, spacing, c_kind, c_from, c_to, c_s, refract, liquid):
     """Arc lengths of the points of :meth:`ForwardModel.beam_pieces` from a path's raw event rows
-    (columns ``c_*`` of ``pipeline.stratified``): on each piece between consecutive events that
+    (columns ``c_*`` of ``pipeline.optics.stratified``): on each piece between consecutive events that
     runs inside the liquid, ``max(2, ceil(length / spacing) + 1)`` points uniform in arc length,
     ends exact. Returns (s, first) with ``first`` marking where each piece starts."""
     nev = ev.shape[0]

@@ -12,7 +12,10 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from . import camera as cammod, photons as ph, scene as sc, tracer as tr
+from ..optics import camera as cammod
+from ..optics import scene as sc
+from ..optics import tracer as tr
+from . import photons as ph
 
 _TIGHT = tr.TraceSettings(method="dp45", rtol=1e-11, atol=1e-13, max_length=5.0, max_events=32,
                           max_points=3000, policy="dominant")

@@ -24,9 +24,9 @@ import jsonschema
 import nlopt
 import numpy as np
 
-from . import config
-from .atomic import atomic_path, check_writable
-from .errors import InputError, NotBuiltError
+from .. import config
+from ..atomic import atomic_path, check_writable
+from ..errors import InputError, NotBuiltError
 from .likelihood import CenterlineData, Likelihood, LogPosterior
 from .priors import ParameterSet
 
@@ -45,9 +45,9 @@ RESULT_NAMES = {**TOLERANCE_CODES, nlopt.MAXEVAL_REACHED: "MAXEVAL_REACHED", nlo
 
 #: Centerline CSV columns the extraction stage writes (DESIGN.md, "Contracts between stages").
 CSV_COLUMNS = ("s_px", "x_px", "y_px", "x_undist_px", "y_undist_px", "sx_px", "sy_px", "width_px", "intensity", "flags")
-#: flag bits of pipeline.centerline that mark a row as not a measurement (FIT_FAILED, OUTLIER,
+#: flag bits of pipeline.measure.centerline that mark a row as not a measurement (FIT_FAILED, OUTLIER,
 #: MASKED, OVERLAP); kept here as numbers so reading a CSV needs no image libraries
-FLAG_INVALID = 8 | 16 | 32 | 64 | 128  # pipeline.centerline: fit failed, outlier, masked, overlap, predicted
+FLAG_INVALID = 8 | 16 | 32 | 64 | 128  # pipeline.measure.centerline: fit failed, outlier, masked, overlap, predicted
 
 #: JSON Schema of the config's ``fit`` section: the one in configs/schema.json (its single source).
 FIT_SCHEMA: dict = config.schema()["properties"]["fit"]
@@ -452,7 +452,7 @@ def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any
     no fixed ``sigma_scale``, and the parameter set does not fit them, a first fit treats the points
     as independent with the reported errors (still a consistent estimator of the curve), the
     missing settings are estimated from its residuals by maximum likelihood
-    (:meth:`~pipeline.likelihood.Likelihood.estimate_noise`), and a second fit, started from the
+    (:meth:`~pipeline.infer.likelihood.Likelihood.estimate_noise`), and a second fit, started from the
     first, uses them; estimation and fit alternate until no setting changes by more than
     :data:`NOISE_RTOL` (at most :data:`NOISE_ROUNDS` fits; a fit whose settings did not settle is
     reported as not converged). The estimates are stored in the likelihood and reported in
@@ -673,7 +673,7 @@ def load_inference_config(path: str | Path) -> tuple[dict, dict]:
     The whole file is validated by :mod:`pipeline.config` (configs/schema.json includes
     :data:`FIT_SCHEMA`); the fit section's defaults are then filled by :func:`validate_fit_section`.
     """
-    from . import config as cfgmod
+    from .. import config as cfgmod
 
     path = Path(path)
     data, root = cfgmod.read_yaml(path)
@@ -689,7 +689,7 @@ def load_inference_config(path: str | Path) -> tuple[dict, dict]:
 
 def validate_fit_section(section: Any, source: str = "<config>", root: Any = None) -> dict:
     """Validate a ``fit`` section against :data:`FIT_SCHEMA` and fill its defaults."""
-    from . import config as cfgmod
+    from .. import config as cfgmod
 
     v = jsonschema.Draft202012Validator(FIT_SCHEMA)
     errs = sorted(v.iter_errors(section), key=lambda e: len(e.absolute_path))
@@ -716,18 +716,18 @@ def validate_fit_section(section: Any, source: str = "<config>", root: Any = Non
 
 
 def get_forward_model(config: dict) -> Callable[[Mapping[str, float], int], np.ndarray]:
-    """``pipeline.forward.build_forward_model(config)``, imported lazily (built by another stage)."""
+    """``pipeline.infer.forward.build_forward_model(config)``, imported lazily (built by another stage)."""
     import importlib
 
     try:
-        forward = importlib.import_module("pipeline.forward")
+        forward = importlib.import_module("pipeline.infer.forward")
     except ModuleNotFoundError as exc:
-        if exc.name == "pipeline.forward":
-            raise NotBuiltError("rrte fit: the physical forward model (pipeline.forward.build_forward_model) is not built yet.") from None
+        if exc.name == "pipeline.infer.forward":
+            raise NotBuiltError("rrte fit: the physical forward model (pipeline.infer.forward.build_forward_model) is not built yet.") from None
         raise
     build = getattr(forward, "build_forward_model", None)
     if build is None:
-        raise NotBuiltError("rrte fit: pipeline.forward has no build_forward_model(config) yet.")
+        raise NotBuiltError("rrte fit: pipeline.infer.forward has no build_forward_model(config) yet.")
     return build(config)
 
 

@@ -7,11 +7,11 @@ import csv
 import json
 from pathlib import Path
 
+from .. import __version__, config
+from ..atomic import atomic_path, check_writable
+from ..optics import scene, tracer
 
-from . import __version__, config, scene, tracer
-from .atomic import atomic_path, check_writable
-
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "bouncing_330.yaml"
+DEFAULT_CONFIG = config.DEFAULT_CONFIG
 
 COLUMNS = ["branch", "parent", "point", "x_m", "y_m", "z_m", "dx", "dy", "dz", "s_m", "opl_m",
            "fresnel_weight", "transmittance"]

@@ -50,11 +50,12 @@ from numba import njit, prange
 from scipy.ndimage import gaussian_filter1d
 from skimage.morphology import skeletonize
 
-from . import __version__
-from .atomic import atomic_path, check_writable, write_text
-from .camera import Camera, camera_from_config
-from .errors import InputError, NoBeamError
-from .imageio import linear_to_srgb, read_image, srgb_to_linear
+from .. import __version__
+from ..atomic import atomic_path, check_writable, write_text
+from ..errors import InputError, NoBeamError
+from ..imageio import linear_to_srgb, read_image, srgb_to_linear
+from ..optics.camera import Camera, camera_from_config
+from .markers import detect_markers
 
 # =================================================================================================
 # numba kernels: the per-point profile fit
@@ -797,7 +798,7 @@ def predict_beam_geometry(config: dict, camera: Camera | None = None, n_edge: in
     The laser ray is taken straight up to the inner face of the tank (the glass wall shifts an
     oblique ray by less than a millimetre; the liquid's gradient only starts bending it inside),
     and the point just inside the liquid is projected through the front glass and the liquid
-    with the refracting projection of :func:`pipeline.truth.project_refracted` (a pinhole
+    with the refracting projection of :func:`pipeline.render.truth.project_refracted` (a pinhole
     projection ignores that the camera looks through ~5 cm of liquid and misses by ~10 px on the
     shipped scenes); the pinhole projection is the fallback when that fails.
 
@@ -860,7 +861,9 @@ def predict_beam_geometry(config: dict, camera: Camera | None = None, n_edge: in
     pts = np.array(X + region_pts)
     px = None
     try:
-        from . import medium as md, scene as sc, truth
+        from ..optics import scene as sc
+        from ..physics import medium as md
+        from ..render import truth
         scene = sc.tank_scene(config, liquid=md.liquid_from_config(config), extra_points=np.array([cam.center, o]))
         q = np.array([truth.project_refracted(scene, cam, x)[0] for x in pts], float)
         if np.all(np.isfinite(q[:2])):
@@ -881,16 +884,6 @@ def predict_beam_geometry(config: dict, camera: Camera | None = None, n_edge: in
 # =================================================================================================
 # the extraction
 # =================================================================================================
-def detect_markers(gray8: np.ndarray, dictionary: str = "DICT_4X4_50") -> tuple[np.ndarray, list[np.ndarray]]:
-    """ArUco markers in an 8-bit grey image: ids (n,) and corners [(4, 2)] in TL, TR, BR, BL order."""
-    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
-    params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    det = cv2.aruco.ArucoDetector(d, params)
-    corners, ids, _ = det.detectMarkers(gray8)
-    if ids is None:
-        return np.zeros(0, int), []
-    return ids.ravel().astype(int), [c.reshape(4, 2).astype(np.float64) for c in corners]
 
 
 def _to_gray8(img: np.ndarray) -> np.ndarray:
@@ -2478,7 +2471,7 @@ def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.
             raise InputError(f"{image_path}: image is {img.shape[1]}x{img.shape[0]} px but camera.width x "
                              f"camera.height is {cam.width}x{cam.height}.")
         if cam_sec.get("pose") == "markers":
-            from .calibration import markers_from_config, pose_from_markers
+            from .markers import markers_from_config, pose_from_markers
             mk = markers_from_config(markers_cfg)
             rvec, tvec, rms = pose_from_markers(img, cam, mk, dictionary=dictionary, source=str(image_path))
             cam = cam.with_pose(rvec, tvec)
@@ -2535,7 +2528,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def command(args: argparse.Namespace) -> int:
     """Run ``rrte extract``; exit 0, or raise InputError (2) / NoBeamError (3)."""
-    from . import config as config_mod
+    from .. import config as config_mod
     cfg = config_mod.load(args.config)
     cl = extract_file(args.image, cfg, args.output, overlay=args.overlay, config_source=str(args.config))
     n_ok, n_pred = int(cl.valid.sum()), int(cl.predicted.sum())
@@ -2548,14 +2541,14 @@ def command(args: argparse.Namespace) -> int:
 # benchmark
 # =================================================================================================
 def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
-    """Measure accuracy and speed on synthetic images generated here (see pipeline.synthetic_beam).
+    """Measure accuracy and speed on synthetic images generated here (see pipeline.workflow.synthetic_beam).
 
     Returns
     -------
     dict
         ``rms_px_clean``, ``rms_px_photo`` (RMS perpendicular distance to the true centerline over
         valid points), ``completeness`` (photo: fraction of the true visible length recovered as
-        measurements, :func:`pipeline.synthetic_beam.visible_truth`), ``completeness_whole_length``
+        measurements, :func:`pipeline.workflow.synthetic_beam.visible_truth`), ``completeness_whole_length``
         (the same over the whole true length),
         ``completeness_clean``, ``max_false_segment_px`` (photo), ``normalised_residual_std``
         (photo); ``rms_px_render_clean``, ``rms_px_render_photo``, ``completeness_render`` (photo),
@@ -2567,7 +2560,8 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
     """
     from numba import get_num_threads
 
-    from . import synthetic_beam as sb
+    from .. import config as config_mod
+    from ..workflow import synthetic_beam as sb
     out: dict[str, Any] = {}
     cfg = extract_config({})
     scene = sb.BeamScene()
@@ -2585,7 +2579,7 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
     cl = extract(img, meta, cfg)
     out["seconds_1600x1000"] = time.perf_counter() - t0
     # completeness over the visible length: the entry spot's clipped core hides the beam's first
-    # ~6 px (pipeline.synthetic_beam.visible_truth)
+    # ~6 px (pipeline.workflow.synthetic_beam.visible_truth)
     r = sb.compare_to_truth(cl.xy(), truth, visible=sb.visible_truth(ps))
     out["rms_px_photo"] = r["rms_px"]
     out["completeness"] = r["completeness"]
@@ -2611,7 +2605,7 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
         out["completeness_24mp"] = r["completeness"]
     # a physically based render of the shipped bouncing-beam scene (reduced size), if the repository's
     # configs are at hand
-    cfg_path = Path(__file__).resolve().parents[1] / "configs" / "bouncing_330.yaml"
+    cfg_path = config_mod.DEFAULT_CONFIG
     if cfg_path.is_file():
         import tempfile
         with tempfile.TemporaryDirectory() as td:
@@ -2635,11 +2629,15 @@ def render_truth(exr_path: str | os.PathLike, config: dict) -> dict[str, Any]:
         ``pieces``: the visible true main-branch centerline (``truth.beam_px`` of the EXR header)
         split where it leaves the liquid (bottom glass, image border); ``others``: the projected
         centerlines of the render's other Fresnel branches (traced here from the central laser
-        ray with the config's tracer settings, projected as :func:`pipeline.truth.ground_truth`
+        ray with the config's tracer settings, projected as :func:`pipeline.render.truth.ground_truth`
         projects the main one).
     """
-    from . import camera as cm, medium as md, scene as sc, tracer as tr, truth as tru
-    from .imageio import header_json, read_exr
+    from ..imageio import header_json, read_exr
+    from ..optics import camera as cm
+    from ..optics import scene as sc
+    from ..optics import tracer as tr
+    from ..physics import medium as md
+    from ..render import truth as tru
     _, attrs = read_exr(exr_path)
     t = header_json(attrs, "truth")
     px = np.asarray(t["beam_px"], float).reshape(-1, 2)
@@ -2682,7 +2680,7 @@ def compare_to_render_truth(cl: Centerline, truth: dict, overlap_px: float, matc
     """
     from scipy.spatial import cKDTree
 
-    from . import synthetic_beam as sb
+    from ..workflow import synthetic_beam as sb
     pieces = truth["pieces"]
     m = cl.valid
     xy = np.column_stack([cl.x[m], cl.y[m]])
@@ -2733,7 +2731,8 @@ def bench_render_case(config_path: str | os.PathLike, workdir: str | os.PathLike
     """
     import yaml
 
-    from . import cli, config as config_mod
+    from .. import cli
+    from .. import config as config_mod
     workdir = Path(workdir)
     raw = yaml.safe_load(Path(config_path).read_text())
     raw.setdefault("camera", {}).update({"width": int(width), "height": int(height), "fx": float(fx)})
@@ -2765,14 +2764,14 @@ def bench_render_case(config_path: str | os.PathLike, workdir: str | os.PathLike
 
 
 def _decode_jpeg_bytes(buf: bytes) -> np.ndarray:
-    from .imageio import _SRGB_LUT8
+    from ..imageio import _SRGB_LUT8
     a = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
     return _SRGB_LUT8[a[:, :, ::-1]]
 
 
 def _signed_residuals(cl: Centerline, truth: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """(extracted - truth) . normal / sigma_perp over the valid points (or the rows in ``mask``)."""
-    from . import synthetic_beam as sb
+    from ..workflow import synthetic_beam as sb
     m = cl.valid if mask is None else mask
     xy = np.column_stack([cl.x[m], cl.y[m]])
     d, s = sb.distance_to_polyline(xy, truth)

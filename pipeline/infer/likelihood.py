@@ -38,9 +38,9 @@ correlated (the extraction smooths along the beam); ``correlation`` selects how 
 ``'none'``           independent points (overconfident when neighbours are correlated).
 
 ``lambda`` (``corr_length_px``) and ``k`` (``sigma_scale``) are fitted parameters if the
-:class:`~pipeline.priors.ParameterSet` contains them; otherwise they are fixed, or estimated by
+:class:`~pipeline.infer.priors.ParameterSet` contains them; otherwise they are fixed, or estimated by
 maximum likelihood from the residuals at a point estimate and then held fixed
-(:meth:`Likelihood.estimate_noise`; :func:`pipeline.fit.fit_with_correlation` alternates it with
+(:meth:`Likelihood.estimate_noise`; :func:`pipeline.infer.fit.fit_with_correlation` alternates it with
 the fit until both settle). The estimate maximises the same likelihood the fit uses, jointly in
 ``lambda`` and ``k``, because the two trade off: on a clean render the residuals are the
 extraction's systematic errors (pixel locking, a few hundredths of a pixel in waves of 10-20 px,
@@ -65,7 +65,7 @@ import numpy as np
 from numba import njit
 from scipy import special
 
-from .errors import InputError
+from ..errors import InputError
 
 ForwardModel = Callable[[Mapping[str, float], int], np.ndarray]
 

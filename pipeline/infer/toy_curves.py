@@ -293,7 +293,7 @@ def simulate_observation(model: ToyBounce, theta: Mapping[str, float], rng: np.r
     Points are spaced ``spacing_px`` along the true curve and displaced along its normal by
     ``sqrt(sigma_i^2 + s_extra^2) e_i``, where ``e`` is a unit-variance AR(1) sequence with
     correlation ``exp(-spacing / corr_length)`` between neighbours (a sampled Ornstein-Uhlenbeck
-    process, the correlation model of :mod:`pipeline.likelihood`). ``sigma_i`` varies smoothly
+    process, the correlation model of :mod:`pipeline.infer.likelihood`). ``sigma_i`` varies smoothly
     between the two values of ``sigma_px`` (heteroscedastic, as the extraction reports). A fraction
     ``outlier_fraction`` of points is replaced by uniform displacements of up to
     ``outlier_scale_px``. The arc length column is recomputed from the noisy points, as the

@@ -14,7 +14,7 @@ Integrators: fixed-step classical RK4 and adaptive Dormand-Prince 5(4) with erro
 (Dormand & Prince, J. Comput. Appl. Math. 6, 1980; coefficients from Hairer, Norsett & Wanner,
 Solving ODEs I, Table 5.2). Interfaces: a step that leaves the current box is cut back to the
 exact crossing by Newton iteration on the step size (the crossing is found to ~1e-14 m), then Snell
-refraction, Fresnel reflectance (``pipeline.fresnel``) or total internal reflection is applied.
+refraction, Fresnel reflectance (``pipeline.physics.fresnel``) or total internal reflection is applied.
 At a Fresnel split the ray follows one branch chosen by a policy and records the other one in its
 event list, so that :func:`trace_branches` can trace both ("Trace both branches wherever Fresnel
 splits a beam", DESIGN.md).
@@ -29,8 +29,8 @@ import numba as nb
 import numpy as np
 from numba import njit
 
-from . import medium as md
-from .fresnel import reflectance
+from ..physics import medium as md
+from ..physics.fresnel import reflectance
 from .scene import Scene
 
 # ---- event table columns

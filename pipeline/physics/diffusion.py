@@ -31,8 +31,8 @@ from scipy.interpolate import PchipInterpolator
 from scipy.linalg import solve_banded
 from scipy.special import erfc, ndtr
 
+from ..errors import InputError
 from . import sucrose
-from .errors import InputError
 
 #: Most cosine terms the series will sum; beyond this (τ tiny: a nearly sharp step) the exact
 #: image-sum form is used instead, which needs only a few images there (no Gibbs ringing either).
@@ -610,7 +610,7 @@ FICK_STEPS_PER_DAY = 96
 def _medium_params(medium: dict) -> dict:
     if not isinstance(medium, dict):
         raise InputError("medium: expected a mapping of medium settings.")
-    from .config import schema  # local import: config imports heavy YAML machinery
+    from ..config import schema  # local import: config imports heavy YAML machinery
 
     props = schema()["properties"]["medium"]["properties"]
     p = {}

@@ -1,0 +1,1 @@
+"""``rrte simulate``: laser photons, the camera-ray radiance estimate, ground truth and photo-like output."""

@@ -1,0 +1,1 @@
+"""What runs around the stages: sweeps, reports, synthetic data, benches, ``rrte trace`` and ``rrte compile``."""
