@@ -139,7 +139,7 @@ def test_entry_spot_measured(photos):
         assert s.min() <= 10.0
         near = s < 14.0
         assert near.sum() >= 3 and d[near].max() <= 1.0
-        z = C._signed_residuals(cl, truth)
+        z = C.bench._signed_residuals(cl, truth)
         assert np.all(np.abs(z[near]) < 4.0)
         assert np.all(cl.flags[m][near] & C.FLAG_SATURATED)  # flank fits: the core is clipped
 
@@ -150,7 +150,7 @@ def test_photo_no_long_false_segment(photos):
 
 
 def test_photo_standard_errors_are_honest(photos):
-    z = np.concatenate([C._signed_residuals(cl, truth) for _, cl, truth in photos])
+    z = np.concatenate([C.bench._signed_residuals(cl, truth) for _, cl, truth in photos])
     assert 0.8 <= np.std(z) <= 1.25
 
 
@@ -208,7 +208,7 @@ def test_no_beam_writes_overlay_and_raises(tmp_path):
 def test_no_beam_with_all_distractors():
     jpg, _ = photo_jpeg(BeamScene(amplitude=3.0, beam=False), seed=3)
     with pytest.raises(NoBeamError):
-        C.extract(C._decode_jpeg_bytes(jpg), {"encoding": "srgb", "saturation": 1.0}, {})
+        C.extract(C.bench._decode_jpeg_bytes(jpg), {"encoding": "srgb", "saturation": 1.0}, {})
 
 
 def test_colour_that_matches_nothing(photos, tmp_path):
@@ -253,7 +253,7 @@ def test_predicted_points_across_bounces(photos):
         # every bounce tip (the true corner) has a predicted point within 1 px
         for b in BeamScene(amplitude=3.0).bounce_points():
             assert np.hypot(*(xy - b).T).min() <= 1.0
-        z_all.append(C._signed_residuals(cl, truth, pred))
+        z_all.append(C.bench._signed_residuals(cl, truth, pred))
     z = np.concatenate(z_all)
     # ~80 strongly correlated points (one side fit each): a loose check that the errors are not
     # understated by much more than the sampling spread of such a small set

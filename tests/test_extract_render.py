@@ -104,7 +104,7 @@ def bright(tmp_path_factory):
     The beam is narrow (sigma ~1 px) and bright (full well 20000 e-: shot noise ~1 %), so the
     position error of the photo-like JPEG is dominated by demosaicing and JPEG quantisation, which
     the pixel noise model does not describe: the error floor estimated from the curve's local
-    scatter (pipeline.measure.centerline._scatter_floor) must account for it.
+    scatter (pipeline.measure.centerline.gaps._scatter_floor) must account for it.
     """
     from pipeline import config
     name = CONFIG.with_name("bouncing_258.yaml")

@@ -1,0 +1,262 @@
+"""``rrte bench extract``: accuracy and speed on synthetic beams and on rrte's own renders, against their truth."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .extract import extract
+from .output import extract_file
+from .result import Centerline
+from .ridges import _arc
+from .settings import EXTRACT_DEFAULTS, extract_config
+
+
+# =================================================================================================
+# benchmark
+# =================================================================================================
+def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
+    """Measure accuracy and speed on synthetic images generated here (see pipeline.workflow.synthetic_beam).
+
+    Returns
+    -------
+    dict
+        ``rms_px_clean``, ``rms_px_photo`` (RMS perpendicular distance to the true centerline over
+        valid points), ``completeness`` (photo: fraction of the true visible length recovered as
+        measurements, :func:`pipeline.workflow.synthetic_beam.visible_truth`), ``completeness_whole_length``
+        (the same over the whole true length),
+        ``completeness_clean``, ``max_false_segment_px`` (photo), ``normalised_residual_std``
+        (photo); ``rms_px_render_clean``, ``rms_px_render_photo``, ``completeness_render`` (photo),
+        ``completeness_render_clean``, ``max_false_segment_px_render``,
+        ``normalised_residual_std_render`` on a reduced render of configs/bouncing_330.yaml
+        (:func:`bench_render_case`; absent when the repository's configs are not at hand);
+        ``seconds_1600x1000`` and ``seconds_24mp`` (wall time of :func:`extract` on the
+        decoded photo, this machine), and ``threads``.
+    """
+    from numba import get_num_threads
+
+    from ... import config as config_mod
+    from ...workflow import synthetic_beam as sb
+    out: dict[str, Any] = {}
+    cfg = extract_config({})
+    scene = sb.BeamScene()
+    clean, truth = sb.render_clean(scene)
+    meta = {"encoding": "linear", "saturation": float("inf")}
+    cl = extract(clean, meta, cfg)
+    r = sb.compare_to_truth(cl.xy(), truth)
+    out["rms_px_clean"] = r["rms_px"]
+    out["completeness_clean"] = r["completeness"]
+    ps = sb.photo_scene()
+    jpg, truth = sb.photo_jpeg(ps, seed=seed)
+    img = _decode_jpeg_bytes(jpg)
+    meta = {"encoding": "srgb", "saturation": 1.0}
+    t0 = time.perf_counter()
+    cl = extract(img, meta, cfg)
+    out["seconds_1600x1000"] = time.perf_counter() - t0
+    # completeness over the visible length: the entry spot's clipped core hides the beam's first
+    # ~6 px (pipeline.workflow.synthetic_beam.visible_truth)
+    r = sb.compare_to_truth(cl.xy(), truth, visible=sb.visible_truth(ps))
+    out["rms_px_photo"] = r["rms_px"]
+    out["completeness"] = r["completeness"]
+    # the same over the whole true length, the hidden core included (the stricter figure)
+    out["completeness_whole_length"] = sb.compare_to_truth(cl.xy(), truth)["completeness"]
+    out["max_false_segment_px"] = r["max_false_segment_px"]
+    sgn = _signed_residuals(cl, truth)
+    out["normalised_residual_std"] = float(np.std(sgn))
+    if include_24mp:
+        big = sb.photo_scene(scale=6000 / 1600).scaled(1.0, sigma=5.0)
+        jpg, truth = sb.photo_jpeg(big, seed=seed + 1)
+        img = _decode_jpeg_bytes(jpg)
+        # the same tank photographed at 3.75x the resolution: pixel lengths of the config scale too
+        z = 6000 / 1600
+        cfg24 = extract_config({"beam_sigma_px": 5.0, **{k: EXTRACT_DEFAULTS[k] * z for k in (
+            "ghost_max_distance_px", "max_gap_px", "min_length_px", "min_curvature_radius_px",
+            "background_scale_px")}})
+        t0 = time.perf_counter()
+        cl = extract(img, meta, cfg24)
+        out["seconds_24mp"] = time.perf_counter() - t0
+        r = sb.compare_to_truth(cl.xy(), truth, visible=sb.visible_truth(big))
+        out["rms_px_24mp"] = r["rms_px"]
+        out["completeness_24mp"] = r["completeness"]
+    # a physically based render of the shipped bouncing-beam scene (reduced size), if the repository's
+    # configs are at hand
+    cfg_path = config_mod.DEFAULT_CONFIG
+    if cfg_path.is_file():
+        import tempfile
+        with tempfile.TemporaryDirectory() as td:
+            rr = bench_render_case(cfg_path, td)
+        out["rms_px_render_clean"] = rr["clean"]["rms_px"]
+        out["rms_px_render_photo"] = rr["photo"]["rms_px"]
+        out["completeness_render"] = rr["photo"]["completeness"]
+        out["completeness_render_clean"] = rr["clean"]["completeness"]
+        out["max_false_segment_px_render"] = max(rr["clean"]["max_false_segment_px"], rr["photo"]["max_false_segment_px"])
+        out["normalised_residual_std_render"] = rr["photo"]["normalised_residual_std"]
+    out["threads"] = int(get_num_threads())
+    return out
+
+
+def render_truth(exr_path: str | os.PathLike, config: dict) -> dict[str, Any]:
+    """Ground truth of a render for :func:`compare_to_render_truth`.
+
+    Returns
+    -------
+    dict
+        ``pieces``: the visible true main-branch centerline (``truth.beam_px`` of the EXR header)
+        split where it leaves the liquid (bottom glass, image border); ``others``: the projected
+        centerlines of the render's other Fresnel branches (traced here from the central laser
+        ray with the config's tracer settings, projected as :func:`pipeline.render.truth.ground_truth`
+        projects the main one).
+    """
+    from ...imageio import header_json, read_exr
+    from ...optics import camera as cm
+    from ...optics import scene as sc
+    from ...optics import tracer as tr
+    from ...physics import medium as md
+    from ...render import truth as tru
+    _, attrs = read_exr(exr_path)
+    t = header_json(attrs, "truth")
+    px = np.asarray(t["beam_px"], float).reshape(-1, 2)
+    vis = np.asarray(t["visible"], bool)
+    pieces = _split_visible(px, vis)
+    cam = cm.camera_from_config(config["camera"])
+    scene = sc.tank_scene(config, liquid=md.liquid_from_config(config), extra_points=np.array([cam.center]))
+    paths = tr.trace_branches(scene, np.asarray(config["laser"]["position"], float),
+                              np.asarray(config["laser"]["direction"], float), tr.settings_from_config(config))
+    others = []
+    for path in paths[1:]:
+        g = tru.ground_truth(config, scene, cam, main=path)
+        others += _split_visible(np.asarray(g["beam_px"], float).reshape(-1, 2), np.asarray(g["visible"], bool))
+    return {"pieces": pieces, "others": others}
+
+
+def _split_visible(px: np.ndarray, vis: np.ndarray, jump: float = 3.0) -> list[np.ndarray]:
+    out = []
+    ok = vis & np.all(np.isfinite(px), axis=1)
+    idx = np.nonzero(ok)[0]
+    if len(idx) < 2:
+        return out
+    # truth points are ~1 px apart: a longer step is a crossing of the glass or the image border
+    brk = np.nonzero((np.diff(idx) > 1) | (np.hypot(*np.diff(px[idx], axis=0).T) > jump))[0]
+    for run in np.split(idx, brk + 1):
+        if len(run) >= 2:
+            out.append(px[run])
+    return out
+
+
+def compare_to_render_truth(cl: Centerline, truth: dict, overlap_px: float, match_px: float = 1.0) -> dict[str, Any]:
+    """Figures of merit of an extracted centerline against a render's truth (:func:`render_truth`).
+
+    ``rms_px``: RMS perpendicular distance of the valid points within ``match_px`` of a true
+    piece; ``completeness``: fraction of the true visible length, less the stretches within
+    ``overlap_px`` of another branch, that has a valid point within ``match_px``;
+    ``max_false_segment_px``: longest run of valid points farther than ``match_px`` from the truth
+    (arc length, runs broken by gaps over 2 px); ``normalised_residual_std``: sd of the signed
+    residuals over ``sigma_perp``; ``outside_image``: points outside the image.
+    """
+    from scipy.spatial import cKDTree
+
+    from ...workflow import synthetic_beam as sb
+    pieces = truth["pieces"]
+    m = cl.valid
+    xy = np.column_stack([cl.x[m], cl.y[m]])
+    nrm = np.column_stack([cl.nx[m], cl.ny[m]])
+    d = np.full(len(xy), np.inf)
+    res = np.full(len(xy), np.nan)
+    for pc in pieces:
+        dd, ss = sb.distance_to_polyline(xy, pc)
+        st = _arc(pc)
+        foot = np.column_stack([np.interp(ss, st, pc[:, 0]), np.interp(ss, st, pc[:, 1])])
+        better = dd < d
+        d[better] = dd[better]
+        res[better] = np.einsum("ij,ij->i", xy[better] - foot[better], nrm[better])
+    ok = d <= match_px
+    run, worst = 0.0, 0.0
+    for i in range(len(xy)):
+        if ok[i]:
+            run = 0.0
+            continue
+        step = float(np.hypot(*(xy[i] - xy[i - 1]))) if i > 0 else 0.0
+        run = run + step if i > 0 and not ok[i - 1] and step <= 2.0 else 1.0
+        worst = max(worst, run)
+    tree = cKDTree(xy) if len(xy) else None
+    others = [o for o in truth["others"] if len(o) >= 2]
+    total = covered = 0.0
+    for pc in pieces:
+        mid = 0.5 * (pc[1:] + pc[:-1])
+        seg = np.hypot(*np.diff(pc, axis=0).T)
+        free = np.ones(len(mid), bool)
+        for o in others:
+            free &= sb.distance_to_polyline(mid, o)[0] > overlap_px
+        hit = tree.query(mid)[0] <= match_px if tree is not None else np.zeros(len(mid), bool)
+        total += float(seg[free].sum())
+        covered += float(seg[free & hit].sum())
+    z = res[ok] / cl.sigma_perp[m][ok]
+    return {"rms_px": float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan"),
+            "completeness": covered / total if total > 0 else 0.0, "max_false_segment_px": worst,
+            "normalised_residual_std": float(np.std(z)) if len(z) > 2 else float("nan"),
+            "true_length_px": total, "n_valid": int(m.sum()), "n_false": int((~ok).sum())}
+
+
+def bench_render_case(config_path: str | os.PathLike, workdir: str | os.PathLike, width: int = 800,
+                      height: int = 500, fx: float = 1500.0, sub_rays: int = 48) -> dict[str, Any]:
+    """Render a smaller version of a scene config with ``rrte simulate`` and extract from it.
+
+    Returns a dict with the figures of :func:`compare_to_render_truth` for the clean EXR
+    (``clean``) and the photo-like JPEG (``photo``), and the paths used.
+    """
+    import yaml
+
+    from ... import cli
+    from ... import config as config_mod
+    workdir = Path(workdir)
+    raw = yaml.safe_load(Path(config_path).read_text())
+    raw.setdefault("camera", {}).update({"width": int(width), "height": int(height), "fx": float(fx)})
+    raw.setdefault("render", {})["sub_rays"] = int(sub_rays)
+    cfg_path = workdir / "render_case.yaml"
+    cfg_path.write_text(yaml.safe_dump(raw))
+    exr, jpg = workdir / "render_case.exr", workdir / "render_case.jpg"
+    import contextlib
+    import sys
+    with contextlib.redirect_stdout(sys.stderr):  # keep a JSON-printing caller's stdout clean
+        rc = cli.main(["simulate", str(cfg_path), "-o", str(exr), "--photo", str(jpg), "--quiet"])
+    if rc:
+        raise RuntimeError(f"rrte simulate {cfg_path} exited {rc}")
+    cfg = config_mod.load(cfg_path)
+    truth = render_truth(exr, cfg)
+    overlap = 2.0 * 2.3548 * float(extract_config(cfg.get("extract"))["beam_sigma_px"])  # two FWHM
+    out: dict[str, Any] = {"config": str(cfg_path), "exr": str(exr), "jpg": str(jpg), "truth": truth,
+                           "overlap_px": overlap}
+    for name, img_path in (("clean", exr), ("photo", jpg)):
+        t0 = time.perf_counter()
+        cl = extract_file(img_path, cfg, workdir / f"{name}.csv", overlay=workdir / f"{name}.png",
+                          config_source=str(cfg_path))
+        r = compare_to_render_truth(cl, truth, overlap)
+        r["seconds"] = time.perf_counter() - t0
+        r["outside_image"] = int(np.sum((cl.x < -0.5) | (cl.x > width - 0.5) | (cl.y < -0.5) | (cl.y > height - 0.5)))
+        out[name] = r
+        out[name + "_centerline"] = cl
+    return out
+
+
+def _decode_jpeg_bytes(buf: bytes) -> np.ndarray:
+    from ...imageio import _SRGB_LUT8
+    a = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+    return _SRGB_LUT8[a[:, :, ::-1]]
+
+
+def _signed_residuals(cl: Centerline, truth: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """(extracted - truth) . normal / sigma_perp over the valid points (or the rows in ``mask``)."""
+    from ...workflow import synthetic_beam as sb
+    m = cl.valid if mask is None else mask
+    xy = np.column_stack([cl.x[m], cl.y[m]])
+    d, s = sb.distance_to_polyline(xy, truth)
+    st = _arc(truth)
+    fx = np.interp(s, st, truth[:, 0])
+    fy = np.interp(s, st, truth[:, 1])
+    res = (xy[:, 0] - fx) * cl.nx[m] + (xy[:, 1] - fy) * cl.ny[m]
+    return res / cl.sigma_perp[m]

@@ -1,0 +1,237 @@
+"""Output: the centerline CSV and its JSON sidecar, the overlay PNG, and the ``rrte extract`` command."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import hashlib
+import io
+import json
+import math
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ... import __version__
+from ...atomic import atomic_path, check_writable, write_text
+from ...errors import InputError, NoBeamError
+from ...imageio import linear_to_srgb, read_image
+from ...optics.camera import camera_from_config
+from .extract import extract
+from .path import predict_beam_geometry
+from .result import FLAG_INVALID, FLAG_NAMES, FLAG_PREDICTED, Centerline
+from .settings import extract_config
+
+
+# =================================================================================================
+# outputs: CSV, JSON sidecar, overlay
+# =================================================================================================
+def _sha256(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def write_centerline_csv(path: str | os.PathLike, cl: Centerline) -> None:
+    """Write the centerline CSV (header row, one row per point), atomically."""
+    rows = cl.rows()
+    buf = io.StringIO()
+    buf.write(",".join(Centerline.COLUMNS) + "\n")
+    for r in rows:
+        vals = [str(int(r[0]))] + [f"{v:.6f}" if np.isfinite(v) else "nan" for v in r[1:-1]] + [str(int(r[-1]))]
+        buf.write(",".join(vals) + "\n")
+    write_text(path, buf.getvalue())
+
+
+def read_centerline_csv(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Read a centerline CSV into a dict of columns."""
+    try:
+        data = np.genfromtxt(path, delimiter=",", names=True, dtype=float)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read centerline CSV ({exc}).") from None
+    data = np.atleast_1d(data)
+    return {name: np.asarray(data[name]) for name in data.dtype.names}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (_dt.datetime, _dt.date)):
+        return x.isoformat()
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def draw_overlay(image: np.ndarray, cl: Centerline | None, max_width: int = 2400) -> np.ndarray:
+    """8-bit BGR overlay: the image, the centerline (green: valid, red: flagged invalid), the
+    rejected candidates (coloured by reason) and the masks (blue), with a legend."""
+    img = np.asarray(image, np.float32)
+    g = img if img.ndim == 3 else np.repeat(img[:, :, None], 3, axis=2)
+    scale = float(np.percentile(g, 99.7)) or 1.0
+    base = np.round(linear_to_srgb(np.clip(g / scale, 0, 1)) * 255).astype(np.uint8)[:, :, ::-1]
+    H, W = base.shape[:2]
+    z = min(1.0, max_width / W)
+    if z < 1.0:
+        base = cv2.resize(base, (int(W * z), int(H * z)), interpolation=cv2.INTER_AREA)
+    out = (0.6 * base).astype(np.uint8)
+    sh = 4  # fixed-point sub-pixel drawing
+
+    def pl(pts, color, thick=1):
+        if pts is None or len(pts) < 2:
+            return
+        pts = np.asarray(pts)[np.all(np.isfinite(pts), axis=1)]
+        if len(pts) < 2:
+            return
+        p = np.round(((np.asarray(pts) + 0.5) * z - 0.5) * (1 << sh)).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(out, [p], False, color, thick, cv2.LINE_AA, shift=sh)
+
+    colours = {"straight": (255, 255, 0), "ghost": (0, 255, 255), "wide": (0, 140, 255), "curls": (0, 140, 255),
+               "not on": (200, 200, 200), "not the": (255, 0, 255), "short": (120, 120, 120), "too short": (200, 200, 200)}
+    legend = {}
+    if cl is not None:
+        for c in cl.candidates:
+            if not c.reason:
+                continue
+            key = next((k for k in colours if c.reason.startswith(k)), "short")
+            if key == "short":
+                continue
+            pl(c.points, colours[key], 1)
+            legend[c.reason] = colours[key]
+        for name, poly in cl.masks:
+            q = np.round(((np.asarray(poly) + 0.5) * z - 0.5) * (1 << sh)).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(out, [q], True, (255, 80, 0), 1, cv2.LINE_AA, shift=sh)
+            legend["masked: " + name.split(" ")[0] + " " + (name.split(" ")[1] if " " in name else "")] = (255, 80, 0)
+        if len(cl.x):
+            valid = cl.valid
+            xy = np.column_stack([cl.x, cl.y])
+            # draw runs of equal validity
+            start = 0
+            for i in range(1, len(xy) + 1):
+                if i == len(xy) or valid[i] != valid[start]:
+                    pl(xy[max(0, start - 1):i], (0, 255, 0) if valid[start] else (0, 0, 255), 1)
+                    start = i
+            legend["centerline (valid)"] = (0, 255, 0)
+            legend["centerline (flagged)"] = (0, 0, 255)
+    y = 18
+    for text, col in list(legend.items())[:12]:
+        cv2.putText(out, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA)
+        y += 16
+    if cl is None or not len(cl.x):
+        cv2.putText(out, "NO LASER BEAM FOUND", (8, y + 10), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 255), 2, cv2.LINE_AA)
+    return out
+
+
+def write_overlay(path: str | os.PathLike, image: np.ndarray, cl: Centerline | None) -> None:
+    """Write the overlay PNG atomically."""
+    ov = draw_overlay(image, cl)
+    with atomic_path(path) as tmp:
+        ok, buf = cv2.imencode(".png", ov)
+        if not ok:
+            raise InputError(f"{path}: cannot encode the overlay PNG.")
+        Path(tmp).write_bytes(buf.tobytes())
+
+
+def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.PathLike,
+                 overlay: str | os.PathLike | None = None, config_source: str | None = None) -> Centerline:
+    """Read an image, extract its centerline, write CSV + ``<csv>.json`` sidecar (+ overlay PNG).
+
+    ``config`` is the full (validated) config dict; the ``extract``, ``camera`` and ``markers``
+    sections are used.  Nothing is written but the overlay when no beam is found.
+    """
+    image_path = Path(image_path)
+    check_writable(out_csv)
+    sidecar_path = Path(str(out_csv)).with_suffix(Path(out_csv).suffix + ".json") if Path(out_csv).suffix != ".csv" \
+        else Path(out_csv).with_suffix(".json")
+    check_writable(sidecar_path)
+    if overlay is not None:
+        check_writable(overlay)
+    img, meta = read_image(image_path)
+    cfg = extract_config(config.get("extract"))
+    cam = None
+    pose_info = None
+    markers_cfg = config.get("markers") or {}
+    dictionary = markers_cfg.get("dictionary", "DICT_4X4_50")
+    cam_sec = config.get("camera")
+    if cam_sec:
+        cam = camera_from_config(cam_sec, base_dir=Path(config_source).parent if config_source else None)
+        if (cam.width, cam.height) != (img.shape[1], img.shape[0]):
+            raise InputError(f"{image_path}: image is {img.shape[1]}x{img.shape[0]} px but camera.width x "
+                             f"camera.height is {cam.width}x{cam.height}.")
+        if cam_sec.get("pose") == "markers":
+            from ..markers import markers_from_config, pose_from_markers
+            mk = markers_from_config(markers_cfg)
+            rvec, tvec, rms = pose_from_markers(img, cam, mk, dictionary=dictionary, source=str(image_path))
+            cam = cam.with_pose(rvec, tvec)
+            pose_info = {"rvec": rvec.tolist(), "tvec": tvec.tolist(), "reprojection_rms_px": rms}
+    entry, region = None, None
+    if cam is not None:
+        geo = predict_beam_geometry(config, cam)
+        if geo is not None:
+            entry, region = (geo["entry_px"], geo["entry_dir"]), geo["region"]
+    try:
+        cl = extract(img, meta, cfg, cam, marker_dictionary=dictionary, source=str(image_path), entry=entry,
+                     region=region)
+    except NoBeamError as err:
+        if overlay is not None:
+            write_overlay(overlay, img, getattr(err, "centerline", None))
+        raise
+    sidecar = {
+        "input": str(image_path), "input_sha256": _sha256(image_path),
+        "software": {"name": "rrte", "version": __version__},
+        "config": {"extract": cfg, "camera": cam_sec, "markers": markers_cfg or None},
+        "config_file": config_source,
+        "image": {"width": img.shape[1], "height": img.shape[0], "format": meta.get("format"),
+                  "encoding": meta.get("encoding"), "bit_depth": meta.get("bit_depth"),
+                  "capture_time": meta.get("capture_time"), "camera_model": meta.get("camera_model")},
+        "camera": None if cam is None else {"K": cam.K.tolist(), "dist": cam.dist.tolist(), "rvec": cam.rvec.tolist(),
+                                            "tvec": cam.tvec.tolist()},
+        "pose_from_markers": pose_info,
+        "columns": list(Centerline.COLUMNS),
+        "units": "pixels of the input image; OpenCV convention: pixel (col,row) centre at (col,row)",
+        "standard_errors": "sigma_perp_px is the standard error across the beam (along normal_x, normal_y); "
+                           "sigma_x/y are its components; points are 1 step apart but windows overlap, so "
+                           "neighbouring errors are correlated over about window_length_px",
+        "flags": {str(k): v for k, v in FLAG_NAMES.items()}, "invalid_mask": FLAG_INVALID | FLAG_PREDICTED,
+        "rejected_candidates": [{"reason": c.reason, "length_px": c.length,
+                                 "start": c.points[0].tolist(), "end": c.points[-1].tolist()}
+                                for c in cl.candidates if c.reason and c.reason != "short"],
+        "masks": [name for name, _ in cl.masks],
+        "info": cl.info,
+    }
+    write_centerline_csv(out_csv, cl)
+    write_text(sidecar_path, json.dumps(_jsonable(sidecar), indent=1))
+    if overlay is not None:
+        write_overlay(overlay, img, cl)
+    return cl
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``rrte extract``."""
+    parser.add_argument("image", help="photo or render: EXR, PNG, TIFF, JPEG or camera RAW")
+    parser.add_argument("-c", "--config", required=True, help="experiment config (YAML) with an 'extract' section")
+    parser.add_argument("-o", "--output", required=True, help="centerline CSV to write (sidecar: same name, .json)")
+    parser.add_argument("--overlay", help="PNG showing the image, the centerline and the rejected candidates")
+
+
+def command(args: argparse.Namespace) -> int:
+    """Run ``rrte extract``; exit 0, or raise InputError (2) / NoBeamError (3)."""
+    from ... import config as config_mod
+    cfg = config_mod.load(args.config)
+    cl = extract_file(args.image, cfg, args.output, overlay=args.overlay, config_source=str(args.config))
+    n_ok, n_pred = int(cl.valid.sum()), int(cl.predicted.sum())
+    print(f"{args.output}: {n_ok} of {len(cl.x)} points measured ({n_pred} more predicted across gaps), "
+          f"beam length {cl.s[-1]:.0f} px, median sigma_perp {np.nanmedian(cl.sigma_perp[cl.valid]):.3f} px")
+    return 0

@@ -1,0 +1,224 @@
+"""Step 6, the two passes: profile fits along the curve, the glow and gap treatment, flags and standard errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from .gaps import _fill_gaps, _scatter_floor
+from .glow import _beam_end, _glow_error
+from .path import _resample_chain
+from .profile import (
+    _noise_model,
+    _normals,
+    _normals_pieces,
+    _saturated_halfwidth,
+    _smooth_pieces,
+    fit_profiles,
+    sandwich_variance,
+)
+from .result import (
+    FLAG_BRIDGE,
+    FLAG_FIT_FAILED,
+    FLAG_INVALID,
+    FLAG_MASKED,
+    FLAG_NEAR_BRANCH,
+    FLAG_OUTLIER,
+    FLAG_OVERLAP,
+    FLAG_PREDICTED,
+    FLAG_SATURATED,
+    Centerline,
+)
+from .ridges import _arc
+
+
+def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=(), glow=None,
+            ext=(0.0, 0.0)) -> Centerline:
+    from scipy.spatial import cKDTree
+    dtree = None
+    if distractors:
+        dpts = np.vstack(distractors)
+        dnrm = np.vstack([_normals(p, 3) if len(p) > 1 else np.array([[0.0, 1.0]]) for p in distractors])
+        # pieces of the beam itself that were not chained (debris at junctions) are not distractors
+        dist_to_beam, _ = cKDTree(poly).query(dpts)
+        keep = dist_to_beam > 2.0 * float(cfg["beam_sigma_px"]) + 1.5
+        if keep.any():
+            dpts, dnrm = dpts[keep], dnrm[keep]
+            dtree = cKDTree(dpts)
+    step = float(cfg["step_px"])
+    sig0 = float(cfg["beam_sigma_px"])
+    half_len = 0.5 * float(cfg["window_length_px"])
+    hw_sig = float(cfg["profile_halfwidth_sigma"])
+    pts, br, piece = _resample_chain(poly, bridge, piece, step)
+    # light smoothing of the detected polyline (not across sharp bounce corners: span is short)
+    pts = _smooth_pieces(pts, piece, max(1.0, 2.0 / step))
+    H, W = loc.shape
+    loc64 = np.ascontiguousarray(loc, dtype=np.float64)
+    usable_c = np.ascontiguousarray(usable)
+    sigma_est = np.full(len(pts), sig0)
+    flags = np.zeros(len(pts), np.int64)
+    flags[br] |= FLAG_BRIDGE
+    result = None
+    for it in range(2):
+        span = max(1, int(round(3.0 / step)))
+        nrm = _normals_pieces(pts, piece, span)
+        # saturated half-width along the normal, for the flank window
+        sat_half = _saturated_halfwidth(sat_loc, pts, nrm, 6.0 * sig0 + 10)
+        half_w = hw_sig * sigma_est + sat_half
+        # the other branch: nearest point of the curve farther than a window along the arc
+        tree = cKDTree(pts)
+        s = np.arange(len(pts)) * step
+        has_o = np.zeros(len(pts), np.bool_)
+        o = np.zeros((len(pts), 2))
+        on = np.zeros((len(pts), 2))
+        sep = np.full(len(pts), np.inf)
+        sep_d = np.full(len(pts), np.inf)
+        rad = float(np.max(half_w)) + 3.0 * sig0
+        for k, lst in enumerate(tree.query_ball_point(pts, rad)):
+            if len(lst) == 0:
+                continue
+            jj = np.asarray(lst)
+            dd = np.hypot(pts[jj, 0] - pts[k, 0], pts[jj, 1] - pts[k, 1])
+            # another branch: the curve between the two points has folded back on itself
+            other = np.abs(s[jj] - s[k]) > 1.3 * dd + 2.0
+            if not other.any():
+                continue
+            bj = jj[other][np.argmin(dd[other])]
+            # the nearest point of the other branch (not its tangent line, which runs on past a bounce)
+            sep[k] = float(dd[other].min())
+            if sep[k] < half_w[k] + 3.0 * sig0:
+                has_o[k] = True
+                o[k] = pts[bj]
+                on[k] = nrm[bj]
+        if dtree is not None:
+            # a rejected ridge (ghost, stray line) inside the window: split the pixels between them
+            dd, jj = dtree.query(pts, distance_upper_bound=float(np.max(half_w)) + 3.0 * sig0)
+            for k in np.nonzero(np.isfinite(dd))[0]:
+                j = jj[k]
+                d_line = float(dd[k])
+                if d_line < half_w[k] + 3.0 * sig0 and d_line < sep[k]:
+                    has_o[k] = True
+                    o[k] = dpts[j]
+                    # the pixels are split at the distractor's tangent line through its nearest
+                    # point; for a smooth ridge the direction to that point is its normal, but
+                    # at a corner or an end of the ridge (a ghost's bounce tip) the tangent line
+                    # runs on past it and cuts off this beam's own pixels: there the line across
+                    # the direction to the nearest point is the boundary between the two
+                    u = (pts[k] - dpts[j]) / max(d_line, 1e-9)
+                    on[k] = dnrm[j] if abs(float(u @ dnrm[j])) >= math.cos(math.radians(30.0)) else u
+                    sep_d[k] = d_line
+        max_pix = int((2 * half_len + 3) * (2 * float(np.max(half_w)) + 3) * 2.2) + 16
+        args = (loc64, usable_c, np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
+                np.ascontiguousarray(nrm[:, 0]), np.ascontiguousarray(nrm[:, 1]), has_o,
+                np.ascontiguousarray(o[:, 0]), np.ascontiguousarray(o[:, 1]),
+                np.ascontiguousarray(on[:, 0]), np.ascontiguousarray(on[:, 1]), half_len,
+                np.ascontiguousarray(half_w))
+        params, stats, acf, acfn, vm, vr = fit_profiles(*args, np.ascontiguousarray(sigma_est), max_pix, 60)
+        fl = flags.copy()
+        fail = stats[:, 0] != 0
+        fl[fail] |= FLAG_FIT_FAILED
+        A, mu0, sg = params[:, 0], params[:, 1], params[:, 3]
+        good = ~fail
+        med_sig = float(np.median(sg[good])) if good.any() else sig0
+        bad = good & ((np.abs(mu0) > np.maximum(1.5, 0.75 * med_sig)) | (sg < 0.4 * med_sig) | (sg > 2.5 * med_sig)
+                      | (A < 5.0 * np.sqrt(np.maximum(stats[:, 1] / np.maximum(stats[:, 2] - 6, 1), 0))))
+        fl[bad] |= FLAG_OUTLIER
+        fl[has_o] |= FLAG_NEAR_BRANCH
+        fl[np.minimum(sep, sep_d) < 2.5 * med_sig] |= FLAG_OVERLAP
+        fl[sat_half > 0] |= FLAG_SATURATED
+        ix = np.clip(np.round(pts[:, 0]).astype(int), 0, W - 1)
+        iy = np.clip(np.round(pts[:, 1]).astype(int), 0, H - 1)
+        fl[excluded[iy, ix]] |= FLAG_MASKED
+        ok = (fl & FLAG_INVALID) == 0
+        new = pts + mu0[:, None] * nrm
+        # a failed or implausible fit is no position: keep the point where the ridge put it
+        new[~ok] = pts[~ok]
+        result = (pts.copy(), nrm, params, stats, acf, acfn, vm, vr, fl, args, max_pix, new, ok, sat_half)
+        if it == 0:
+            # second pass: re-centre on the measured points, re-estimate tangents and widths
+            upd = pts.copy()
+            upd[ok] = new[ok]
+            pts = _smooth_pieces(upd, piece, max(1.0, 1.5 / step))
+            if ok.any():
+                sigma_est = np.where(ok, np.clip(sg, 0.5 * sig0, 3 * sig0), float(np.median(sg[ok])))
+                sigma_est = np.clip(gaussian_filter1d(sigma_est, 5.0, mode="nearest"), 0.5, None)
+    pts0, nrm, params, stats, acf, acfn, vm, vr, fl, args, max_pix, new, ok, sat_half = result
+    # -- the beam's ends: the open ends were extended past the detected ridge; measure where the
+    # beam ends and drop the points beyond it.  No slack: on the photo-like images the measured end
+    # lies 0.4-0.7 px beyond the true one (JPEG blurs the step in sRGB, which moves the linear
+    # half level outward), so the last point kept is within 0.7 px of the end.  An end that cannot
+    # be measured keeps only the detected ridge.
+    beyond = np.zeros(len(pts0), bool)
+    s_p = np.concatenate([_arc(pts0[piece == k]) for k in np.unique(piece)])  # arc within each piece
+    for at_end, length in ((False, ext[0]), (True, ext[1])):
+        if length <= 0:
+            continue
+        pc = piece == (piece[-1] if at_end else piece[0])
+        idx = np.nonzero(pc)[0]
+        sp = s_p[idx]
+        e = (sp > sp[-1] - length + 1e-9) if at_end else (sp < length - 1e-9)
+        order = idx if at_end else idx[::-1]
+        e_ord = e if at_end else e[::-1]
+        interior = order[~e_ord]
+        med_sig = float(np.median(params[ok, 3])) if ok.any() else sig0
+        be = None if len(interior) < 6 else _beam_end(loc64, usable_c, new[interior], ok[interior],
+                                                      sat_half[interior], med_sig, reach=length)
+        if be is None:
+            beyond[order[e_ord]] = True
+            continue
+        p0, t, u_e = be
+        ue = (new[order[e_ord]] - p0) @ t
+        beyond[order[e_ord][ue > u_e]] = True
+    fl[beyond] |= FLAG_OUTLIER
+    ok = ok & ~beyond
+    # -- noise model from the pooled residuals of the valid fits ---------------------------------
+    rho, vcoef, local = _noise_model(acf, acfn, vm, vr, ok)
+    glow_pt = np.zeros(len(pts0), bool)
+    if glow is not None:
+        glow_pt = glow[np.clip(np.round(pts0[:, 1]).astype(int), 0, H - 1), np.clip(np.round(pts0[:, 0]).astype(int), 0, W - 1)]
+        # under a subtracted glow the profile model is only as good as the glow's radial symmetry:
+        # a window's own excess of residuals over the noise model scales its variance (a Birge
+        # ratio, never below the smoothed local scale)
+        mm = vcoef[0] * vm[:, 0] + vcoef[1] * vm[:, 1] + vcoef[2] * vm[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            own = np.where(mm > 0, vr[:, 0] / mm, np.nan)
+        local = np.where(glow_pt & np.isfinite(own), np.maximum(local, own), local)
+    var = sandwich_variance(*args, params, stats, rho, vcoef, local, max_pix)
+    # a non-finite or negative sandwich variance is a failed fit (flagged below), not a warning
+    sigma_perp = np.sqrt(np.where(np.isfinite(var) & (var >= 0), var, np.nan))
+    floor = _scatter_floor(new, sigma_perp, (fl & FLAG_INVALID) == 0, nrm, piece, step)
+    sigma_perp = np.sqrt(sigma_perp ** 2 + floor ** 2)
+    fl[~np.isfinite(sigma_perp) & ((fl & FLAG_INVALID) == 0)] |= FLAG_FIT_FAILED
+    if glow_pt.any():
+        sigma_perp = _glow_error(new, sigma_perp, fl, nrm, piece, glow_pt, step)
+    # a fit ten times less precise than its neighbours' did not find this point's profile (a crossing
+    # ghost, the edge of a glow): an outlier, left to the gap filling below
+    okv = (fl & FLAG_INVALID) == 0
+    if okv.sum() > 20:
+        ref = np.pad(np.where(okv, sigma_perp, np.nan), 25, constant_values=np.nan)
+        with np.errstate(all="ignore"), __import__("warnings").catch_warnings():
+            __import__("warnings").simplefilter("ignore", RuntimeWarning)  # all-NaN windows: no reference
+            loc_med = np.nanmedian(np.lib.stride_tricks.sliding_window_view(ref, 51), axis=1)
+        fl[okv & (sigma_perp > 10.0 * np.nan_to_num(loc_med, nan=np.inf))] |= FLAG_OUTLIER
+    keep = ~beyond
+    new, sigma_perp, nrm, params, fl, piece = (a[keep] for a in (new, sigma_perp, nrm, params, fl, piece))
+    new, sigma_perp, nrm, params, fl, n_pred = _fill_gaps(
+        new, sigma_perp, nrm, params, fl, piece, step, max_gap=float(cfg["max_gap_px"]),
+        fit_len=max(30.0, 15.0 * sig0), corr_pts=max(1.0, 2.0 * half_len / step), sig_beam=sig0)
+    # never report a point outside the image (a centre fitted past the border of a cut-off beam)
+    inside = (new[:, 0] >= -0.5) & (new[:, 0] <= W - 0.5) & (new[:, 1] >= -0.5) & (new[:, 1] <= H - 0.5)
+    new, sigma_perp, nrm, params, fl = new[inside], sigma_perp[inside], nrm[inside], params[inside], fl[inside]
+    measured = ((fl & FLAG_INVALID) == 0) & ((fl & FLAG_PREDICTED) == 0)
+    x, y = new[:, 0], new[:, 1]
+    xy = np.column_stack([x, y])
+    sarc = _arc(xy)
+    cl = Centerline(s=sarc, x=x, y=y, x_undist=x.copy(), y_undist=y.copy(), sigma_perp=sigma_perp,
+                    sigma_x=sigma_perp * np.abs(nrm[:, 0]), sigma_y=sigma_perp * np.abs(nrm[:, 1]),
+                    sigma_x_undist=sigma_perp * np.abs(nrm[:, 0]), sigma_y_undist=sigma_perp * np.abs(nrm[:, 1]),
+                    nx=nrm[:, 0], ny=nrm[:, 1], width=params[:, 3], intensity=params[:, 0], flags=fl)
+    cl.info.update({"unmodelled_error_floor_px": float(floor), "n_predicted": int(n_pred), "noise_autocorrelation": rho.tolist(), "noise_variance_model": list(map(float, vcoef)),
+                    "n_points": int(len(x)), "n_valid": int(((fl & FLAG_INVALID) == 0).sum()),
+                    "median_width_px": float(np.median(params[measured, 3])) if measured.any() else float("nan")})
+    return cl
