@@ -1,7 +1,11 @@
-"""The ``rrte`` command: one subcommand per pipeline stage.
+"""The rrte command: one subcommand per pipeline stage.
 
 Exit codes (DESIGN.md): 0 success, 2 bad input or config, 3 no beam found, 1 anything else.
 Errors are printed as one sentence on stderr, without a traceback (set RRTE_DEBUG=1 to see it).
+
+A subcommand's module (and with it Numba, OpenCV, matplotlib, ...) is imported only when that
+subcommand is parsed (:class:`_LazySubcommands`), so ``rrte --help`` and ``import pipeline.cli``
+stay cheap.
 """
 
 from __future__ import annotations
@@ -42,20 +46,51 @@ def _load(module: str):
     return mod
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``rrte`` with all subcommands."""
+class _LazySubcommands(argparse._SubParsersAction):
+    """Subparsers whose arguments are added when their subcommand is met on the command line.
+
+    Each subparser is empty until then; this action imports the chosen subcommand's module and
+    lets it add its arguments just before argparse hands it the rest of the command line.
+    """
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        name = values[0]
+        sub = self._name_parser_map.get(name)
+        if sub is not None and not getattr(sub, "_rrte_filled", False):
+            _fill(sub, name)
+        super().__call__(parser, namespace, values, option_string)
+
+
+def _fill(p: argparse.ArgumentParser, name: str) -> None:
+    """Import subcommand *name*'s module and add its arguments to its parser *p*."""
+    mod = _load(COMMANDS[name][0])
+    if mod is not None:
+        mod.add_arguments(p)
+        p.set_defaults(_command=mod.command)
+    else:
+        p.description = f"{COMMANDS[name][1]} (not built yet)"
+        p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+        p.set_defaults(_command=_not_built(name))
+    p._rrte_filled = True
+
+
+def build_parser(load_all: bool = False) -> argparse.ArgumentParser:
+    """The argument parser of ``rrte`` with all subcommands.
+
+    Parameters
+    ----------
+    load_all : bool
+        Import every subcommand's module now and add its arguments (default: only that of the
+        subcommand being parsed, when it is parsed).
+    """
     parser = argparse.ArgumentParser(prog="rrte", description=__doc__.splitlines()[0])
+    parser.register("action", "parsers", _LazySubcommands)
     parser.add_argument("--version", action="version", version=f"rrte {__version__}")
     sub = parser.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
-    for name, (module, help_) in COMMANDS.items():
-        mod = _load(module)
-        p = sub.add_parser(name, help=help_ + ("" if mod else " (not built yet)"), description=help_)
-        if mod is not None:
-            mod.add_arguments(p)
-            p.set_defaults(_command=mod.command)
-        else:
-            p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-            p.set_defaults(_command=_not_built(name))
+    for name, (_, help_) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if load_all:
+            _fill(p, name)
     return parser
 
 

@@ -44,7 +44,7 @@ def pytest_sessionstart(session) -> None:
 
     tw = config.get_terminal_writer()
     try:
-        took = compile_cmd.compile_kernels()
+        took = compile_cmd.compile_kernels(progress=lambda line: tw.line(f"rrte compile: {line}"))
         tw.line(f"rrte compile: Numba kernels cached ({', '.join(f'{k} {v:.0f} s' for k, v in took.items())})")
     except Exception as exc:  # the tests that use the failing stage report it properly
         tw.line(f"rrte compile failed ({exc.__class__.__name__}: {exc}); the tests compile as they go", red=True)

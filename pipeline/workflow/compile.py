@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Callable
 
@@ -77,16 +77,28 @@ def _run(name: str) -> tuple[str, float]:
     return name, time.perf_counter() - t0
 
 
-def compile_kernels(workers: int | None = None) -> dict[str, float]:
+def compile_kernels(workers: int | None = None,
+                    progress: Callable[[str], None] | None = None) -> dict[str, float]:
     """Run every task of :data:`TASKS`, in parallel processes; returns the seconds each took.
 
     Parameters
     ----------
     workers : int, optional
         Processes to use (default: one per task).
+    progress : callable, optional
+        Called with a line of text when the tasks start and as each one finishes (which kernel
+        group, how long it took, how many are left).
     """
+    say = progress or (lambda line: None)
+    took: dict[str, float] = {}
     with ProcessPoolExecutor(max_workers=workers or len(TASKS)) as ex:
-        return dict(ex.map(_run, TASKS))
+        futures = [ex.submit(_run, name) for name in TASKS]
+        say(f"compiling {len(TASKS)} kernel groups ({'; '.join(TASKS)}), a minute or two each on a fresh machine")
+        for fut in as_completed(futures):
+            name, seconds = fut.result()
+            took[name] = seconds
+            say(f"{name}: cached in {seconds:.1f} s ({len(TASKS) - len(took)} of {len(TASKS)} left)")
+    return {name: took[name] for name in TASKS}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -95,7 +107,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def command(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    for name, seconds in compile_kernels(args.workers).items():
-        print(f"rrte compile: {name}: {seconds:.1f} s")
+    compile_kernels(args.workers, progress=lambda line: print(f"rrte compile: {line}", flush=True))
     print(f"rrte compile: kernels cached in {time.perf_counter() - t0:.1f} s")
     return 0
