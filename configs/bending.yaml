@@ -1,7 +1,10 @@
-# The paper's "bending a laser beam" scene: a beam sent slightly upward into the gradient bends
-# back down without reaching the bottom glass (Ament et al. 2014; seed slides).
+# The paper's "bending a laser beam" scene (Ament et al. 2014; seed slides): the laser enters
+# above the sugar layer, tilted 2° upward, into the top of the gradient; the gradient turns it
+# over (highest at x ~ 12 cm, 1.5 mm above its entry height) and bends it down, and it leaves
+# through the far wall 3.9 cm above the bottom, 8° downward, without reaching the bottom glass
+# (tests/test_scenes.py traces it and checks).
 name: bending
-description: Laser entering the gradient at a small upward angle bends downward.
+description: Laser entering the top of the gradient 2° upward turns over and bends down; it never reaches the bottom glass.
 tank:
   inner_length: 0.40
   inner_width: 0.10
@@ -15,5 +18,5 @@ medium:
   D: 4.6e-10
   time: 86400.0
 laser:
-  position: [-0.05, 0.05, 0.030]
-  direction: [1.0, 0.0, 0.05]
+  position: [-0.05, 0.05, 0.048]
+  direction: [1.0, 0.0, 0.035]
