@@ -28,6 +28,7 @@ COMMANDS = {
     "extract": ("pipeline.measure.centerline", "sub-pixel beam centerline from an image"),
     "fit": ("pipeline.infer.fit", "maximum a posteriori diffusion-profile parameters (nlopt)"),
     "sample": ("pipeline.infer.sample", "posterior of the diffusion-profile parameters (emcee)"),
+    "export": ("pipeline.infer.export", "posterior as an ArviZ InferenceData NetCDF file"),
     "report": ("pipeline.workflow.report", "HTML beam-fit report"),
     "bench": ("pipeline.workflow.bench", "measure a hot path against its baseline; prints JSON"),
     "compile": ("pipeline.workflow.compile", "compile the Numba kernels into their cache before parallel work"),

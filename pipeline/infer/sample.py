@@ -33,6 +33,7 @@ from ..atomic import check_writable
 from ..errors import InputError
 from .fit import _json_safe, write_json
 from .priors import ParameterSet
+from .progress import ProgressLog
 
 QUANTILES = (2.5, 16.0, 50.0, 84.0, 97.5)
 
@@ -126,7 +127,8 @@ def sample_posterior(logpost: Callable[[np.ndarray], float], params: ParameterSe
                      check_every: int = 100, target_tau: float = 50.0, progress: bool = True,
                      pool: Any = None, seed: int = 0, start_sd: np.ndarray | None = None,
                      derived: Callable[[Mapping[str, np.ndarray]], Mapping[str, np.ndarray]] | None = None,
-                     backend_name: str = "mcmc", moves: str = "de", tau_rtol: float = 0.01) -> Posterior:
+                     backend_name: str = "mcmc", moves: str = "de", tau_rtol: float = 0.01,
+                     log_every_s: float | None = None) -> Posterior:
     """Sample the posterior with emcee until the chain is longer than ``target_tau`` tau.
 
     Parameters
@@ -148,6 +150,9 @@ def sample_posterior(logpost: Callable[[np.ndarray], float], params: ParameterSe
         Required chain length in units of the largest tau.
     progress : bool
         tqdm progress bar (emcee's ``progress``).
+    log_every_s : float, optional
+        Also log a progress line (step, tau estimate, acceptance) this often, in seconds
+        (:class:`pipeline.infer.progress.ProgressLog`).
     pool : None, int or object with ``map``
         An int > 1 starts that many worker processes for the walkers; ``None`` or 1 runs serially.
     seed : int
@@ -226,7 +231,10 @@ def sample_posterior(logpost: Callable[[np.ndarray], float], params: ParameterSe
             converged = check()
         remaining = max_steps - sampler.iteration
         if not converged and remaining > 0:
+            log = ProgressLog(max_steps, log_every_s) if log_every_s else None
             for _ in sampler.sample(state, iterations=remaining, progress=progress):
+                if log is not None:
+                    log.update(sampler)
                 if sampler.iteration % check_every == 0 and check():
                     converged = True
                     break
@@ -321,7 +329,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nwalkers", type=int, default=None, help="override fit.sampler.nwalkers")
     parser.add_argument("--workers", type=int, default=None, help="processes for the walkers (default: all cores)")
     parser.add_argument("--seed", type=int, default=None, help="override fit.sampler.seed")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bar: a progress line (step, tau estimate, acceptance) every 10 s instead")
 
 
 def _available_cores() -> int:
@@ -373,6 +382,7 @@ def command(args: argparse.Namespace) -> int:
                             nwalkers=args.nwalkers or sm["nwalkers"], backend_path=out,
                             max_steps=args.max_steps or sm["max_steps"], check_every=sm["check_every"],
                             target_tau=sm["target_tau"], tau_rtol=sm["tau_rtol"], progress=not args.no_progress,
+                            log_every_s=10.0 if args.no_progress else None,
                             pool=workers if workers > 1 else None,
                             seed=args.seed if args.seed is not None else sm["seed"], start_sd=start_sd,
                             derived=_config_derived(cfg))
