@@ -223,7 +223,8 @@ def test_parameter_table_units_intervals_truth(inputs, full):
     d = parse(html)
     rows = [e for e in d.inside("parameter-table", "tr") if "param-row" in e["cls"]]
     by = {(r["attrs"]["data-name"], r["attrs"]["data-unit"]): r for r in rows}
-    assert set(by) >= {("D", "m^2/s"), ("D", "1e-10 m^2/s"), ("h0", "m")}
+    assert set(by) >= {("D", "1e-10 m^2/s"), ("h0", "m")}
+    assert [n for n, _ in by].count("D") == 1  # once, in the corner plot's unit
     summ = inputs["post_summary"]["parameters"]
     est = inputs["fit_result"].estimates
 
@@ -231,7 +232,7 @@ def test_parameter_table_units_intervals_truth(inputs, full):
         return {c: next(e["text"] for e in _row_cells(d, row) if c in e["cls"])
                 for c in ("map", "median", "ci68", "ci95", "truth")}
 
-    for (name, unit), f in ((("D", "m^2/s"), 1.0), (("D", "1e-10 m^2/s"), 1e10), (("h0", "m"), 1.0)):
+    for (name, unit), f in ((("D", "1e-10 m^2/s"), 1e10), (("h0", "m"), 1.0)):
         c = cells(by[(name, unit)])
         assert float(c["map"]) == pytest.approx(est[name] * f, rel=1e-3)  # 4 significant digits shown
         assert float(c["median"]) == pytest.approx(summ[name]["median"] * f, rel=1e-3)
@@ -241,9 +242,33 @@ def test_parameter_table_units_intervals_truth(inputs, full):
         assert lo68 == pytest.approx(summ[name]["ci68"][0] * f, rel=1e-3)
         assert hi95 == pytest.approx(summ[name]["ci95"][1] * f, rel=1e-3)
     # truth from the EXR header's scene config
-    assert float(cells(by[("D", "m^2/s")])["truth"]) == pytest.approx(TRUE_D, rel=1e-3)
     assert float(cells(by[("D", "1e-10 m^2/s")])["truth"]) == pytest.approx(TRUE_D * 1e10, rel=1e-3)
     assert float(cells(by[("h0", "m")])["truth"]) == pytest.approx(TRUE_H0, rel=1e-3)
+
+
+def test_sampler_table_counts_the_samples_of_the_summary(inputs, full):
+    d = parse(full[0])
+    chain_row = next(e for e in d.inside("sampler-diagnostics", "td") if "walkers" in e["text"])
+    assert f"{inputs['post_summary']['n_samples']} samples" in chain_row["text"]
+
+
+def test_intervals_print_digits_enough_to_place_the_truth():
+    # the issue's case: h0's 68 % interval [0.0300012, 0.03002] beside a truth of 0.03
+    lo, hi = 0.0300012, 0.0300200
+    d = report._interval_digits([lo, hi])
+    assert float(report._fmt(lo, d)) > 0.03 and float(report._fmt(hi, d)) > float(report._fmt(lo, d))
+    # resolved to 1 % of the width, and never fewer than 4 digits
+    assert abs(float(report._fmt(lo, d)) - lo) <= 0.01 * (hi - lo)
+    assert report._interval_digits([1.0, 2.0]) == 4 and report._interval_digits(None) == 4
+
+
+def test_fit_evaluations_are_told_in_words():
+    fitd = {"evaluations": {"total": 4232, "global": 0, "local": 231},
+            "extra": {"noise_rounds": 3, "first_stage": {"evaluations": 3500}}}
+    text = report._evaluations_text(fitd)
+    assert text.startswith("4232 evaluations of the log posterior") and "3500" in text and "3 round" in text
+    assert "local polish 231" in text
+    assert "global search, 12 by the local" in report._evaluations_text({"evaluations": {"total": 20, "global": 8, "local": 12}})
 
 
 def _row_cells(d: _Dom, row: dict) -> list[dict]:

@@ -105,6 +105,38 @@ def _fmt(v: Any, digits: int = 4) -> str:
     return f"{f:.{digits}g}"
 
 
+def _interval_digits(*intervals: Sequence[float] | None, minimum: int = 4) -> int:
+    """Significant digits that resolve an interval to 1 % of its width (at least ``minimum``).
+
+    So that the table shows whether a value (the truth) lies inside: ``[0.03, 0.03002]`` hides
+    that its lower end is 0.0300012, above a truth of 0.03.
+    """
+    digits = minimum
+    for iv in intervals:
+        if not iv or iv[0] is None or iv[1] is None:
+            continue
+        lo, hi = float(iv[0]), float(iv[1])
+        width, size = abs(hi - lo), max(abs(lo), abs(hi))
+        if math.isfinite(width) and math.isfinite(size) and size > 0:
+            digits = max(digits, math.ceil(math.log10(size / width)) + 2 if width > 0 else 12)
+    return min(digits, 12)
+
+
+def _evaluations_text(fitd: Mapping[str, Any]) -> str:
+    """The fit's evaluation counts in words (``rrte fit``'s JSON ``evaluations`` and ``extra``)."""
+    ev = fitd.get("evaluations") or {}
+    extra = fitd.get("extra") or {}
+    first, rounds = extra.get("first_stage"), extra.get("noise_rounds")
+    text = f"{ev.get('total', '?')} evaluations of the log posterior in all"
+    if first and rounds:
+        text += (f": {first.get('evaluations', '?')} in a first fit without correlated noise, the rest in "
+                 f"{rounds} round(s) of estimating the noise settings and refitting; the last round's global "
+                 f"search took {ev.get('global', '?')} and its local polish {ev.get('local', '?')}")
+    else:
+        text += f": {ev.get('global', '?')} by the global search, {ev.get('local', '?')} by the local polish"
+    return text
+
+
 def _value_for_photo(theta: Mapping[str, float], name: str, k: int, default: float) -> float:
     """The forward model's rule: ``name_k`` wins over ``name`` for photo k."""
     key = f"{name}_{k}"
@@ -351,7 +383,7 @@ def load_posterior(path: str | Path, params: Any, summary_path: str | Path | Non
         tau = integrated_time(raw[burn:])
         thin = max(1, int(0.5 * np.min(tau))) if np.all(np.isfinite(tau)) else 1
     burn = min(burn, n_steps - 1)
-    flat = backend.get_chain(flat=True, discard=burn, thin=thin)
+    flat = raw[burn::thin].reshape(-1, raw.shape[2])  # the samples rrte sample summarised
     converged = bool(summary is not None and summary.get("converged") and not warnings)
     if summary is None:
         text = "convergence not established: no sampler summary given"
@@ -365,7 +397,9 @@ def load_posterior(path: str | Path, params: Any, summary_path: str | Path | Non
 # ----------------------------------------------------------------------------- figures
 def _png(fig) -> bytes:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=fig.dpi)
+    # tight: titles and legends placed outside the axes (corner's diagonal titles, the overlay
+    # legend below the photo) are kept whole
+    fig.savefig(buf, format="png", dpi=fig.dpi, bbox_inches="tight", pad_inches=0.1)
     return buf.getvalue()
 
 
@@ -406,7 +440,8 @@ def _overlay(ax, ph: "PhotoResult", map_label: str, map_style: dict, legend: boo
     if len(cl.flagged):
         ax.plot(cl.flagged[:, 0], cl.flagged[:, 1], "x", color="red", ms=3.0, label="flagged points")
     if legend:
-        ax.legend(loc="upper left", fontsize=7, framealpha=0.7)
+        # below the axes: inside, it would hide the beam's start (the laser enters at the left)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=3, fontsize=7, framealpha=0.9)
 
 
 def photo_figure(ph: "PhotoResult", fit_ok: bool) -> bytes:
@@ -539,8 +574,11 @@ def corner_figure(names: Sequence[str], flat: np.ndarray, truths: Sequence[float
         tv, _ = _scaled(names, np.array([np.nan if t is None else t for t in truths], float))
         tv = [None if not np.isfinite(v) else float(v) for v in tv]
     fig = Figure(figsize=(2.2 * k + 1.5, 2.2 * k + 1.5), dpi=100)
-    corner.corner(x, fig=fig, labels=labels, truths=tv, truth_color="magenta", quantiles=[0.16, 0.5, 0.84],
-                  show_titles=True, title_fmt=".4g", title_kwargs={"fontsize": 8}, label_kwargs={"fontsize": 8})
+    # titles carry the bare name (the unit is on the axis label): a long title over the last column
+    # ran off the figure
+    corner.corner(x, fig=fig, labels=labels, titles=list(names), truths=tv, truth_color="magenta",
+                  quantiles=[0.16, 0.5, 0.84], show_titles=True, title_fmt=".4g", title_kwargs={"fontsize": 8},
+                  label_kwargs={"fontsize": 8})
     if not post_ok:
         fig.suptitle("posterior NOT CONVERGED: not trustworthy", color="red", fontsize=11)
     return _png(fig)
@@ -970,12 +1008,12 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
             row["ci95"] = s.get("ci95", [q[0], q[4]])
         if row["truth"] is not None and row.get("ci95"):
             row["truth_in_95"] = bool(row["ci95"][0] <= row["truth"] <= row["ci95"][1])
-        table.append(row)
         base = _PER_PHOTO.match(n).group(1) if _PER_PHOTO.match(n) else n
-        if base == "D":
+        if base == "D":  # once, in the corner plot's unit
             sc = {k: (None if v is None else (v / D_UNIT if not isinstance(v, list) else [a / D_UNIT for a in v]))
                   for k, v in row.items() if k in ("map", "truth", "laplace_sd", "median", "ci68", "ci95")}
-            table.append({**row, **sc, "name": n, "unit": "1e-10 m^2/s"})
+            row = {**row, **sc, "unit": "1e-10 m^2/s"}
+        table.append(row)
     for p in params.parameters:
         if p.fixed is not None:
             table.append({"name": p.name, "unit": _unit(p.name, fit_units), "map": p.fixed, "fixed": True,
@@ -997,6 +1035,8 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
 
     keys = ("map", "truth", "laplace_sd", "median", "ci68", "ci95")
     table = [{"fixed": False, "derived": False, "unit": "", **{k: None for k in keys}, **r} for r in table]
+    for r in table:
+        r["digits"] = _interval_digits(r.get("ci68"), r.get("ci95"))
 
     # --- corner and trace
     if post is not None:
@@ -1012,7 +1052,7 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                 ("algorithm", f"{alg.get('global', '?')} + {alg.get('local', '?')}"),
                 ("NLopt result", f"global {(st.get('global') or {}).get('name', '?')}, "
                                  f"local {(st.get('local') or {}).get('name', '?')}"),
-                ("evaluations", f"{ev.get('total', '?')} (global {ev.get('global', '?')}, local {ev.get('local', '?')})"),
+                ("evaluations", _evaluations_text(fitd)),
                 ("time", f"{_fmt(fitd.get('time_s'), 3)} s"),
                 ("-log posterior", _fmt(fitd.get("objective"), 8)),
                 ("starts agreeing", _fmt(fitd.get("agreement"))),

@@ -113,7 +113,7 @@ def draw_overlay(image: np.ndarray, cl: Centerline | None, max_width: int = 2400
         for name, poly in cl.masks:
             q = np.round(((np.asarray(poly) + 0.5) * z - 0.5) * (1 << sh)).astype(np.int32).reshape(-1, 1, 2)
             cv2.polylines(out, [q], True, (255, 80, 0), 1, cv2.LINE_AA, shift=sh)
-            legend["masked: " + name.split(" ")[0] + " " + (name.split(" ")[1] if " " in name else "")] = (255, 80, 0)
+            legend["masked: " + name] = (255, 80, 0)
         if len(cl.x):
             valid = cl.valid
             xy = np.column_stack([cl.x, cl.y])
@@ -126,7 +126,14 @@ def draw_overlay(image: np.ndarray, cl: Centerline | None, max_width: int = 2400
             legend["centerline (valid)"] = (0, 255, 0)
             legend["centerline (flagged)"] = (0, 0, 255)
     y = 18
-    for text, col in list(legend.items())[:12]:
+    entries = list(legend.items())[:12]
+    if entries:
+        # a dark panel under the legend, as wide as its longest line: light colours stay readable
+        # on a bright or grey image
+        wmax = max(cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] for t, _ in entries)
+        x1, y1 = min(out.shape[1], 16 + wmax), min(out.shape[0], y + 16 * len(entries) - 8)
+        out[0:y1, 0:x1] = (0.3 * out[0:y1, 0:x1]).astype(np.uint8)
+    for text, col in entries:
         cv2.putText(out, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, col, 1, cv2.LINE_AA)
         y += 16
     if cl is None or not len(cl.x):
