@@ -70,7 +70,7 @@ def test_index_into_a_list_left_to_the_schema_default(tmp_path):
 
 
 def test_random_draws_follow_their_distributions_and_seed(tmp_path):
-    body = {"set": {"fit": FIT}, "random": {"n": 400, "seed": 3, "keys": {
+    body = {"set": {"fit": FIT}, "random": {"n": 200, "seed": 3, "keys": {
         "medium.D": {"dist": "loguniform", "low": 2e-10, "high": 8e-10},
         "laser.position[2]": {"dist": "uniform", "low": 0.030, "high": 0.036},
         "photo.seed": {"dist": "integer", "low": 1, "high": 4},

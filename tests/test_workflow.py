@@ -37,7 +37,11 @@ echo $!
 """
 
 
-def snakemake(workdir: Path, *args: str, config: dict, timeout: float = 300, check: bool = False,
+#: a hang guard, not a speed test: generous enough for a slow, busy machine (speed is rrte bench's job)
+HANG_GUARD_S = 1800.0
+
+
+def snakemake(workdir: Path, *args: str, config: dict, timeout: float = HANG_GUARD_S, check: bool = False,
               background: bool = False):
     cfg = [f"{k}={json.dumps(v)}" for k, v in config.items()]
     cmd = [sys.executable, "-m", "snakemake", "-s", str(SNAKEFILE), "--directory", str(workdir), *args, "--config", *cfg]
@@ -51,8 +55,15 @@ def snakemake(workdir: Path, *args: str, config: dict, timeout: float = 300, che
     return r
 
 
+#: what the tests run, smaller than the shipped sweep's fast settings (640 x 400, 16 sub-rays): a
+#: quarter of the pixels and sub-rays still recover D to a few Laplace sd (2.2 sd at 3e-10, 2.1 sd
+#: at 7e-10 when this was written), and every job costs seconds
+TINY = {"camera.width": 320, "camera.height": 200, "camera.fx": 400.0, "render.sub_rays": 4}
+
+
 def make_sweep(folder: Path, name: str, bad_point: bool = True, **changes) -> Path:
-    """The shipped d_three sweep, its base made absolute, plus (optionally) one point that cannot work."""
+    """The shipped d_three sweep at :data:`TINY` size, its base made absolute, plus (optionally) one
+    point that cannot work."""
     s = yaml.safe_load((ROOT / "configs" / "sweeps" / "d_three.yaml").read_text())
     s["name"] = name
     s["base"] = str(ROOT / "configs" / "bouncing_330.yaml")
@@ -60,6 +71,7 @@ def make_sweep(folder: Path, name: str, bad_point: bool = True, **changes) -> Pa
         # no beam can be 1e6 px long: extract exits 3 ("no laser beam found")
         s["points"] = [{"medium.D": 4.6e-10, "extract.min_length_px": 1.0e6}]
     s.update(changes)
+    s["set"] = {**s["set"], **TINY}
     folder.mkdir(parents=True, exist_ok=True)
     p = folder / f"{name}.yaml"
     p.write_text(yaml.safe_dump(s, sort_keys=False))
@@ -164,10 +176,10 @@ def test_interrupted_run_resumes_without_recomputing(sweep_run):
     t0 = time.time()
     # the fit job has started once its shell opened the log; interrupt the run right then
     while not log.exists():
-        assert proc.poll() is None and time.time() - t0 < 60, "the fit job never started"
+        assert proc.poll() is None and time.time() - t0 < HANG_GUARD_S, "the fit job never started"
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGTERM)
-    proc.wait(timeout=60)
+    proc.wait(timeout=HANG_GUARD_S)
     assert not (res / "p002" / "fit.json").exists()  # nothing half-written
     assert not list((res / "p002").glob(".fit.json*"))
     r = snakemake(tmp, "--cores", "2", "--dry-run", "--rerun-incomplete", config=cfg, check=True)
