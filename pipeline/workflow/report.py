@@ -441,7 +441,9 @@ def _overlay(ax, ph: "PhotoResult", map_label: str, map_style: dict, legend: boo
         ax.plot(cl.flagged[:, 0], cl.flagged[:, 1], "x", color="red", ms=3.0, label="flagged points")
     if legend:
         # below the axes: inside, it would hide the beam's start (the laser enters at the left)
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=3, fontsize=7, framealpha=0.9)
+        # dark like the photo, so the white MAP curve and the faint draws show in it
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=3, fontsize=7, framealpha=1.0,
+                  facecolor="0.25", labelcolor="white")
 
 
 def photo_figure(ph: "PhotoResult", fit_ok: bool) -> bytes:
