@@ -6,17 +6,20 @@ Laplace standard deviation when the fit has a Hessian, else 1e-4 of the prior bo
 (``emcee.autocorr.integrated_time`` on the whole ensemble); the run stops when the chain is longer
 than ``target_tau`` (50) times the largest tau and every tau changed by less than 1 % since the
 last check, or at ``max_steps``, which is then reported (``cap_hit``) and the result is flagged as
-not converged. The chain lives in an ``emcee.backends.HDFBackend``: rerunning with the same file
-continues the chain (and its random state) where it stopped, so an interrupted run loses nothing
-and a resumed run reaches the same total as an uninterrupted one.
+not converged. The chain lives in a :class:`pipeline.infer.chain.Chain` (emcee's HDF5 layout):
+rerunning with the same file continues the chain (and its random state) where it stopped, so an
+interrupted run loses at most the steps since its last checkpoint and a resumed run reaches the
+same total, and the same chain, as an uninterrupted one.
 
-The HDF5 file is written in place step by step (that is what makes it resumable); the JSON
-summary is written atomically.
+The chain file is only ever replaced whole (atomic checkpoints), locked while a sampler writes
+it, and continued only if its provenance (config, centerlines, fit) matches; the JSON summary is
+written atomically.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import multiprocessing
@@ -31,6 +34,7 @@ import numpy as np
 
 from ..atomic import check_writable
 from ..errors import InputError
+from . import chain as chain_mod
 from .fit import _json_safe, write_json
 from .priors import ParameterSet
 
@@ -67,6 +71,11 @@ def _ball(logpost: Callable, params: ParameterSet, start: np.ndarray, nwalkers: 
         else:
             raise InputError("sample: no finite log posterior near the starting point; fit first or widen the bounds.")
     return out
+
+
+def default_walkers(nwalkers: int | None, ndim: int) -> int:
+    """The walker count: ``nwalkers`` if given, else ``max(32, 4 ndim)``."""
+    return int(nwalkers or max(32, 4 * ndim))
 
 
 def _moves(name: str):
@@ -122,11 +131,13 @@ class _EvenPool:
 
 
 def sample_posterior(logpost: Callable[[np.ndarray], float], params: ParameterSet, start: np.ndarray, *,
-                     nwalkers: int | None = None, backend_path: str | Path | None = None, max_steps: int = 20000,
+                     nwalkers: int | None = None, backend_path: str | Path | chain_mod.Chain | None = None, max_steps: int = 20000,
                      check_every: int = 100, target_tau: float = 50.0, progress: bool = True,
                      pool: Any = None, seed: int = 0, start_sd: np.ndarray | None = None,
                      derived: Callable[[Mapping[str, np.ndarray]], Mapping[str, np.ndarray]] | None = None,
-                     backend_name: str = "mcmc", moves: str = "de", tau_rtol: float = 0.01) -> Posterior:
+                     backend_name: str = "mcmc", moves: str = "de", tau_rtol: float = 0.01,
+                     provenance: dict | None = None, restart: bool = False,
+                     checkpoint_overhead: float = 0.05) -> Posterior:
     """Sample the posterior with emcee until the chain is longer than ``target_tau`` tau.
 
     Parameters
@@ -139,7 +150,8 @@ def sample_posterior(logpost: Callable[[np.ndarray], float], params: ParameterSe
     nwalkers : int, optional
         ``>= 2 ndim``; default ``max(32, 4 ndim)``.
     backend_path : path, optional
-        HDF5 file of an ``emcee.backends.HDFBackend``; an existing chain there is continued.
+        HDF5 chain file (:class:`pipeline.infer.chain.Chain`, emcee's HDF5 layout, checkpointed
+        atomically and locked for the run); an existing chain there is continued.
     max_steps : int
         Cap on the total chain length (including steps of earlier runs on the same backend).
     check_every : int
@@ -165,24 +177,38 @@ def sample_posterior(logpost: Callable[[np.ndarray], float], params: ParameterSe
         on the correlated, nearly Gaussian posteriors of this problem are about a third of the
         stretch move's (bench_infer reports tau); ``'stretch'``: emcee's default move.
 
+    provenance : dict, optional
+        :func:`pipeline.infer.chain.provenance` of this run; an existing chain must match it.
+    restart : bool
+        Start a new chain even if ``backend_path`` holds one (replaced at the first checkpoint).
+    checkpoint_overhead : float
+        Largest fraction of the time spent writing checkpoints of the chain.
+
     Returns
     -------
     Posterior
     """
     ndim = params.ndim
-    nwalkers = int(nwalkers or max(32, 4 * ndim))
+    nwalkers = default_walkers(nwalkers, ndim)
     if nwalkers < 2 * ndim:
         raise InputError(f"fit.sampler.nwalkers = {nwalkers} must be at least 2 x {ndim} free parameters.")
     if max_steps < 1 or check_every < 1:
         raise InputError("fit.sampler: max_steps and check_every must be >= 1.")
     rng = np.random.default_rng(seed)
     backend = None
-    if backend_path is not None:
+    hold = contextlib.ExitStack()
+    if isinstance(backend_path, chain_mod.Chain):  # opened (and checked) by the caller
+        backend, backend_path = backend_path, backend_path.path
+        hold.enter_context(chain_mod.locked(backend_path))
+    elif backend_path is not None:
         check_writable(backend_path)
-        backend = emcee.backends.HDFBackend(str(backend_path), name=backend_name)
-        if backend.initialized and backend.iteration > 0 and backend.shape != (nwalkers, ndim):
-            raise InputError(f"{backend_path}: holds a chain of {backend.shape[0]} walkers x {backend.shape[1]} "
-                             f"parameters, not {nwalkers} x {ndim}; use a new file to start over.")
+        hold.enter_context(chain_mod.locked(backend_path))
+        try:
+            backend = chain_mod.Chain.open(backend_path, nwalkers, ndim, name=backend_name, provenance=provenance,
+                                           restart=restart, overhead=checkpoint_overhead)
+        except BaseException:
+            hold.close()
+            raise
     own_pool = None
     fn = logpost
     if isinstance(pool, int):
@@ -230,10 +256,20 @@ def sample_posterior(logpost: Callable[[np.ndarray], float], params: ParameterSe
                 if sampler.iteration % check_every == 0 and check():
                     converged = True
                     break
+    except BaseException:
+        if own_pool is not None:  # Ctrl-C or an error: do not wait for the walkers in flight
+            own_pool.terminate()
+            own_pool = None
+        raise
     finally:
         if own_pool is not None:
             own_pool.close()
             own_pool.join()
+        try:
+            if backend is not None:
+                backend.checkpoint()  # whatever the run did is kept, also after Ctrl-C
+        finally:
+            hold.close()
     elapsed = time.perf_counter() - t0
     return _summarise(sampler, params, converged, max_steps, target_tau, elapsed, derived, resumed, backend_path,
                       tau_rtol)
@@ -322,6 +358,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=None, help="processes for the walkers (default: all cores)")
     parser.add_argument("--seed", type=int, default=None, help="override fit.sampler.seed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--restart", action="store_true",
+                        help="start a new chain even if OUTPUT holds one (e.g. of another config or centerlines)")
 
 
 def _available_cores() -> int:
@@ -333,22 +371,37 @@ def _available_cores() -> int:
 
 def command(args: argparse.Namespace) -> int:
     """``rrte sample``: emcee posterior; 0 if converged, 1 if the cap was hit (summary says so)."""
-    from .fit import build_problem, fit_with_correlation, optimizer_kwargs
-    from .likelihood import LogPosterior
-
     out = Path(args.output)
     summary_path = Path(args.summary) if args.summary else out.with_suffix(".json")
     check_writable(out)
     check_writable(summary_path)
+    with chain_mod.locked(out):  # the whole run: a second sampler on this chain is refused at once
+        return _sample_command(args, out, summary_path)
+
+
+def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> int:
+    from .fit import build_problem, fit_with_correlation, optimizer_kwargs
+    from .likelihood import LogPosterior
+
     cfg, fs, params, like = build_problem(args.centerlines, args.config)
     sm = fs["sampler"]
+    nwalkers = default_walkers(args.nwalkers or sm["nwalkers"], params.ndim)
+    prov = chain_mod.provenance(cfg, args.centerlines, args.fit, nwalkers, params.names)
+    # refuse a chain of another experiment before spending time on a fit
+    chain = chain_mod.Chain.open(out, nwalkers, params.ndim, provenance=prov, restart=args.restart)
     if args.fit:
         try:
             fit = json.loads(Path(args.fit).read_text())
         except FileNotFoundError:
             raise InputError(f"{args.fit}: fit file not found.") from None
+        except IsADirectoryError:
+            raise InputError(f"{args.fit}: is a folder; --fit must name the fit JSON written by rrte fit.") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"{args.fit}: cannot read the fit file ({exc.__class__.__name__}).") from None
         except ValueError:
             raise InputError(f"{args.fit}: not a valid fit JSON file.") from None
+        if not isinstance(fit, dict):
+            raise InputError(f"{args.fit}: not a fit JSON file (expected an object with 'estimates').")
         if not fit.get("converged") or fit.get("estimates") is None:
             raise InputError(f"{args.fit}: the fit did not converge ({fit.get('reason')}); refit before sampling.")
         if fit.get("free") != params.names:
@@ -370,7 +423,7 @@ def command(args: argparse.Namespace) -> int:
     start_sd = None if not sd else np.array([sd[n] for n in params.names])
     workers = args.workers or sm.get("workers") or _available_cores()
     post = sample_posterior(LogPosterior(params, like), params, start,
-                            nwalkers=args.nwalkers or sm["nwalkers"], backend_path=out,
+                            nwalkers=nwalkers, backend_path=chain, provenance=prov, restart=args.restart,
                             max_steps=args.max_steps or sm["max_steps"], check_every=sm["check_every"],
                             target_tau=sm["target_tau"], tau_rtol=sm["tau_rtol"], progress=not args.no_progress,
                             pool=workers if workers > 1 else None,
