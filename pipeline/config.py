@@ -9,12 +9,13 @@ key path and the allowed values.
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
 import re
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import jsonschema
 import numpy as np
@@ -29,7 +30,7 @@ SCHEMA_PATH = ROOT / "configs" / "schema.json"
 DEFAULT_CONFIG = ROOT / "configs" / "bouncing_330.yaml"
 
 
-class _Loader(yaml.SafeLoader):
+class _Loader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # libyaml's parser where built: 10x faster
     """YAML 1.1 reads ``4.6e-10`` (no dot) as a string; SI configs are full of such numbers."""
 
 
@@ -98,7 +99,7 @@ def _describe(err: jsonschema.ValidationError) -> tuple[list, str]:
         extra = sorted(set(err.instance) - set(allowed))
         where = _keypath(path)
         return path + [extra[0]], (
-            f"unknown key '{extra[0]}' in {where}; allowed keys are {', '.join(allowed)}"
+            f"unknown key '{str(extra[0])[:QUOTE_CHARS]}' in {where}; allowed keys are {', '.join(allowed)}"
         )
     if v == "required":
         missing = err.message.split("'")[1]
@@ -109,16 +110,16 @@ def _describe(err: jsonschema.ValidationError) -> tuple[list, str]:
         lb = "(" if "exclusiveMinimum" in sub else "["
         rb = ")" if "exclusiveMaximum" in sub else "]"
         rng = f"{lb}{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}{rb}"
-        return path, f"{_keypath(path)} = {err.instance!r} is out of range; allowed {rng}{unit}"
+        return path, f"{_keypath(path)} = {_quote(err.instance)} is out of range; allowed {rng}{unit}"
     if v == "type":
-        return path, f"{_keypath(path)} = {err.instance!r} must be of type {sub['type']}"
+        return path, f"{_keypath(path)} = {_quote(err.instance)} must be of type {sub['type']}"
     if v == "enum":
-        return path, f"{_keypath(path)} = {err.instance!r} must be one of {', '.join(map(str, sub['enum']))}"
+        return path, f"{_keypath(path)} = {_quote(err.instance)} must be one of {', '.join(map(str, sub['enum']))}"
     if v in {"minItems", "maxItems"}:
         return path, f"{_keypath(path)} must be a list of {sub.get('minItems')} numbers"
     if v == "pattern":
-        return path, f"{_keypath(path)} = {err.instance!r} may use only letters, digits, '_', '.', '-'"
-    return path, f"{_keypath(path)}: {err.message}"
+        return path, f"{_keypath(path)} = {_quote(err.instance)} may use only letters, digits, '_', '.', '-'"
+    return path, f"{_keypath(path)}: {err.message[:2 * QUOTE_CHARS]}"
 
 
 def _fill_defaults(cfg: dict, sch: dict) -> None:
@@ -142,6 +143,7 @@ def validate(cfg: Any, source: str = "<config>", root: yaml.Node | None = None) 
     """
     if not isinstance(cfg, dict):
         raise InputError(f"{source}: a config must be a YAML mapping of keys to values, got {type(cfg).__name__}.")
+    _check_finite(cfg, source, root)
     validator = jsonschema.Draft202012Validator(schema())
     errors = sorted(validator.iter_errors(cfg), key=lambda e: (len(e.absolute_path), list(map(str, e.absolute_path))))
     if errors:
@@ -227,18 +229,127 @@ def read_yaml(path: str | Path) -> tuple[Any, yaml.Node | None]:
     """
     path = Path(path)
     try:
+        if path.stat().st_size > MAX_CONFIG_BYTES:
+            raise InputError(f"{path}: config file is {path.stat().st_size} bytes; a config is at most "
+                             f"{MAX_CONFIG_BYTES} bytes (is this the right file?).")
         text = path.read_text()
     except FileNotFoundError:
         raise InputError(f"{path}: config file not found.") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read config ({exc.__class__.__name__}).") from None
     try:
-        return yaml.load(text, Loader=_Loader), yaml.compose(text, Loader=_Loader)
+        return _parse(text, path)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark else str(path)
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
         raise InputError(f"{where}: malformed YAML ({problem}).") from None
+
+
+#: a config is a few kB; anything this large is the wrong file (and would take minutes to check)
+MAX_CONFIG_BYTES = 1_000_000
+#: YAML values, as written and after alias expansion: a config has a few hundred; a "billion
+#: laughs" expands to billions
+MAX_CONFIG_NODES = 20_000
+#: digits of an integer: beyond this it is a typo (and Python refuses to parse 4300+ digits)
+MAX_INT_DIGITS = 40
+#: characters of a value quoted in an error message
+QUOTE_CHARS = 80
+
+
+def _quote(value: Any) -> str:
+    """``repr(value)``, cut to :data:`QUOTE_CHARS` characters."""
+    text = repr(value)
+    return text if len(text) <= QUOTE_CHARS else text[: QUOTE_CHARS - 3] + "..."
+
+
+def _parse(text: str, path: Path) -> tuple[Any, yaml.Node | None]:
+    """Compose the YAML node tree, refuse what :func:`_check_nodes` finds, then construct the data."""
+    written = 0
+    for _ in yaml.parse(text, Loader=_Loader):  # events are cheap; nodes (composed next) are not
+        written += 1
+        if written > MAX_CONFIG_NODES:
+            raise InputError(f"{path}: the config has more than {MAX_CONFIG_NODES} YAML values; a config has a "
+                             "few hundred (is this the right file?).")
+    loader = _Loader(text)
+    try:
+        try:
+            root = loader.get_single_node()
+        except RecursionError:
+            raise InputError(f"{path}: the YAML is nested too deeply to be a config.") from None
+        if root is None:
+            return None, None
+        _check_nodes(root, path)
+        try:
+            return loader.construct_document(root), root
+        except ValueError as exc:  # e.g. Python's limit on the digits of an integer
+            raise InputError(f"{path}: a value cannot be read ({str(exc)[:QUOTE_CHARS]}).") from None
+    finally:
+        loader.dispose()
+
+
+def _check_nodes(root: yaml.Node, path: Path) -> None:
+    """Refuse alias bombs, duplicate keys and absurdly long integers, naming the line and key."""
+    count = 0
+    stack: list[tuple[yaml.Node, list]] = [(root, [])]
+    while stack:
+        node, keys = stack.pop()
+        count += 1
+        if count > MAX_CONFIG_NODES:
+            raise InputError(f"{path}: the config expands to more than {MAX_CONFIG_NODES} YAML values "
+                             "(aliases of aliases?); a config has a few hundred.")
+        if isinstance(node, yaml.MappingNode):
+            first: dict[Any, int] = {}
+            for k, v in node.value:
+                key = k.value if isinstance(k, yaml.ScalarNode) else None
+                if key is not None and key != "<<":
+                    line = k.start_mark.line + 1
+                    if key in first:
+                        raise InputError(f"{path}:{line}: key '{str(key)[:QUOTE_CHARS]}' in {_keypath(keys)} "
+                                         f"appears twice (lines {first[key]} and {line}); remove one.")
+                    first[key] = line
+                stack.append((v, keys + [key]))
+        elif isinstance(node, yaml.SequenceNode):
+            stack.extend((v, keys + [i]) for i, v in enumerate(node.value))
+        elif node.tag == "tag:yaml.org,2002:int":
+            digits = sum(ch.isdigit() for ch in node.value)
+            if digits > MAX_INT_DIGITS:
+                raise InputError(f"{path}:{node.start_mark.line + 1}: {_keypath(keys)} is a {digits}-digit "
+                                 f"integer; no config value has more than {MAX_INT_DIGITS} digits.")
+
+
+def _check_finite(cfg: Any, source: str, root: yaml.Node | None) -> None:
+    """Every number in the config is finite: NaN and infinity pass the schema's range checks."""
+    stack: list[tuple[Any, list]] = [(cfg, [])]
+    while stack:
+        value, keys = stack.pop()
+        if isinstance(value, dict):
+            stack.extend((v, keys + [k]) for k, v in value.items())
+        elif isinstance(value, (list, tuple)):
+            stack.extend((v, keys + [i]) for i, v in enumerate(value))
+        elif isinstance(value, float) and not math.isfinite(value):
+            _fail(source, root, keys, f"{_keypath(keys)} = {value} is not a finite number")
+
+
+def content_sha256(cfg: Any, drop: Sequence[str] = ()) -> str:
+    """sha256 of a resolved config's content (canonical JSON), without the dotted keys in ``drop``."""
+    cfg = copy.deepcopy(cfg)
+    for key in drop:
+        *parents, last = key.split(".")
+        node = cfg
+        for k in parents:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def experiment_record(cfg: dict) -> dict:
+    """What identifies the experiment a centerline was measured in (written to the extract
+    sidecar, compared by fit and sample): its name, the sha256 of its config without the ``fit``
+    section (the analysis, not the experiment), and its camera section."""
+    return {"name": cfg.get("name"), "config_sha256": content_sha256(cfg, drop=("fit",)),
+            "camera": cfg.get("camera")}
 
 
 def load(path: str | Path) -> dict:

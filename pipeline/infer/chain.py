@@ -24,9 +24,7 @@ An existing chain is continued only if its record matches (else exit 2, naming w
 from __future__ import annotations
 
 import contextlib
-import copy
 import fcntl
-import hashlib
 import json
 import os
 import time
@@ -38,6 +36,7 @@ import h5py
 import numpy as np
 
 from ..atomic import atomic_path
+from ..config import content_sha256
 from ..errors import InputError
 
 #: group attribute holding the provenance record (JSON)
@@ -89,19 +88,12 @@ def locked(path: str | os.PathLike) -> Iterator[None]:
         os.close(fd)  # releases the lock; the file stays (removing it would race a waiting process)
 
 
-def _sha256_json(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
-
-
 def provenance(config: dict, centerlines: Sequence[str | os.PathLike], fit_path: str | os.PathLike | None,
                nwalkers: int, names: Sequence[str]) -> dict[str, Any]:
     """The record of what a chain samples (see the module docstring)."""
     from ..workflow.report import sha256_file
 
-    cfg = copy.deepcopy(config)
-    if isinstance(cfg.get("fit"), dict):
-        cfg["fit"].pop("sampler", None)
-    return {"config_sha256": _sha256_json(cfg),
+    return {"config_sha256": content_sha256(config, drop=("fit.sampler",)),
             "centerlines_sha256": {str(p): sha256_file(p) for p in centerlines},
             "fit_sha256": None if fit_path is None else sha256_file(fit_path),
             "nwalkers": int(nwalkers), "parameters": list(names)}
