@@ -31,6 +31,10 @@ import numpy as np
 from .atomic import atomic_path
 from .errors import InputError
 
+#: images with more pixels are refused from their header, before decoding (a 96-MP JPEG decodes to
+#: ~2 GB of float32); the largest common sensors have 102 MP. The environment variable
+#: ``RRTE_MAX_PIXELS`` sets another limit.
+DEFAULT_MAX_PIXELS = 110_000_000
 RAW_SUFFIXES = {".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2", ".pef", ".srw"}
 JPEG_SUFFIXES = {".jpg", ".jpeg", ".jpe"}
 CV_SUFFIXES = {".png", ".tif", ".tiff"}
@@ -87,8 +91,7 @@ def read_exif(path: str | os.PathLike) -> dict[str, Any]:
     """
     out: dict[str, Any] = {"capture_time": None, "exif_orientation": None, "camera_model": None}
     try:
-        from PIL import Image
-        with Image.open(path) as im:
+        with _pillow().open(path) as im:
             exif = im.getexif()
             sub = exif.get_ifd(0x8769) if exif else {}
             out["capture_time"] = (_parse_exif_time(sub.get(0x9003), sub.get(0x9011), sub.get(0x9291))
@@ -99,6 +102,61 @@ def read_exif(path: str | os.PathLike) -> dict[str, Any]:
     except Exception:  # noqa: BLE001 -- EXIF is optional metadata; a missing or odd block is not an error
         pass
     return out
+
+
+def _pillow():
+    """Pillow's ``Image``, its own decompression-bomb check off: :func:`read_image` checks the size
+    from the header against its own limit before anything is decoded (Pillow's would only warn)."""
+    from PIL import Image
+    Image.MAX_IMAGE_PIXELS = None
+    return Image
+
+
+def max_pixels() -> int:
+    """The pixel limit of :func:`read_image`: ``RRTE_MAX_PIXELS`` or :data:`DEFAULT_MAX_PIXELS`."""
+    text = os.environ.get("RRTE_MAX_PIXELS", "").strip()
+    if not text:
+        return DEFAULT_MAX_PIXELS
+    try:
+        value = int(float(text))
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise InputError(f"RRTE_MAX_PIXELS = {text[:80]!r} must be a positive number of pixels.")
+    return value
+
+
+def header_size(path: str | os.PathLike) -> tuple[int, int] | None:
+    """``(width, height)`` from the image file's header without decoding it; None if not known
+    (camera RAW, or a header the readers below will refuse anyway)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".exr":
+            import OpenEXR
+            with OpenEXR.File(str(path), header_only=True) as f:
+                (x0, y0), (x1, y1) = f.header()["dataWindow"]
+            return int(x1 - x0 + 1), int(y1 - y0 + 1)
+        if suffix in JPEG_SUFFIXES or suffix in CV_SUFFIXES:
+            with _pillow().open(path) as im:
+                return tuple(int(v) for v in im.size)
+    except Exception:  # noqa: BLE001 -- an unreadable header is reported by the decoder that follows
+        return None
+    return None
+
+
+def _check_size(path: Path, size: tuple[int, int] | None, expect_size: tuple[int, int] | None) -> None:
+    if size is not None and expect_size is not None and tuple(size) != tuple(expect_size):
+        raise InputError(f"{path}: image is {size[0]}x{size[1]} px but camera.width x camera.height is "
+                         f"{expect_size[0]}x{expect_size[1]}.")
+
+
+def _check_pixels(path: Path, size: tuple[int, int] | None, limit: int | None) -> None:
+    limit = max_pixels() if limit is None else limit
+    if size is not None and size[0] * size[1] > limit:
+        w, h = size
+        raise InputError(f"{path}: image is {w}x{h} px ({w * h / 1e6:.0f} MP), more than the limit of "
+                         f"{limit / 1e6:g} MP; set RRTE_MAX_PIXELS to read larger images.")
 
 
 # -- readers --------------------------------------------------------------------------------------
@@ -126,7 +184,7 @@ def _decode_integer(img: np.ndarray, path: Path) -> tuple[np.ndarray, dict[str, 
 
 
 def _read_jpeg(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
-    from PIL import Image
+    Image = _pillow()
     try:
         # Pillow refuses truncated files (ImageFile.LOAD_TRUNCATED_IMAGES is False), which OpenCV
         # would silently fill with grey.
@@ -243,13 +301,18 @@ def _read_exr_image(path: Path) -> tuple[np.ndarray, dict[str, Any]]:
     return np.ascontiguousarray(img, dtype=np.float32), meta
 
 
-def read_image(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]:
+def read_image(path: str | os.PathLike, *, expect_size: tuple[int, int] | None = None,
+               limit: int | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """Read a photo or render as linear float32.
 
     Parameters
     ----------
     path : path
         EXR, PNG, TIFF, JPEG or camera RAW file.
+    expect_size : (width, height), optional
+        The camera's image size; another size in the header is refused before decoding.
+    limit : int, optional
+        Largest number of pixels (default :func:`max_pixels`), checked from the header.
 
     Returns
     -------
@@ -264,17 +327,21 @@ def read_image(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]:
     Raises
     ------
     InputError
-        Missing, corrupt or unsupported file.
+        Missing, corrupt or unsupported file; another size than ``expect_size``; over the limit.
     """
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: image file not found.")
+    size = header_size(path)
+    _check_size(path, size, expect_size)
+    _check_pixels(path, size, limit)
     suffix = path.suffix.lower()
     if suffix == ".exr":
         img, meta = _read_exr_image(path)
         meta["saturation"] = float("inf")
         meta.setdefault("exif_orientation", None)
         meta.setdefault("camera_model", None)
+        _check_size(path, (img.shape[1], img.shape[0]), expect_size)
         return img, meta
     if suffix in JPEG_SUFFIXES:
         img, meta = _read_jpeg(path)
@@ -286,6 +353,7 @@ def read_image(path: str | os.PathLike) -> tuple[np.ndarray, dict[str, Any]]:
         raise InputError(f"{path}: unsupported image type '{suffix}'; use EXR, PNG, TIFF, JPEG or camera RAW.")
     meta["saturation"] = float("inf") if meta["bit_depth"] == 32 else 1.0
     meta.update(read_exif(path))
+    _check_size(path, (img.shape[1], img.shape[0]), expect_size)  # RAW: no header size
     return img, meta
 
 

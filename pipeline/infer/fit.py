@@ -639,24 +639,37 @@ def elapsed_times(csv_paths: Sequence[str | Path], start_time: str) -> list[floa
     return out
 
 
-def _experiment_of(csv_path: Path) -> str | None:
-    """Experiment name from the centerline's JSON sidecar (``X.csv.json`` or ``X.json``), if any."""
+def _sidecar(csv_path: Path) -> dict | None:
+    """The centerline's JSON sidecar (``X.csv.json`` or ``X.json``), if any."""
     for side in (csv_path.with_name(csv_path.name + ".json"), csv_path.with_suffix(".json")):
         if side.is_file():
             try:
                 meta = json.loads(side.read_text())
             except (OSError, ValueError):
                 raise InputError(f"{side}: sidecar is not valid JSON.") from None
-            cfg = meta.get("config") if isinstance(meta, dict) else None
-            name = meta.get("experiment") if isinstance(meta, dict) else None
-            if name is None and isinstance(cfg, dict):
-                name = cfg.get("name")
-            return None if name is None else str(name)
+            return meta if isinstance(meta, dict) else {}
     return None
 
 
-def check_same_experiment(paths: Sequence[str | Path]) -> None:
-    """A time series must be photos of one experiment: sidecar experiment names must agree."""
+def _experiment_of(csv_path: Path) -> str | None:
+    """Experiment name from the centerline's JSON sidecar, if any."""
+    meta = _sidecar(csv_path) or {}
+    name = meta.get("experiment")
+    if isinstance(name, dict):  # the record of pipeline.config.experiment_record
+        name = name.get("name")
+    cfg = meta.get("config")
+    if name is None and isinstance(cfg, dict):
+        name = cfg.get("name")
+    return None if name is None else str(name)
+
+
+def check_same_experiment(paths: Sequence[str | Path], config: dict | None = None,
+                          config_path: str | Path = "the config") -> None:
+    """A time series must be photos of one experiment: sidecar experiment names must agree, and
+    (given the config) each sidecar's experiment record must be that config's (name, camera, and
+    the sha256 of everything but the fit section)."""
+    from ..config import content_sha256, experiment_record
+
     seen: dict[str, str] = {}
     for p in paths:
         name = _experiment_of(Path(p))
@@ -665,6 +678,22 @@ def check_same_experiment(paths: Sequence[str | Path]) -> None:
     if len(seen) > 1:
         (a, pa), (b, pb) = list(seen.items())[:2]
         raise InputError(f"{pb}: belongs to experiment '{b}' but {pa} to '{a}'; a time series must come from one experiment.")
+    if config is None:
+        return
+    want = experiment_record(config)
+    for p in paths:
+        rec = (_sidecar(Path(p)) or {}).get("experiment")
+        if not isinstance(rec, dict):
+            continue  # no record (older sidecar, or a centerline from elsewhere)
+        again = f"extract it again with {config_path} or use the config it was extracted with"
+        if rec.get("name") != want["name"]:
+            raise InputError(f"{p}: was extracted for experiment '{rec.get('name')}' but {config_path} describes "
+                             f"'{want['name']}'; {again}.")
+        if content_sha256(rec.get("camera")) != content_sha256(want["camera"]):
+            raise InputError(f"{p}: was extracted with another camera section than {config_path}'s; {again}.")
+        if rec.get("config_sha256") != want["config_sha256"]:
+            raise InputError(f"{p}: was extracted with another config than {config_path} (the sha256 of "
+                             f"everything but its fit section differs); {again}.")
 
 
 def load_inference_config(path: str | Path) -> tuple[dict, dict]:
@@ -737,7 +766,7 @@ def build_problem(csv_paths: Sequence[str | Path], config_path: str | Path,
     cfg, fs = load_inference_config(config_path)
     params = ParameterSet.from_config(fs["parameters"])
     lk = fs["likelihood"]
-    check_same_experiment(csv_paths)
+    check_same_experiment(csv_paths, cfg, config_path)
     datasets = [read_centerline_csv(p, lk["coordinates"]) for p in csv_paths]
     if fs.get("times") is None and fs.get("start_time"):
         fs["times"] = elapsed_times(csv_paths, fs["start_time"])

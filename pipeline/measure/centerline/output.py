@@ -16,6 +16,7 @@ import numpy as np
 
 from ... import __version__
 from ...atomic import atomic_path, check_writable, write_text
+from ...config import experiment_record
 from ...errors import InputError, NoBeamError
 from ...imageio import linear_to_srgb, read_image
 from ...optics.camera import camera_from_config
@@ -158,18 +159,16 @@ def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.
     check_writable(sidecar_path)
     if overlay is not None:
         check_writable(overlay)
-    img, meta = read_image(image_path)
+    cam_sec = config.get("camera")
+    cam = camera_from_config(cam_sec, base_dir=Path(config_source).parent if config_source else None) \
+        if cam_sec else None
+    # the image's size is checked against the camera from its header, before it is decoded
+    img, meta = read_image(image_path, expect_size=None if cam is None else (cam.width, cam.height))
     cfg = extract_config(config.get("extract"))
-    cam = None
     pose_info = None
     markers_cfg = config.get("markers") or {}
     dictionary = markers_cfg.get("dictionary", "DICT_4X4_50")
-    cam_sec = config.get("camera")
-    if cam_sec:
-        cam = camera_from_config(cam_sec, base_dir=Path(config_source).parent if config_source else None)
-        if (cam.width, cam.height) != (img.shape[1], img.shape[0]):
-            raise InputError(f"{image_path}: image is {img.shape[1]}x{img.shape[0]} px but camera.width x "
-                             f"camera.height is {cam.width}x{cam.height}.")
+    if cam is not None:
         if cam_sec.get("pose") == "markers":
             from ..markers import markers_from_config, pose_from_markers
             mk = markers_from_config(markers_cfg)
@@ -193,6 +192,7 @@ def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.
         "software": {"name": "rrte", "version": __version__},
         "config": {"extract": cfg, "camera": cam_sec, "markers": markers_cfg or None},
         "config_file": config_source,
+        "experiment": experiment_record(config),  # fit and sample refuse centerlines of another experiment
         "image": {"width": img.shape[1], "height": img.shape[0], "format": meta.get("format"),
                   "encoding": meta.get("encoding"), "bit_depth": meta.get("bit_depth"),
                   "capture_time": meta.get("capture_time"), "camera_model": meta.get("camera_model")},
