@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -24,6 +25,20 @@ def check_writable(path: str | os.PathLike) -> Path:
     return path
 
 
+#: errno values that mean "no room for the file": full disk, quota, file-size limit
+DISK_FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Is ``exc`` a write that failed for lack of space (also h5py's, which carry errno in the text)?"""
+    if not isinstance(exc, OSError):
+        return False
+    if exc.errno in DISK_FULL_ERRNOS:
+        return True
+    text = str(exc)
+    return any(f"errno = {n}," in text for n in DISK_FULL_ERRNOS) or "No space left on device" in text
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` only if the block succeeds."""
@@ -37,6 +52,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as exc:
+        if disk_full(exc):
+            raise InputError(f"{path}: cannot be written: no room on the disk ({exc.strerror or 'no space left'}); "
+                             "nothing was written; free some space and rerun.") from None
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()

@@ -9,10 +9,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 import traceback
 
 from . import __version__
+from .atomic import disk_full
 from .errors import NotBuiltError, RrteError
 
 # subcommand -> (module, one-line help). Each module provides add_arguments(parser) and
@@ -65,8 +67,21 @@ def _not_built(name: str):
     return command
 
 
+def _quiet_interrupt_in_workers() -> None:
+    """Forked workers (sampler pool, compile pool) ignore Ctrl-C: the main process gets it too,
+    stops them and says so in one line, instead of one KeyboardInterrupt traceback a worker."""
+    global _FORK_HOOK
+    if not _FORK_HOOK:
+        os.register_at_fork(after_in_child=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+        _FORK_HOOK = True
+
+
+_FORK_HOOK = False
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``rrte`` console script."""
+    _quiet_interrupt_in_workers()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "subcommand", None):
@@ -80,11 +95,22 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"rrte {args.subcommand}: interrupted.", file=sys.stderr)
         return 130
+    except OSError as exc:
+        if not disk_full(exc):
+            return _internal(args, exc)
+        what = f"{exc.filename}: cannot be written" if exc.filename else "an output cannot be written"
+        print(f"rrte {args.subcommand}: {what}: no room on the disk ({exc.strerror or 'no space left'}); "
+              "free some space and rerun.", file=sys.stderr)
+        return 2
     except Exception as exc:  # anything unexpected: exit 1, one line, traceback on demand
-        if os.environ.get("RRTE_DEBUG"):
-            traceback.print_exc()
-        print(f"rrte {args.subcommand}: internal error: {exc.__class__.__name__}: {exc}", file=sys.stderr)
-        return 1
+        return _internal(args, exc)
+
+
+def _internal(args: argparse.Namespace, exc: Exception) -> int:
+    if os.environ.get("RRTE_DEBUG"):
+        traceback.print_exception(exc)
+    print(f"rrte {args.subcommand}: internal error: {exc.__class__.__name__}: {exc}", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

@@ -213,9 +213,10 @@ def test_no_beam_with_all_distractors():
 
 def test_colour_that_matches_nothing(photos, tmp_path):
     p = photos[0][0]
-    with pytest.raises(InputError, match="matches nothing"):
+    # no beam in the selected colour: exit 3, and the colour is suggested (the beam is green)
+    with pytest.raises(NoBeamError, match="no laser beam found.*another colour: set extract.color"):
         C.extract_file(p, {"extract": {"color": "red"}}, tmp_path / "c.csv", overlay=tmp_path / "o.png")
-    assert list(tmp_path.iterdir()) == []
+    assert [f.name for f in tmp_path.iterdir()] == ["o.png"]  # the overlay shows what was looked at
     grey = read_image(p)[0].mean(axis=2)
     with pytest.raises(InputError, match="greyscale"):
         C.extract(grey, {}, {"color": "green"})

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
-import time
 
 import emcee
 import h5py
@@ -16,67 +14,23 @@ from pipeline.errors import InputError
 from pipeline.infer.chain import Chain, locked, provenance
 from pipeline.infer.priors import Parameter, ParameterSet
 from pipeline.infer.sample import sample_posterior
+from pipeline.workflow.reliability import KILL_RUN, SlowGauss, kill_chain
 
-MEAN = np.array([1.0, -2.0])
-PREC = np.linalg.inv(np.array([[1.0, 0.8], [0.8, 1.0]]))
+MEAN = SlowGauss.MEAN
 PARAMS = ParameterSet([Parameter(f"x{i}", "", -20.0, 20.0) for i in range(2)])
-
-
-class SlowGauss:
-    """A correlated Gaussian that costs ``delay`` seconds an evaluation (so a step lasts a few ms
-    and a kill can land anywhere in a step or a checkpoint); its values are deterministic."""
-
-    def __init__(self, delay: float = 2e-4):
-        self.delay = delay
-
-    def __call__(self, x):
-        time.sleep(self.delay)
-        d = np.asarray(x) - MEAN
-        return -0.5 * d @ PREC @ d
-
-
-# a capped run: the stopping rule never fires, so the final length is exactly max_steps
-RUN = dict(nwalkers=8, max_steps=600, check_every=100, target_tau=1e9, progress=False, seed=3)
-
-
-def _run(path, overhead):
-    sample_posterior(SlowGauss(), PARAMS, MEAN, backend_path=path, checkpoint_overhead=overhead, **RUN)
+RUN = KILL_RUN
 
 
 def test_chain_survives_50_kills_at_random_instants(tmp_path):
-    ref = tmp_path / "ref.h5"
-    t = time.perf_counter()
-    _run(ref, 0.05)
-    t_full = time.perf_counter() - t
-    want = emcee.backends.HDFBackend(str(ref), read_only=True).get_chain()
-    assert want.shape == (600, 8, 2)
-
-    path = tmp_path / "killed.h5"
-    rng = np.random.default_rng(0)
-    ctx = multiprocessing.get_context("fork")
-    # checkpoints take about half the time (overhead 1): many kills land inside a write or rename
-    lengths, torn_writes = [], 0
-    for _ in range(50):
-        p = ctx.Process(target=_run, args=(path, 1.0))
-        p.start()
-        time.sleep(rng.uniform(0.0, t_full / 12))
-        p.kill()  # SIGKILL: no cleanup of any kind
-        p.join()
-        torn_writes += any(f.name.startswith(".killed.h5.") for f in tmp_path.iterdir())
-        if path.exists():
-            # every kill leaves a chain that opens and can be continued
-            c = Chain.open(path, 8, 2)
-            lengths.append(c.iteration)
-            assert c.iteration == 0 or np.array_equal(c.chain, want[:c.iteration])
-    assert lengths == sorted(lengths), "a kill lost steps that an earlier checkpoint had saved"
-    assert torn_writes > 0, "no kill hit a checkpoint being written; the test did not test that case"
-    assert 0 < lengths[-1] < 600, lengths  # the kills interrupted the run, not a finished chain
-    post = sample_posterior(SlowGauss(0.0), PARAMS, MEAN, backend_path=path, **RUN)
-    assert post.summary["resumed"] and post.summary["n_steps"] == 600
-    got = emcee.backends.HDFBackend(str(path), read_only=True).get_chain()
-    # the chain continued through 50 kills is the chain of the uninterrupted run, step for step
-    np.testing.assert_array_equal(got, want)
-    assert not any(f.name.startswith(".killed.h5.") for f in tmp_path.iterdir())  # stale parts removed
+    r = kill_chain(tmp_path, kills=50)
+    assert r["chains_lost"] == 0, r  # every kill left a chain that opens, with every saved step
+    assert r["lengths"] == sorted(r["lengths"]), r
+    assert r["torn_writes"] > 0, "no kill hit a checkpoint being written; the test did not test that case"
+    assert 0 < r["lengths"][-1] < 600, r  # the kills interrupted the run, not a finished chain
+    # finished after 50 kills: exactly max_steps, and step for step the uninterrupted run's chain
+    assert r["resumed"] and r["final_steps"] == 600 and r["identical"], r
+    assert r["stale_parts_left"] == 0  # the killed runs' temporary files were removed on resume
+    assert emcee.backends.HDFBackend(str(tmp_path / "killed.h5"), read_only=True).get_chain().shape == (600, 8, 2)
 
 
 def _hold(path, ready, stop):

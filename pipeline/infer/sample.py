@@ -385,27 +385,12 @@ def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> 
 
     cfg, fs, params, like = build_problem(args.centerlines, args.config)
     sm = fs["sampler"]
+    fit = _read_fit(args.fit, params.names) if args.fit else None
     nwalkers = default_walkers(args.nwalkers or sm["nwalkers"], params.ndim)
     prov = chain_mod.provenance(cfg, args.centerlines, args.fit, nwalkers, params.names)
     # refuse a chain of another experiment before spending time on a fit
     chain = chain_mod.Chain.open(out, nwalkers, params.ndim, provenance=prov, restart=args.restart)
-    if args.fit:
-        try:
-            fit = json.loads(Path(args.fit).read_text())
-        except FileNotFoundError:
-            raise InputError(f"{args.fit}: fit file not found.") from None
-        except IsADirectoryError:
-            raise InputError(f"{args.fit}: is a folder; --fit must name the fit JSON written by rrte fit.") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(f"{args.fit}: cannot read the fit file ({exc.__class__.__name__}).") from None
-        except ValueError:
-            raise InputError(f"{args.fit}: not a valid fit JSON file.") from None
-        if not isinstance(fit, dict):
-            raise InputError(f"{args.fit}: not a fit JSON file (expected an object with 'estimates').")
-        if not fit.get("converged") or fit.get("estimates") is None:
-            raise InputError(f"{args.fit}: the fit did not converge ({fit.get('reason')}); refit before sampling.")
-        if fit.get("free") != params.names:
-            raise InputError(f"{args.fit}: fitted parameters {fit.get('free')} differ from the config's {params.names}.")
+    if fit is not None:
         fitted = fit.get("extra", {}).get("likelihood") or {}
         if fitted.get("corr_length_px") is not None and like.corr_length_px is None:
             like.corr_length_px = fitted["corr_length_px"]
@@ -435,6 +420,27 @@ def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> 
     state = "converged" if post.summary["converged"] else "NOT converged"
     print(f"rrte sample: {state} ({post.summary['reason']}) -> {out}, {summary_path}")
     return 0 if post.summary["converged"] else 1
+
+
+def _read_fit(path: str, names: list[str]) -> dict:
+    """The fit JSON of ``rrte fit`` that the chain starts from (InputError if it is not one)."""
+    try:
+        fit = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: fit file not found.") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder; --fit must name the fit JSON written by rrte fit.") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: cannot read the fit file ({exc.__class__.__name__}).") from None
+    except ValueError:
+        raise InputError(f"{path}: not a valid fit JSON file.") from None
+    if not isinstance(fit, dict):
+        raise InputError(f"{path}: not a fit JSON file (expected an object with 'estimates').")
+    if not fit.get("converged") or fit.get("estimates") is None:
+        raise InputError(f"{path}: the fit did not converge ({fit.get('reason')}); refit before sampling.")
+    if fit.get("free") != names:
+        raise InputError(f"{path}: fitted parameters {fit.get('free')} differ from the config's {names}.")
+    return fit
 
 
 def _config_derived(cfg: dict) -> Callable | None:

@@ -322,7 +322,7 @@ def read_camera_yaml(path: str | os.PathLike) -> tuple[Camera, dict[str, Any]]:
         raise InputError(f"{path}: camera file not found.")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error:
+    except (cv2.error, SystemError):  # OpenCV's parser error surfaces as SystemError in cv2's bindings
         raise InputError(f"{path}: is not an OpenCV FileStorage YAML camera file.") from None
     if not fs.isOpened():
         raise InputError(f"{path}: is not an OpenCV FileStorage YAML camera file.")

@@ -112,10 +112,15 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     peak_all = float(np.percentile(bright_s, 99.99))
     colour_ratio = peak_sel / peak_all if peak_all > 0 else 0.0
     if n_strong < 4 * s_r * s_r or float(smooth.max()) <= 0 or colour_ratio < 0.15:
-        raise InputError(
-            f"{source}: extract.color = '{cfg['color']}' matches nothing in the image (no pixel has a "
-            f"significant {cfg['color'] if cfg['color'] not in ('weights', 'hue') else 'selected-colour'} "
-            "signal); set extract.color to the laser's colour.")
+        # exit 3, not 2: a black, white or noise photo is a photo without a beam; the colour is
+        # suggested only where something bright of another colour is in the image
+        other = colour_ratio < 0.15 and peak_all > float(cfg["min_snr"]) * noise_smooth
+        raise NoBeamError(
+            f"{source}: no laser beam found: no pixel has a significant "
+            f"{cfg['color'] if cfg['color'] not in ('weights', 'hue') else 'selected-colour'} signal "
+            f"(extract.color = '{cfg['color']}')"
+            + ("; the image's brightest features are another colour: set extract.color to the laser's colour."
+               if other else "."))
 
     # -- masks: ArUco markers, white-saturated spots, region of interest -------------------------
     masks: list[tuple[str, np.ndarray]] = []
