@@ -92,7 +92,7 @@ def test_snakemake_dry_run_refuses_a_nan_in_an_experiment_config(tmp_path):
            "experiments": [{"name": "nan_tank", "dir": str(d), "photos": ["p.jpg"]}]}
     cmd = [sys.executable, "-m", "snakemake", "-s", str(ROOT / "Snakefile"), "--directory", str(tmp_path),
            "--cores", "1", "--dry-run", "--config", *[f"{k}={json.dumps(v)}" for k, v in cfg.items()]]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    r = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=600)
     out = r.stdout + r.stderr
     assert r.returncode != 0 and "experiment.yaml:20: medium.D = nan is not a finite number" in out, out[-3000:]
 

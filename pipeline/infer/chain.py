@@ -148,7 +148,7 @@ class Chain(emcee.backends.Backend):
 
     @classmethod
     def open(cls, path: str | os.PathLike, nwalkers: int, ndim: int, *, name: str = "mcmc",
-             provenance: dict | None = None, restart: bool = False, overhead: float = 0.05) -> "Chain":
+             provenance: dict | None = None, restart: bool = False, overhead: float = 0.05) -> Chain:
         """The chain in ``path`` ready to continue, or an empty one (nothing on disk changes yet).
 
         Raises

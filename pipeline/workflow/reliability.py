@@ -316,6 +316,8 @@ def probes(exp: Path) -> list[Probe]:
 def _png(arr: np.ndarray) -> bytes:
     import cv2
     ok, buf = cv2.imencode(".png", arr)
+    if not ok:
+        raise RuntimeError("probe: cannot encode a PNG")
     return buf.tobytes()
 
 
@@ -444,7 +446,7 @@ class SlowGauss:
 
 
 #: a capped run (the stopping rule never fires), so its final length is exactly max_steps
-KILL_RUN = dict(nwalkers=8, max_steps=600, check_every=100, target_tau=1e9, progress=False, seed=3)
+KILL_RUN = {"nwalkers": 8, "max_steps": 600, "check_every": 100, "target_tau": 1e9, "progress": False, "seed": 3}
 
 
 def _gauss_params():
@@ -468,8 +470,8 @@ def kill_chain(folder: Path, kills: int = 50, seed: int = 0) -> dict[str, Any]:
     chain), ``final_steps`` and ``identical`` (the chain finished after the kills is, step for
     step, the chain of an uninterrupted run with the same seed).
     """
-    from ..infer.chain import Chain
     from ..errors import InputError
+    from ..infer.chain import Chain
 
     folder.mkdir(parents=True, exist_ok=True)
     ref = folder / "uninterrupted.h5"
