@@ -136,6 +136,8 @@ class Chain(emcee.backends.Backend):
 
     def __init__(self, path: str | os.PathLike, name: str = "mcmc", overhead: float = 0.05):
         super().__init__()
+        if not 0 < overhead <= 1:
+            raise ValueError(f"checkpoint overhead {overhead} must be in (0, 1]")
         self.path = Path(path)
         self.name = name
         self.overhead = float(overhead)

@@ -285,7 +285,7 @@ def _summarise(sampler: emcee.EnsembleSampler, params: ParameterSet, converged: 
     burn = int(min(2 * np.max(tau0), n_steps // 2)) if finite else n_steps // 2
     tau = integrated_time(chain[burn:]) if finite else tau0  # as in the stopping rule: after burn-in
     tau_max = float(np.max(tau))
-    finite = math.isfinite(tau_max)
+    finite = math.isfinite(tau_max) and tau_max > 0  # a chain of a few steps can give tau = 0
     thin = max(1, int(0.5 * np.min(tau))) if finite else 1
     flat = chain[burn::thin].reshape(-1, ndim)
     phys = params.physical(flat)
