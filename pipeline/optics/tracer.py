@@ -478,6 +478,10 @@ def trace_one(x0, d0, region, w0, s0, opl0, tau0, boxes, box_med, kinds, pars, t
             nev += 1
             for a in range(3):
                 y[3 + a] = n1 * d[a]
+            if record:  # the same point again, leaving with the reflected direction
+                if not _record(y, w, tau, npts, pos, dirs, sarr, oarr, warr, tarr, targ, record):
+                    return MAX_POINTS, npts, nev, region, steps
+                npts += 1
             continue
         ratio = n1 / n2v
         dt = np.empty(3)
@@ -512,6 +516,13 @@ def trace_one(x0, d0, region, w0, s0, opl0, tau0, boxes, box_med, kinds, pars, t
                 y[3 + a] = n2v * dt[a]
             region = r2
         nev += 1
+        # The event's point is recorded twice: above with the direction that arrived, here with
+        # the one that leaves (and the weight after the split), so that every segment of the
+        # polyline has its own end tangents (cubic Hermite interpolation between the points).
+        if record:
+            if not _record(y, w, tau, npts, pos, dirs, sarr, oarr, warr, tarr, targ, record):
+                return MAX_POINTS, npts, nev, region, steps
+            npts += 1
         if w <= 0.0:
             break
     if not record:
@@ -629,7 +640,10 @@ class Path:
     ----------
     points, directions : ndarray (N, 3)
         Polyline of the ray and unit directions there (every accepted integration step in graded
-        media; segment ends in homogeneous ones).
+        media; segment ends in homogeneous ones). An interface event (refraction, reflection,
+        TIR) appears as two rows at the same point and arc length: the direction that arrived,
+        then the direction that leaves, so the segment after the event starts with the right
+        tangent; the zero-length segment between them carries no path.
     s, opl : ndarray (N,)
         Arc length and optical path length from the laser, m.
     weight : ndarray (N,)
