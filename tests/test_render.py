@@ -274,7 +274,7 @@ def test_checkerboard_corners_land_where_the_stratified_solver_predicts():
     from pipeline.physics import medium as md
     cfg = config.load(CONFIGS / "checkerboard.yaml")
     cfg["camera"].update(width=320, height=200, fx=1500.0, cx=159.5, cy=199.5, target=[0.2, 0.05, 0.03])
-    cfg["render"]["supersample"] = 2
+    cfg["render"]["supersample"] = 4  # 16 jittered rays per pixel: sampling noise << 0.1 px
     res = render.render(cfg, progress=False)
     img = res["rgb"][..., 1].astype(np.float32)
     cam = res["camera"]

@@ -218,32 +218,37 @@ def lens_arrays(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return k, np.ascontiguousarray(tilt)
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def distort_point(x, y, k, tilt, fx, fy, cx, cy):
+    """Pixel (u, v) of the undistorted normalised image point (x, y) through OpenCV's lens model,
+    term by term as ``cv2.projectPoints`` evaluates it (rational radial, tangential, thin-prism,
+    tilted sensor); ``k, tilt`` from :func:`lens_arrays`."""
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    r6 = r4 * r2
+    a1 = 2 * x * y
+    a2 = r2 + 2 * x * x
+    a3 = r2 + 2 * y * y
+    cdist = 1 + k[0] * r2 + k[1] * r4 + k[4] * r6
+    icdist2 = 1.0 / (1 + k[5] * r2 + k[6] * r4 + k[7] * r6)
+    xd0 = x * cdist * icdist2 + k[2] * a1 + k[3] * a2 + k[8] * r2 + k[9] * r4
+    yd0 = y * cdist * icdist2 + k[2] * a3 + k[3] * a1 + k[10] * r2 + k[11] * r4
+    v0 = tilt[0, 0] * xd0 + tilt[0, 1] * yd0 + tilt[0, 2]
+    v1 = tilt[1, 0] * xd0 + tilt[1, 1] * yd0 + tilt[1, 2]
+    v2 = tilt[2, 0] * xd0 + tilt[2, 1] * yd0 + tilt[2, 2]
+    inv = 1.0 / v2 if v2 != 0.0 else 1.0
+    return inv * v0 * fx + cx, inv * v1 * fy + cy
+
+
 @njit(cache=True, error_model="numpy")
 def _distort_kernel(q, k, tilt, fx, fy, cx, cy, out):
-    """Pixels of undistorted normalised image coordinates q (N, 2) through OpenCV's lens model,
-    term by term as ``cv2.projectPoints`` evaluates it (rational radial, tangential, thin-prism,
-    tilted sensor); a non-finite q gives NaN."""
+    """:func:`distort_point` of every row of q (N, 2); a non-finite q gives NaN."""
     for i in range(q.shape[0]):
         x, y = q[i, 0], q[i, 1]
         if not (math.isfinite(x) and math.isfinite(y)):
             out[i, 0] = out[i, 1] = np.nan
             continue
-        r2 = x * x + y * y
-        r4 = r2 * r2
-        r6 = r4 * r2
-        a1 = 2 * x * y
-        a2 = r2 + 2 * x * x
-        a3 = r2 + 2 * y * y
-        cdist = 1 + k[0] * r2 + k[1] * r4 + k[4] * r6
-        icdist2 = 1.0 / (1 + k[5] * r2 + k[6] * r4 + k[7] * r6)
-        xd0 = x * cdist * icdist2 + k[2] * a1 + k[3] * a2 + k[8] * r2 + k[9] * r4
-        yd0 = y * cdist * icdist2 + k[2] * a3 + k[3] * a1 + k[10] * r2 + k[11] * r4
-        v0 = tilt[0, 0] * xd0 + tilt[0, 1] * yd0 + tilt[0, 2]
-        v1 = tilt[1, 0] * xd0 + tilt[1, 1] * yd0 + tilt[1, 2]
-        v2 = tilt[2, 0] * xd0 + tilt[2, 1] * yd0 + tilt[2, 2]
-        inv = 1.0 / v2 if v2 != 0.0 else 1.0
-        out[i, 0] = inv * v0 * fx + cx
-        out[i, 1] = inv * v1 * fy + cy
+        out[i, 0], out[i, 1] = distort_point(x, y, k, tilt, fx, fy, cx, cy)
 
 
 def distort_normalised(q: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:

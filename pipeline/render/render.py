@@ -39,8 +39,12 @@ from ..optics import scene as sc
 from ..optics import tracer as tr
 from ..physics import medium as md
 from . import photons as ph
+from . import pixels as px
+from . import truth
 
 _INV_4PI = 1.0 / (4.0 * math.pi)
+_CAMERA_POINTS = 4096  # polyline capacity of a camera ray (its settings' max_points)
+_TILE = 8  # px: the camera stage's unit of parallel work
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -104,105 +108,176 @@ def _gather_segment(A, B, s_a, s_b, trans_a, sig_t, grid_o, cell, gshape, gstart
     return total
 
 
+# res[] of one camera ray: beam and background radiance, then where the ray crosses the
+# background plane (x, y, z, arc length) and the beam plane y = beam_y in the liquid (x, y, z, s)
+R_BEAM, R_BG, R_BGX, R_BGS, R_BPX, R_BPS, N_RES = 0, 1, 2, 5, 6, 9, 10
+
+
+@njit(cache=True, error_model="numpy")
+def _shade(origin, direction, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box, tank_box, n2cam,
+           grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex, beam_y,
+           P, D, s, o, w, ta, tp, ev, rng, A, B, M, res):
+    """Trace one camera ray and fill ``res`` (``R_*``); return its integration steps."""
+    lm = box_med[0]
+    lkind, lpar, ltab = kinds[lm], pars[lm], tab[off[lm]:off[lm + 1]]
+    sig_l = sigt[lm]
+    st, npts, nev, reg, steps = tr.trace_one(origin, direction, -1, 1.0, 0.0, 0.0, 0.0, boxes, box_med, kinds,
+                                             pars, tab, off, sigt, opts, rng, P, D, s, o, w, ta, tp, ev)
+    for q in range(2, N_RES):
+        res[q] = np.nan
+    beam = 0.0
+    for j in range(npts - 1):
+        ds = s[j + 1] - s[j]
+        if ds <= 0.0:
+            continue
+        _herm(P, D, s, j, 0.5, M)
+        if not (liquid_box[0] <= M[0] <= liquid_box[1] and liquid_box[2] <= M[1] <= liquid_box[3]
+                and liquid_box[4] <= M[2] <= liquid_box[5]):
+            continue
+        if math.isnan(res[R_BPS]) and (P[j, 1] - beam_y) * (P[j + 1, 1] - beam_y) <= 0.0:
+            u = truth.hermite_plane_u(P, D, s, j, 0.0, 1.0, 0.0, beam_y)
+            _herm(P, D, s, j, u, A)
+            res[R_BPX], res[R_BPX + 1], res[R_BPX + 2] = A[0], beam_y, A[2]
+            res[R_BPS] = s[j] + u * ds
+        if gpos.shape[0] == 0:
+            continue
+        # skip chords whose bounding box (plus the kernel) misses the photon grid
+        lo_y = min(P[j, 1], P[j + 1, 1]) - 2 * radius
+        hi_y = max(P[j, 1], P[j + 1, 1]) + 2 * radius
+        if hi_y < grid_o[1] or lo_y > grid_o[1] + cell * gshape[1]:
+            continue
+        m = int(math.ceil(ds / radius))
+        trans = w[j + 1] * math.exp(-ta[j])
+        _herm(P, D, s, j, 0.0, A)
+        for q in range(m):
+            _herm(P, D, s, j, (q + 1.0) / m, B)
+            beam += _gather_segment(A, B, (q * ds) / m, ((q + 1.0) * ds) / m, trans, sig_l, grid_o,
+                                    cell, gshape, gstart, gpos, gdir, gpow, radius, g, lkind, lpar, ltab)
+            A[0], A[1], A[2] = B[0], B[1], B[2]
+    res[R_BEAM] = beam
+    # the background plane y = bg[1], seen where the ray crosses it outside the tank
+    res[R_BG] = 0.0
+    if bg[0] > 0.0:
+        for j in range(npts - 1):
+            y0, y1 = P[j, 1] - bg[1], P[j + 1, 1] - bg[1]
+            if y0 == y1 or (y0 > 0.0) == (y1 > 0.0) or _in_box(tank_box, P[j]):
+                continue
+            t = y0 / (y0 - y1)
+            x = P[j, 0] + t * (P[j + 1, 0] - P[j, 0])
+            z = P[j, 2] + t * (P[j + 1, 2] - P[j, 2])
+            res[R_BGX], res[R_BGX + 1], res[R_BGX + 2] = x, bg[1], z
+            res[R_BGS] = s[j] + t * (s[j + 1] - s[j])
+            fa, fb = (x - bg[2]) / bg[4], (z - bg[3]) / bg[4]
+            inside = 0.0 <= fa < bg[7] and 0.0 <= fb < bg[8]
+            if not inside:
+                lum = bg[9]
+            elif bg[10] > 0.0:
+                # band-limited edges (a print seen through real optics): a smooth square
+                # wave per axis, so point samples locate edges and corners without bias
+                sa = math.tanh(math.sin(math.pi * fa) / bg[10])
+                sb = math.tanh(math.sin(math.pi * fb) / bg[10])
+                lum = bg[6] + (bg[5] - bg[6]) * 0.5 * (1.0 + sa * sb)
+            else:
+                a, b = int(math.floor(fa)), int(math.floor(fb))
+                lum = bg[5] if (a + b) % 2 == 0 else bg[6]
+            res[R_BG] = lum * w[j + 1] * math.exp(-ta[j + 1])
+            break
+    # basic radiance L/n^2 arrives at the camera; a camera under water sees n^2 times it
+    res[R_BEAM] *= n2cam
+    res[R_BG] *= n2cam
+    # ArUco markers printed on white paper, stuck on the outer face of the front glass:
+    # opaque, so a ray that first meets the glass inside one sees only the print
+    if npts > 1:
+        for q in range(mk.shape[0]):
+            if abs(P[1, 1] - mk[q, 0]) > 1e-9:
+                continue
+            uu = (P[1, 0] - mk[q, 1]) / mk[q, 3]
+            vv = (mk[q, 2] - P[1, 2]) / mk[q, 4]
+            mg = mk[q, 7]
+            if -mg <= uu < 1.0 + mg and -mg <= vv < 1.0 + mg:
+                lum = bg[5] if bg[5] > 0.0 else 0.05
+                if 0.0 <= uu < 1.0 and 0.0 <= vv < 1.0:
+                    S = int(mk[q, 6])
+                    if mtex[int(mk[q, 5]) + int(vv * S) * S + int(uu * S)] < 128:
+                        lum = bg[6] if bg[6] > 0.0 else 0.003
+                res[R_BEAM] = 0.0
+                res[R_BG] = lum
+                break
+    return steps
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box,
                    tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex,
                    out, out_steps):
+    """Given camera rays (beam and background radiance into ``out``), for the gather bench."""
     n = origins.shape[0]
     chunk = 256
     nchunks = (n + chunk - 1) // chunk
-    lm = box_med[0]
-    lkind, lpar, ltab = kinds[lm], pars[lm], tab[off[lm]:off[lm + 1]]
-    sig_l = sigt[lm]
     cap = int(opts[tr.O_MAXEV])
+    maxp = _CAMERA_POINTS
     for c in nb.prange(nchunks):
-        maxp = 4096
-        P = np.empty((maxp, 3))
-        D = np.empty((maxp, 3))
-        s = np.empty(maxp)
-        o = np.empty(maxp)
-        w = np.empty(maxp)
-        ta = np.empty(maxp)
-        tp = np.empty(maxp)
+        P, D = np.empty((maxp, 3)), np.empty((maxp, 3))
+        s, o, w, ta, tp = np.empty(maxp), np.empty(maxp), np.empty(maxp), np.empty(maxp), np.empty(maxp)
         ev = np.empty((max(cap, 1), tr.EV_FIELDS))
         rng = np.zeros(1, np.uint64)
-        A = np.empty(3)
-        B = np.empty(3)
-        M = np.empty(3)
+        A, B, M, res = np.empty(3), np.empty(3), np.empty(3), np.empty(N_RES)
         for i in range(c * chunk, min(n, (c + 1) * chunk)):
-            st, npts, nev, reg, steps = tr.trace_one(origins[i], dirs[i], -1, 1.0, 0.0, 0.0, 0.0, boxes,
-                                                     box_med, kinds, pars, tab, off, sigt, opts, rng,
-                                                     P, D, s, o, w, ta, tp, ev)
-            out_steps[i] = steps
-            beam = 0.0
-            for j in range(npts - 1):
-                ds = s[j + 1] - s[j]
-                if ds <= 0.0:
-                    continue
-                _herm(P, D, s, j, 0.5, M)
-                if not (liquid_box[0] <= M[0] <= liquid_box[1] and liquid_box[2] <= M[1] <= liquid_box[3]
-                        and liquid_box[4] <= M[2] <= liquid_box[5]):
-                    continue
-                # skip chords whose bounding box (plus the kernel) misses the photon grid
-                lo_y = min(P[j, 1], P[j + 1, 1]) - 2 * radius
-                hi_y = max(P[j, 1], P[j + 1, 1]) + 2 * radius
-                if hi_y < grid_o[1] or lo_y > grid_o[1] + cell * gshape[1]:
-                    continue
-                m = int(math.ceil(ds / radius))
-                trans = w[j + 1] * math.exp(-ta[j])
-                _herm(P, D, s, j, 0.0, A)
-                for q in range(m):
-                    _herm(P, D, s, j, (q + 1.0) / m, B)
-                    beam += _gather_segment(A, B, (q * ds) / m, ((q + 1.0) * ds) / m, trans, sig_l, grid_o,
-                                            cell, gshape, gstart, gpos, gdir, gpow, radius, g, lkind, lpar, ltab)
-                    A[0], A[1], A[2] = B[0], B[1], B[2]
-            out[i, 0] = beam
-            # the background plane y = bg[1], seen where the ray crosses it outside the tank
-            out[i, 1] = 0.0
-            if bg[0] > 0.0:
-                for j in range(npts - 1):
-                    y0, y1 = P[j, 1] - bg[1], P[j + 1, 1] - bg[1]
-                    if y0 == y1 or (y0 > 0.0) == (y1 > 0.0) or _in_box(tank_box, P[j]):
-                        continue
-                    t = y0 / (y0 - y1)
-                    x = P[j, 0] + t * (P[j + 1, 0] - P[j, 0])
-                    z = P[j, 2] + t * (P[j + 1, 2] - P[j, 2])
-                    fa, fb = (x - bg[2]) / bg[4], (z - bg[3]) / bg[4]
-                    inside = 0.0 <= fa < bg[7] and 0.0 <= fb < bg[8]
-                    if not inside:
-                        lum = bg[9]
-                    elif bg[10] > 0.0:
-                        # band-limited edges (a print seen through real optics): a smooth square
-                        # wave per axis, so point samples locate edges and corners without bias
-                        sa = math.tanh(math.sin(math.pi * fa) / bg[10])
-                        sb = math.tanh(math.sin(math.pi * fb) / bg[10])
-                        lum = bg[6] + (bg[5] - bg[6]) * 0.5 * (1.0 + sa * sb)
-                    else:
-                        a, b = int(math.floor(fa)), int(math.floor(fb))
-                        lum = bg[5] if (a + b) % 2 == 0 else bg[6]
-                    out[i, 1] = lum * w[j + 1] * math.exp(-ta[j + 1])
-                    break
-            # basic radiance L/n^2 arrives at the camera; a camera under water sees n^2 times it
-            out[i, 0] *= n2cam
-            out[i, 1] *= n2cam
-            # ArUco markers printed on white paper, stuck on the outer face of the front glass:
-            # opaque, so a ray that first meets the glass inside one sees only the print
-            if npts > 1:
-                for q in range(mk.shape[0]):
-                    if abs(P[1, 1] - mk[q, 0]) > 1e-9:
-                        continue
-                    uu = (P[1, 0] - mk[q, 1]) / mk[q, 3]
-                    vv = (mk[q, 2] - P[1, 2]) / mk[q, 4]
-                    mg = mk[q, 7]
-                    if -mg <= uu < 1.0 + mg and -mg <= vv < 1.0 + mg:
-                        lum = bg[5] if bg[5] > 0.0 else 0.05
-                        if 0.0 <= uu < 1.0 and 0.0 <= vv < 1.0:
-                            S = int(mk[q, 6])
-                            if mtex[int(mk[q, 5]) + int(vv * S) * S + int(uu * S)] < 128:
-                                lum = bg[6] if bg[6] > 0.0 else 0.003
-                        out[i, 0] = 0.0
-                        out[i, 1] = lum
-                        break
+            out_steps[i] = _shade(origins[i], dirs[i], boxes, box_med, kinds, pars, tab, off, sigt, opts,
+                                  liquid_box, tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow,
+                                  radius, g, bg, mk, mtex, np.nan, P, D, s, o, w, ta, tp, ev, rng, A, B, M, res)
+            out[i, 0] = res[R_BEAM]
+            out[i, 1] = res[R_BG]
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _camera_kernel(row0, row1, W, tile, order, k, filt, seed, center, lens, lk, tilt, Rm,
+                   boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box, tank_box, n2cam,
+                   grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex, beam_y,
+                   want_map, out, out_map, out_steps):
+    """Rows [row0, row1) of the image, tile by tile on every core.
+
+    ``order`` permutes the tiles so that each thread's contiguous share of the prange mixes
+    cheap (air) and costly (graded liquid) tiles. A pixel's samples depend only on its index and
+    ``seed`` (:func:`pipeline.render.pixels.pixel_shift`), so the result does not depend on the
+    threads or the tiling. ``out`` (rows, W, 2): beam and background radiance averaged over the
+    k x k samples; ``out_map`` (rows, W, 8) the centre ray's background / beam-plane hits.
+    """
+    ntx = (W + tile - 1) // tile
+    cap = int(opts[tr.O_MAXEV])
+    maxp = _CAMERA_POINTS
+    for it in nb.prange(order.shape[0]):
+        t = order[it]
+        ty, tx = t // ntx, t % ntx
+        P, D = np.empty((maxp, 3)), np.empty((maxp, 3))
+        s, o, w, ta, tp = np.empty(maxp), np.empty(maxp), np.empty(maxp), np.empty(maxp), np.empty(maxp)
+        ev = np.empty((max(cap, 1), tr.EV_FIELDS))
+        rng = np.zeros(1, np.uint64)
+        A, B, M, res = np.empty(3), np.empty(3), np.empty(3), np.empty(N_RES)
+        d = np.empty(3)
+        nsteps = 0
+        for r in range(row0 + ty * tile, min(row1, row0 + (ty + 1) * tile)):
+            for c in range(tx * tile, min(W, (tx + 1) * tile)):
+                acc0, acc1 = 0.0, 0.0
+                for j in range(k * k):
+                    du, dv = px.sample_offset(j, k, seed, r * W + c, filt)
+                    px.pixel_direction(c + du, r + dv, lens, lk, tilt, Rm, d)
+                    nsteps += _shade(center, d, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box,
+                                     tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g,
+                                     bg, mk, mtex, beam_y, P, D, s, o, w, ta, tp, ev, rng, A, B, M, res)
+                    acc0 += res[R_BEAM]
+                    acc1 += res[R_BG]
+                out[r - row0, c, 0] = acc0 / (k * k)
+                out[r - row0, c, 1] = acc1 / (k * k)
+                if want_map:
+                    if k > 1:  # the map is the pixel centre's ray
+                        px.pixel_direction(float(c), float(r), lens, lk, tilt, Rm, d)
+                        nsteps += _shade(center, d, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box,
+                                         tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius,
+                                         g, bg, mk, mtex, beam_y, P, D, s, o, w, ta, tp, ev, rng, A, B, M, res)
+                    for q in range(8):
+                        out_map[r - row0, c, q] = res[R_BGX + q]
+        out_steps[it] = nsteps
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -239,7 +314,7 @@ def laser_rgb(wavelength: float) -> np.ndarray:
 def _camera_settings() -> tr.TraceSettings:
     # RK4 at 2 mm: the camera rays' curvature in the gradient is <~ 10 /m, so the position error
     # is < 1e-9 m, four orders below a pixel's footprint (~30 um)
-    return tr.TraceSettings(method="rk4", step=2e-3, max_length=5.0, max_events=32, max_points=4096,
+    return tr.TraceSettings(method="rk4", step=2e-3, max_length=5.0, max_events=32, max_points=_CAMERA_POINTS,
                             policy="dominant")
 
 
@@ -281,15 +356,70 @@ def estimate_memory(cfg: dict) -> float:
     return n_first * 7 * 8 * 2 + n_walk + pixels * 8 * 12
 
 
-def render(cfg: dict, progress: bool = True) -> dict:
+def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.PhotonGrid, hg_g: float,
+                 progress: bool = True, want_map: bool = False) -> dict:
+    """Trace the camera rays of every pixel (``render.supersample``^2 per pixel, filtered as
+    ``render.pixel_filter``; :mod:`pipeline.render.pixels`) on every core, tile by tile.
+
+    Returns
+    -------
+    dict
+        ``out`` (H, W, 2): beam and background radiance; ``map`` (H, W, 8) or None: where each
+        pixel centre's ray crosses the background plane (x, y, z, arc length) and the beam plane
+        y = laser y inside the liquid (x, y, z, arc length), NaN where it does not;
+        ``stats``: timings (wall and process CPU) and counts.
+    """
+    from tqdm import tqdm
+
+    r = cfg["render"]
+    W, H = cam.width, cam.height
+    spp = r["supersample"] ** 2
+    opts = _camera_settings().options(True)
+    boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
+    bg = _background_params(cfg)
+    mk, mtex = _marker_params(cfg)
+    reg = scene.region_of(cam.center)
+    n2cam = float(scene.media[scene.box_medium[reg]].index(cam.center[None])[0] ** 2)
+    lens, lk, tilt, Rm = px.lens_params(cam)
+    out = np.zeros((H, W, 2))
+    rmap = np.full((H, W, 8), np.nan) if want_map else np.zeros((1, 1, 8))
+    band = 8 * _TILE
+    ntx = (W + _TILE - 1) // _TILE
+    steps = 0
+    t0, c0 = time.perf_counter(), time.process_time()
+    bar = tqdm(total=H, desc="camera rows", disable=not progress, leave=False)
+    for r0 in range(0, H, band):
+        r1 = min(H, r0 + band)
+        nt = ntx * ((r1 - r0 + _TILE - 1) // _TILE)
+        order = np.random.default_rng(nt).permutation(nt)  # fixed: it only balances the threads
+        st = np.zeros(nt, np.int64)
+        _camera_kernel(r0, r1, W, _TILE, order, r["supersample"], px.FILTERS[r["pixel_filter"]], r["seed"], cam.center, lens,
+                       lk, tilt, Rm, boxes, box_med, kinds, pars, tab, off, sigt, opts, boxes[sc.LIQUID].copy(),
+                       boxes[sc.GLASS].copy(), n2cam, grid.origin, grid.cell, grid.shape, grid.start,
+                       grid.position, grid.direction, grid.power, r["kernel_radius"], hg_g, bg, mk, mtex,
+                       float(cfg["laser"]["position"][1]), want_map, out[r0:r1],
+                       rmap[r0:r1] if want_map else rmap, st)
+        steps += int(st.sum())
+        bar.update(r1 - r0)
+    bar.close()
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    stats = dict(seconds_camera=wall, cpu_seconds_camera=cpu, camera_cpu_over_wall=cpu / wall if wall > 0 else 0.0,
+                 camera_threads=nb.get_num_threads(), camera_rays=H * W * spp + (H * W if want_map and spp > 1 else 0),
+                 rays_per_px=spp, camera_ray_steps=steps, camera_ray_steps_per_s=steps / wall if wall > 0 else 0.0)
+    return dict(out=out, map=rmap if want_map else None, stats=stats)
+
+
+def render(cfg: dict, progress: bool = True, want_map: bool = False) -> dict:
     """Render the scene of a validated config.
+
+    ``want_map``: also return ``raymap`` (see :func:`camera_stage`).
 
     Returns
     -------
     dict
         ``rgb`` (H, W, 3) float32 radiance, ``beam`` (H, W) beam radiance, ``background`` (H, W),
         ``truth_dist_px``, ``truth_depth_m`` (H, W), ``truth`` (JSON-able ground truth),
-        ``stats`` (timings and counts).
+        ``stats`` (timings and counts), ``raymap`` (H, W, 8) or None.
     """
     from tqdm import tqdm
 
@@ -326,45 +456,14 @@ def render(cfg: dict, progress: bool = True) -> dict:
         photons = ph.Photons.concat([photons, walk])
     grid = ph.PhotonGrid.build(photons, r["kernel_radius"])
 
-    # camera rays, in row bands so the progress bar moves; k x k rays per pixel when supersampling
-    W, H, k = cam.width, cam.height, r["supersample"]
-    sub = (np.arange(k) + 0.5) / k - 0.5
-    su, sv = np.meshgrid(sub, sub)
-    out = np.zeros((H * W, 2))
-    steps = 0
-    opts = _camera_settings().options(True)
-    boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
-    bg = _background_params(cfg)
-    mk, mtex = _marker_params(cfg)
-    reg = scene.region_of(cam.center)
-    n2cam = float(scene.media[scene.box_medium[reg]].index(cam.center[None])[0] ** 2)
-    t0 = time.perf_counter()
-    band = max(1, H // 20)
-    bar = tqdm(total=H, desc="camera rows", disable=not progress, leave=False)
-    for r0 in range(0, H, band):
-        r1 = min(H, r0 + band)
-        uu, vv = np.meshgrid(np.arange(W, dtype=float), np.arange(r0, r1, dtype=float))
-        pix = np.column_stack([(uu.ravel()[:, None] + su.ravel()).ravel(), (vv.ravel()[:, None] + sv.ravel()).ravel()])
-        o, d = cam.pixel_rays(pix)
-        res = np.zeros((len(pix), 2))
-        st = np.zeros(len(pix), np.int64)
-        _render_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab,
-                       off, sigt, opts, boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), n2cam, grid.origin,
-                       grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
-                       r["kernel_radius"], liquid.hg_g, bg, mk, mtex, res, st)
-        out[r0 * W:r1 * W] = res.reshape(-1, k * k, 2).mean(axis=1)
-        steps += int(st.sum())
-        bar.update(r1 - r0)
-    bar.close()
-    stats["seconds_camera"] = time.perf_counter() - t0
-    stats["camera_rays"] = H * W * k * k
-    stats["camera_ray_steps"] = steps
-    stats["camera_ray_steps_per_s"] = steps / stats["seconds_camera"]
+    cam_out = camera_stage(cfg, cam, scene, grid, liquid.hg_g, progress=progress, want_map=want_map)
+    stats.update(cam_out["stats"])
+    out = cam_out["out"].reshape(-1, 2)
+    W, H = cam.width, cam.height
     beam = out[:, 0].reshape(H, W)
     background = out[:, 1].reshape(H, W)
     rgb = beam[..., None] * laser_rgb(cfg["laser"]["wavelength"]) + background[..., None]
 
-    from . import truth
     t0 = time.perf_counter()
     if r["laser"]:
         gt = truth.ground_truth(cfg, scene, cam)
@@ -374,7 +473,7 @@ def render(cfg: dict, progress: bool = True) -> dict:
         dist, depth = np.full((H, W), np.inf), np.full((H, W), np.nan)
     stats["seconds_truth"] = time.perf_counter() - t0
     return dict(rgb=rgb.astype(np.float32), beam=beam, background=background, truth_dist_px=dist,
-                truth_depth_m=depth, truth=gt, stats=stats, camera=cam, scene=scene)
+                truth_depth_m=depth, truth=gt, stats=stats, camera=cam, scene=scene, raymap=cam_out["map"])
 
 
 def _marker_params(cfg: dict) -> tuple[np.ndarray, np.ndarray]:

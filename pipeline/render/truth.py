@@ -21,6 +21,29 @@ _TIGHT = tr.TraceSettings(method="dp45", rtol=1e-11, atol=1e-13, max_length=5.0,
                           max_points=3000, policy="dominant")
 
 
+@njit(cache=True, error_model="numpy")
+def hermite_plane_u(P, D, s, j, nx, ny, nz, c0):
+    """Fraction u of polyline interval j where its cubic Hermite interpolant (tangents =
+    directions * length) meets the plane n . x = c0; Newton from the chord's crossing (the
+    interval's ends straddle the plane)."""
+    ds = s[j + 1] - s[j]
+    p0 = nx * P[j, 0] + ny * P[j, 1] + nz * P[j, 2] - c0
+    p1 = nx * P[j + 1, 0] + ny * P[j + 1, 1] + nz * P[j + 1, 2] - c0
+    t0 = ds * (nx * D[j, 0] + ny * D[j, 1] + nz * D[j, 2])
+    t1 = ds * (nx * D[j + 1, 0] + ny * D[j + 1, 1] + nz * D[j + 1, 2])
+    c = -3 * p0 - 2 * t0 + 3 * p1 - t1
+    d = 2 * p0 + t0 - 2 * p1 + t1
+    u = p0 / (p0 - p1)
+    for _ in range(30):
+        f = p0 + u * (t0 + u * (c + u * d))
+        df = t0 + u * (2 * c + 3 * u * d)
+        du = f / df if df != 0.0 else 0.0
+        u = min(1.0, max(0.0, u - du))
+        if abs(du) < 1e-15:
+            break
+    return u
+
+
 def ray_plane_point(scene: sc.Scene, origin: np.ndarray, direction: np.ndarray, plane_point: np.ndarray,
                     normal: np.ndarray, settings: tr.TraceSettings = _TIGHT) -> np.ndarray | None:
     """Where the traced (curved) ray first crosses the plane through ``plane_point`` with ``normal``."""
@@ -30,23 +53,10 @@ def ray_plane_point(scene: sc.Scene, origin: np.ndarray, direction: np.ndarray, 
     if len(idx) == 0:
         return None
     j = idx[0]
+    n = np.asarray(normal, float)
+    u = hermite_plane_u(p.points, p.directions, p.s, j, n[0], n[1], n[2], float(n @ plane_point))
     ds = p.s[j + 1] - p.s[j]
-    p0, p1 = p.points[j], p.points[j + 1]
-    t0, t1 = p.directions[j] * ds, p.directions[j + 1] * ds
-    # the step's cubic Hermite interpolant a + b u + c u^2 + d u^3; solve n.(H(u) - X) = 0 by Newton
-    a, b = p0, t0
-    c = -3 * p0 - 2 * t0 + 3 * p1 - t1
-    d = 2 * p0 + t0 - 2 * p1 + t1
-    ga, gb, gc, gd = (a - plane_point) @ normal, b @ normal, c @ normal, d @ normal
-    u = g[j] / (g[j] - g[j + 1])
-    for _ in range(30):
-        f = ga + u * (gb + u * (gc + u * gd))
-        df = gb + u * (2 * gc + 3 * u * gd)
-        du = f / df if df != 0 else 0.0
-        u = min(1.0, max(0.0, u - du))
-        if abs(du) < 1e-15:
-            break
-    return a + u * (b + u * (c + u * d))
+    return ph.hermite(p.points[j], p.points[j + 1], p.directions[j] * ds, p.directions[j + 1] * ds, u)
 
 
 def project_refracted(scene: sc.Scene, cam: cammod.Camera, X: np.ndarray, guess: np.ndarray | None = None,

@@ -1,0 +1,139 @@
+"""Camera pixels to world rays in Numba: sub-pixel sample positions, the pixel filter, the lens.
+
+A pixel's value is the integral of the image irradiance against a pixel filter f centred on it
+(``box``: the pixel's square, a sensor with a full fill factor; ``tent``: the separable triangle
+of half-width 1 px, smoother on edges). With ``n`` camera rays per pixel we estimate it by filter
+importance sampling (Ernst et al., "Filter importance sampling", 2006): the sample offsets are
+drawn from f itself, so every sample weighs 1/n and a pixel needs no neighbours' samples (the
+tiles of :mod:`pipeline.render.render` stay independent).
+
+The offsets are stratified and jittered: the filter's domain is cut into k x k strata of equal
+mass (k = ``render.supersample``) and each sample is uniform in its own stratum, from a hash of
+(seed, pixel index, sample) (SplitMix64). An edge crossing a pixel is then located with about
+half the error of k^2 independent samples (one row or column of strata straddles it), the
+estimate stays unbiased, and the errors of neighbouring pixels are independent, so corner
+detectors average them down instead of inheriting the fixed-pattern bias of a regular k x k
+grid (the ±0.15 px corner aliasing of issue 14). A sample depends only on its pixel, not on
+the thread or tile that computes it, so an image is the same for any number of threads. One
+ray per pixel is the pixel centre. (R2 low-discrepancy points with a per-pixel shift were
+tried and are worse on random edges at 16 samples: 0.064 vs 0.053 rms of the covered fraction.)
+
+The lens: :func:`pipeline.optics.camera.distort_point` (OpenCV's model) inverted by Newton's
+method, so the rays equal :meth:`pipeline.optics.camera.Camera.pixel_rays`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ..optics import camera as cammod
+
+FILTERS = {"box": 0, "tent": 1}
+BOX, TENT = 0, 1
+
+
+@njit(cache=True, inline="always")
+def _mix(z):
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True, inline="always")
+def pixel_shift(seed, index):
+    """Two uniforms in [0, 1) of (seed, pixel index): SplitMix64 of a combined key."""
+    z = _mix(np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(index) * np.uint64(0xD1B54A32D192ED03)
+             + np.uint64(1))
+    z2 = _mix(z + np.uint64(0x9E3779B97F4A7C15))
+    return (z >> np.uint64(11)) * (1.0 / 9007199254740992.0), (z2 >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True, inline="always")
+def _tent_inverse(u):
+    """Inverse CDF of the triangle filter on [-1, 1]."""
+    return math.sqrt(2.0 * u) - 1.0 if u < 0.5 else 1.0 - math.sqrt(2.0 - 2.0 * u)
+
+
+@njit(cache=True, inline="always")
+def sample_offset(j, k, seed, index, filt):
+    """Offset (px) from the pixel centre of sample ``j`` of the k x k jittered strata of pixel
+    ``index``, drawn from the filter ``filt``; k = 1 is the centre."""
+    if k == 1:
+        return 0.0, 0.0
+    jx, jy = pixel_shift(seed, index * 64 + j)  # k <= 8: 64 samples a pixel at most
+    ux = (j % k + jx) / k
+    uy = (j // k + jy) / k
+    if filt == TENT:
+        return _tent_inverse(ux), _tent_inverse(uy)
+    return ux - 0.5, uy - 0.5
+
+
+@njit(cache=True, error_model="numpy")
+def undistort(u, v, k, tilt, fx, fy, cx, cy, has_dist):
+    """Normalised image point (x, y) that the lens sends to pixel (u, v) (Newton, to 1e-12 px)."""
+    x, y = (u - cx) / fx, (v - cy) / fy
+    if not has_dist:
+        return x, y
+    h = 1e-7
+    for _ in range(50):
+        pu, pv = cammod.distort_point(x, y, k, tilt, fx, fy, cx, cy)
+        ru, rv = pu - u, pv - v
+        if abs(ru) < 1e-12 and abs(rv) < 1e-12:
+            break
+        au, av = cammod.distort_point(x + h, y, k, tilt, fx, fy, cx, cy)
+        bu, bv = cammod.distort_point(x, y + h, k, tilt, fx, fy, cx, cy)
+        j00, j10 = (au - pu) / h, (av - pv) / h
+        j01, j11 = (bu - pu) / h, (bv - pv) / h
+        det = j00 * j11 - j01 * j10
+        if det == 0.0:
+            break
+        x -= (j11 * ru - j01 * rv) / det
+        y -= (-j10 * ru + j00 * rv) / det
+    return x, y
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def pixel_direction(u, v, lens, k, tilt, Rm, out):
+    """Unit world direction of the camera ray through pixel (u, v) (as seen, distorted) into
+    ``out``; ``lens`` = (fx, fy, cx, cy, has_dist), ``Rm`` the world->camera rotation."""
+    x, y = undistort(u, v, k, tilt, lens[0], lens[1], lens[2], lens[3], lens[4] != 0.0)
+    inv = 1.0 / math.sqrt(x * x + y * y + 1.0)
+    for a in range(3):
+        out[a] = (Rm[0, a] * x + Rm[1, a] * y + Rm[2, a]) * inv
+
+
+def lens_params(cam: cammod.Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(lens, k, tilt, R) of a camera, as :func:`pixel_direction` takes them."""
+    k, tilt = cammod.lens_arrays(cam.dist)
+    lens = np.array([cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], float(np.any(k != 0.0))])
+    return lens, k, tilt, np.ascontiguousarray(cam.R)
+
+
+@njit(cache=True, error_model="numpy")
+def _directions(pix, lens, k, tilt, Rm, out):
+    for i in range(pix.shape[0]):
+        pixel_direction(pix[i, 0], pix[i, 1], lens, k, tilt, Rm, out[i])
+
+
+def pixel_directions(cam: cammod.Camera, pixels: np.ndarray) -> np.ndarray:
+    """World directions (N, 3) of the camera rays through ``pixels`` (N, 2), by the Numba path."""
+    pix = np.ascontiguousarray(np.asarray(pixels, float).reshape(-1, 2))
+    out = np.empty((len(pix), 3))
+    _directions(pix, *lens_params(cam), out)
+    return out
+
+
+@njit(cache=True)
+def _offsets(k, filt, seed, index, out):
+    for j in range(k * k):
+        out[j, 0], out[j, 1] = sample_offset(j, k, seed, index, filt)
+
+
+def sample_offsets(k: int, filt: str = "box", seed: int = 0, index: int = 0) -> np.ndarray:
+    """The k x k sub-pixel offsets (px) the renderer uses for pixel ``index`` (for tests, plots)."""
+    out = np.empty((k * k, 2))
+    _offsets(k, FILTERS[filt], seed, index, out)
+    return out

@@ -1,0 +1,94 @@
+"""The camera stage: rays through pixels, sub-pixel samples, thread-count independence, ray map."""
+
+import numba
+import numpy as np
+import pytest
+from conftest import CONFIGS
+
+from pipeline import config
+from pipeline.optics import camera as cammod
+from pipeline.render import pixels as px
+from pipeline.render import render
+
+
+def _small_board(**render_keys):
+    cfg = config.load(CONFIGS / "checkerboard.yaml")
+    cfg["camera"].update(width=96, height=60, fx=450.0, cx=47.5, cy=59.5, target=[0.2, 0.05, 0.03])
+    cfg["render"].update(render_keys)
+    return cfg
+
+
+def test_numba_pixel_rays_equal_the_cameras_with_distortion():
+    cam = cammod.look_at([0.2, -0.6, 0.04], [0.2, 0.05, 0.04], fx=1800.0, width=1600, height=1000,
+                         dist=[-0.21, 0.09, 0.001, -0.0007, -0.02])
+    rng = np.random.default_rng(0)
+    pix = rng.uniform([0, 0], [1600, 1000], (500, 2))
+    _, ref = cam.pixel_rays(pix)
+    assert np.abs(px.pixel_directions(cam, pix) - ref).max() < 1e-12
+
+
+@pytest.mark.parametrize("filt", ["box", "tent"])
+def test_sub_pixel_samples_integrate_edges_better_than_random_points(filt):
+    # fraction of the filter's mass on one side of a random straight edge through the pixel:
+    # exact (by a fine grid) vs the renderer's 4 x 4 jittered samples
+    rng = np.random.default_rng(1)
+    g = (np.arange(400) + 0.5) / 400 - 0.5
+    gx, gy = np.meshgrid(g, g)
+    if filt == "box":
+        fine, wt = np.column_stack([gx.ravel(), gy.ravel()]), np.ones(gx.size)
+    else:
+        fine = 2 * np.column_stack([gx.ravel(), gy.ravel()])
+        wt = (1 - np.abs(fine[:, 0])) * (1 - np.abs(fine[:, 1]))
+    errs, iid = [], []
+    for index in range(300):
+        ang, off = rng.uniform(0, np.pi), rng.uniform(-0.3, 0.3)
+        nrm = np.array([np.cos(ang), np.sin(ang)])
+        exact = wt[fine @ nrm < off].sum() / wt.sum()
+        s = px.sample_offsets(4, filt, seed=7, index=index)
+        errs.append(np.mean(s @ nrm < off) - exact)
+        iid.append(exact * (1 - exact) / 16)  # variance of 16 independent samples' estimate
+    rms, rms_iid = float(np.sqrt(np.mean(np.square(errs)))), float(np.sqrt(np.mean(iid)))
+    assert rms < 0.6 * rms_iid, (rms, rms_iid)
+    assert abs(np.mean(errs)) < 3 * rms / np.sqrt(len(errs))  # unbiased
+    off = px.sample_offsets(4, filt, seed=7, index=3)
+    assert np.all(np.abs(off) <= (0.5 if filt == "box" else 1.0))
+    assert np.array_equal(px.sample_offsets(1, filt), np.zeros((1, 2)))  # one ray: the centre
+
+
+def test_the_image_does_not_depend_on_the_number_of_threads():
+    cfg = _small_board(supersample=3)
+    n0 = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        one = render.render(cfg, progress=False, want_map=True)
+        numba.set_num_threads(n0)
+        many = render.render(cfg, progress=False, want_map=True)
+    finally:
+        numba.set_num_threads(n0)
+    assert np.array_equal(one["rgb"], many["rgb"])
+    assert np.array_equal(one["raymap"], many["raymap"], equal_nan=True)
+    assert many["stats"]["rays_per_px"] == 9
+
+
+def test_raymap_is_where_the_centre_ray_meets_the_planes():
+    from pipeline.optics import tracer as tr
+    from pipeline.render import truth
+    cfg = _small_board(supersample=2)
+    res = render.render(cfg, progress=False, want_map=True)
+    m, cam, scene = res["raymap"], res["camera"], res["scene"]
+    plane_y = cfg["render"]["background"]["plane_y"]
+    beam_y = cfg["laser"]["position"][1]
+    for r, c in [(5, 10), (30, 48), (55, 80)]:
+        o, d = cam.pixel_rays(np.array([[c, r]], float))
+        p = tr.trace(scene, o[0], d[0], render._camera_settings())
+        hit = truth.ray_plane_point(scene, o[0], d[0], np.array([0, plane_y, 0]), np.array([0, 1.0, 0]),
+                                    render._camera_settings())
+        assert np.allclose(m[r, c, :3], hit, atol=1e-12, rtol=0)
+        j = np.searchsorted(p.points[:, 1], plane_y)
+        assert p.s[j - 1] <= m[r, c, 3] <= p.s[j]
+        if np.isfinite(m[r, c, 4]):
+            bp = truth.ray_plane_point(scene, o[0], d[0], np.array([0, beam_y, 0]), np.array([0, 1.0, 0]),
+                                       render._camera_settings())
+            assert np.allclose(m[r, c, 4:7], bp, atol=1e-12, rtol=0)
+    # the rows below the liquid surface see the beam plane, the others do not
+    assert np.isfinite(m[-1, :, 4]).all() and not np.isfinite(m[0, :, 4]).any()
