@@ -27,7 +27,7 @@ def test_numba_pixel_rays_equal_the_cameras_with_distortion():
     assert np.abs(px.pixel_directions(cam, pix) - ref).max() < 1e-12
 
 
-@pytest.mark.parametrize("filt", ["box", "tent"])
+@pytest.mark.parametrize("filt", ["box", "tent", "gaussian"])
 def test_sub_pixel_samples_integrate_edges_better_than_random_points(filt):
     # fraction of the filter's mass on one side of a random straight edge through the pixel:
     # exact (by a fine grid) vs the renderer's 4 x 4 jittered samples
@@ -36,9 +36,12 @@ def test_sub_pixel_samples_integrate_edges_better_than_random_points(filt):
     gx, gy = np.meshgrid(g, g)
     if filt == "box":
         fine, wt = np.column_stack([gx.ravel(), gy.ravel()]), np.ones(gx.size)
-    else:
+    elif filt == "tent":
         fine = 2 * np.column_stack([gx.ravel(), gy.ravel()])
         wt = (1 - np.abs(fine[:, 0])) * (1 - np.abs(fine[:, 1]))
+    else:  # to 5 sigma
+        fine = 5 * px.GAUSSIAN_SIGMA * 2 * np.column_stack([gx.ravel(), gy.ravel()])
+        wt = np.exp(-0.5 * (fine**2).sum(1) / px.GAUSSIAN_SIGMA**2)
     errs, iid = [], []
     for index in range(300):
         ang, off = rng.uniform(0, np.pi), rng.uniform(-0.3, 0.3)
@@ -51,7 +54,7 @@ def test_sub_pixel_samples_integrate_edges_better_than_random_points(filt):
     assert rms < 0.6 * rms_iid, (rms, rms_iid)
     assert abs(np.mean(errs)) < 3 * rms / np.sqrt(len(errs))  # unbiased
     off = px.sample_offsets(4, filt, seed=7, index=3)
-    assert np.all(np.abs(off) <= (0.5 if filt == "box" else 1.0))
+    assert np.all(np.abs(off) <= {"box": 0.5, "tent": 1.0, "gaussian": 6 * px.GAUSSIAN_SIGMA}[filt])
     assert np.array_equal(px.sample_offsets(1, filt), np.zeros((1, 2)))  # one ray: the centre
 
 
@@ -92,3 +95,28 @@ def test_raymap_is_where_the_centre_ray_meets_the_planes():
             assert np.allclose(m[r, c, 4:7], bp, atol=1e-12, rtol=0)
     # the rows below the liquid surface see the beam plane, the others do not
     assert np.isfinite(m[-1, :, 4]).all() and not np.isfinite(m[0, :, 4]).any()
+
+
+def test_simulate_raymap_writes_the_map_and_refuses_a_wrong_name(tmp_path):
+    import subprocess
+    import sys
+
+    import yaml
+    cfg = config.read_yaml(CONFIGS / "checkerboard.yaml")[0]
+    cfg["camera"] = {"width": 48, "height": 30, "fx": 225.0, "cx": 23.5, "cy": 29.5, "target": [0.2, 0.05, 0.03]}
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml.safe_dump(cfg))
+    bad = tmp_path / "m.txt"
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "simulate", str(f), "-o", str(tmp_path / "i.exr"),
+                        "--raymap", str(bad), "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2 and ".npz" in r.stderr and not bad.exists()
+    m = tmp_path / "m.npz"
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "simulate", str(f), "-o", str(tmp_path / "i.exr"),
+                        "--raymap", str(m), "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    z = np.load(m)
+    assert z["background_xyz_m"].shape == (30, 48, 3) and z["beam_plane_path_m"].shape == (30, 48)
+    assert np.allclose(z["background_xyz_m"][..., 1], z["background_plane_y_m"])
+    # path lengths: at least the straight distance from the camera to the plane
+    cam = cammod.camera_from_config(cfg["camera"])
+    assert np.all(z["background_path_m"] >= np.linalg.norm(z["background_xyz_m"] - cam.center, axis=2) - 1e-12)

@@ -517,15 +517,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", required=True, help="OpenEXR image to write")
     parser.add_argument("--preview", help="also write an 8-bit sRGB PNG preview here")
     parser.add_argument("--photo", help="also write a photo-like JPEG (noise, Bayer, JPEG) here")
+    parser.add_argument("--raymap", help="also write each pixel centre's ray map here (.npz: where the "
+                        "camera ray meets the background plane and the beam plane, and its path length)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def command(args: argparse.Namespace) -> int:
     cfg = config.load(args.config)
-    for p in (args.output, args.preview, args.photo):
+    if args.raymap and not args.raymap.endswith(".npz"):
+        raise InputError(f"--raymap {args.raymap}: the ray map is a NumPy .npz file; give a name ending in .npz.")
+    for p in (args.output, args.preview, args.photo, args.raymap):
         if p:
             check_writable(p)
-    res = render(cfg, progress=not args.quiet)
+    res = render(cfg, progress=not args.quiet, want_map=bool(args.raymap))
     from .. import imageio
     from . import photo
     header = dict(config=json.dumps(cfg), truth=json.dumps(res["truth"]), software=f"rrte {__version__}",
@@ -538,10 +542,35 @@ def command(args: argparse.Namespace) -> int:
         photo.write_preview(args.preview, res["rgb"])
     if args.photo:
         photo.write_photo(args.photo, res["rgb"], cfg)
+    if args.raymap:
+        write_raymap(args.raymap, res["raymap"], cfg)
     s = res["stats"]
     print(f"{args.output}: {res['camera'].width}x{res['camera'].height}, {s['photons_first']} first-scatter "
           f"photons, camera {s['seconds_camera']:.1f} s")
     return 0
+
+
+def write_raymap(path: str, rmap: np.ndarray, cfg: dict) -> None:
+    """Write a ray map (:func:`camera_stage`) as .npz, atomically.
+
+    Arrays (H x W per pixel, world metres, NaN where the pixel centre's ray does not get there):
+    ``background_xyz_m`` (H, W, 3) where it meets the background plane y = ``background_plane_y_m``
+    outside the tank, ``background_path_m`` its arc length from the camera centre there;
+    ``beam_plane_xyz_m``, ``beam_plane_path_m`` the same for the first crossing of the beam plane
+    y = ``beam_plane_y_m`` (the laser's y) inside the liquid. A BOS user reads the displacement
+    field as ``background_xyz_m`` here minus the same map of a homogeneous tank.
+    """
+    from ..atomic import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(
+                f, background_xyz_m=rmap[..., 0:3].astype(np.float64), background_path_m=rmap[..., 3],
+                beam_plane_xyz_m=rmap[..., 4:7], beam_plane_path_m=rmap[..., 7],
+                background_plane_y_m=np.float64(cfg["render"]["background"]["plane_y"]),
+                beam_plane_y_m=np.float64(cfg["laser"]["position"][1]),
+                pixel="centre of pixel (col, row) is at (col, row), OpenCV convention",
+                config=json.dumps(cfg))
 
 
 def _kdtree_gather(scene: sc.Scene, cam: cammod.Camera, grid: ph.PhotonGrid, pixels: np.ndarray,

@@ -215,6 +215,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "extract": ("pipeline.measure.centerline", "bench_extract"),
     "infer": ("pipeline.workflow.bench", "bench_infer"),
     "render": ("pipeline.render.render", "bench_render"),
+    "bos": ("pipeline.render.bos", "bench_bos"),
 }
 
 

@@ -1,0 +1,135 @@
+"""``rrte bench bos``: a background-oriented-schlieren (BOS) scene, rendered and checked against
+its exact ray map.
+
+The scene of issue 14: a 0.5 x 0.1 m tank with 12 cm of liquid (the 24 h sucrose profile of
+``configs/checkerboard.yaml``, and plain water), a checkerboard with hard edges 2 mm behind the
+back glass, no laser, no scattering, seen at 1600 x 1000 px with fx = 2200 px. Each image is
+rendered with ``rays_per_px`` stratified-jittered camera rays per pixel
+(:mod:`pipeline.render.pixels`); OpenCV's ``cornerSubPix`` locates the board's corners in it, and
+each is compared with where the exact ray map (the pixel centres' camera rays, traced by the same
+tracer; ``rrte simulate --raymap``) says that corner is seen. Only corners seen through the
+liquid, away from its surface and the glass edges, are counted.
+
+Figures: ``seconds_wall`` (the render, photons to image), ``cpu_over_wall`` (process CPU / wall
+of the camera stage: about the number of cores when they are free), ``corner_rms_px_vs_raymap``,
+``corner_max_px_vs_raymap``, ``corners``, ``rays_per_px``, and the machine's load average
+(a shared machine's figures are pessimistic).
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+
+import numpy as np
+
+from .. import config
+from . import render
+
+_WIN = 7  # cornerSubPix half-window, px (squares are ~26 px)
+
+
+def bos_config(water: bool = False, width: int = 1600, height: int = 1000, fx: float = 2200.0,
+               rays_per_px: int = 16) -> dict:
+    """The BOS scene (module docstring); ``water``: a homogeneous n = 1.333 liquid instead."""
+    cfg = config.load(config.DEFAULT_CONFIG.with_name("checkerboard.yaml"))
+    t = cfg["tank"]
+    t.update(inner_length=0.5, inner_width=0.1, inner_height=0.15, liquid_height=0.12)
+    if water:
+        cfg["medium"].update(model="homogeneous", n0=1.333)
+    k = int(round(np.sqrt(rays_per_px)))
+    if k * k != rays_per_px:
+        raise ValueError("rays_per_px must be a square (k x k jittered strata)")
+    # a smaller image is a crop of the same view (same fx), for quick checks
+    cfg["camera"].update(width=width, height=height, fx=fx, cx=None, cy=None,
+                         position=[0.25, -0.75, 0.06], target=[0.25, 0.05, 0.06])
+    cfg["render"].update(laser=False, supersample=k)
+    cfg["render"]["background"].update(type="checkerboard", plane_y=0.1 + t["wall_thickness"] + 0.002,
+                                       origin=[-0.01, -0.01], square=0.01, squares=[52, 14], edge_softness=0.0)
+    return cfg
+
+
+def exact_corners(rmap: np.ndarray, bg: dict, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel positions of the board's inner corners from a ray map: a quadratic fit of the
+    background hit (x, z) over the 5 x 5 pixel centres around each corner, solved by Newton.
+
+    Returns the (k, 2) pixels and the (k, 2) board (x, z) of the corners whose detection window
+    lies wholly in ``seen``.
+    """
+    xz = rmap[..., [0, 2]]
+    H, W = seen.shape
+    out, board = [], []
+    dv, du = np.mgrid[-2:3, -2:3]
+    A = np.column_stack([np.ones(25), du.ravel(), dv.ravel(), du.ravel() ** 2, du.ravel() * dv.ravel(),
+                         dv.ravel() ** 2])
+    sq, (ox, oz) = bg["square"], bg["origin"]
+    for i in range(1, bg["squares"][0]):
+        for j in range(1, bg["squares"][1]):
+            X = np.array([ox + i * sq, oz + j * sq])
+            d2 = np.nansum((xz - X) ** 2, axis=2)
+            d2[~np.isfinite(xz).all(axis=2)] = np.inf
+            r, c = np.unravel_index(np.argmin(d2), d2.shape)
+            m = _WIN + 3
+            if not (m <= r < H - m and m <= c < W - m) or not seen[r - m:r + m + 1, c - m:c + m + 1].all():
+                continue
+            patch = xz[r - 2:r + 3, c - 2:c + 3].reshape(25, 2)
+            coef = np.linalg.lstsq(A, patch, rcond=None)[0]
+            u = np.zeros(2)
+            for _ in range(20):
+                a, b = u
+                f = np.array([1, a, b, a * a, a * b, b * b]) @ coef - X
+                J = np.array([[0, 1, 0, 2 * a, b, 0], [0, 0, 1, 0, a, 2 * b]]) @ coef
+                step = np.linalg.solve(J.T, f)
+                u -= step
+                if np.abs(step).max() < 1e-12:
+                    break
+            out.append([c + u[0], r + u[1]])
+            board.append(X)
+    return np.array(out).reshape(-1, 2), np.array(board).reshape(-1, 2)
+
+
+def corner_errors(img: np.ndarray, exact: np.ndarray) -> np.ndarray:
+    """Distances (px) between OpenCV's sub-pixel corners, started at the nearest pixel, and ``exact``."""
+    import cv2
+
+    g = img.astype(np.float32)
+    g = (g - g.min()) / max(float(g.max() - g.min()), 1e-30)
+    start = np.round(exact).astype(np.float32).reshape(-1, 1, 2)
+    det = cv2.cornerSubPix(g, start, (_WIN, _WIN), (-1, -1),
+                           (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)).reshape(-1, 2)
+    return np.hypot(*(det - exact).T)
+
+
+def run_scene(cfg: dict) -> dict:
+    """Render ``cfg`` (timed), then its ray map at one ray per pixel, and compare corners."""
+    t0 = time.perf_counter()
+    res = render.render(cfg, progress=False)
+    wall = time.perf_counter() - t0
+    cm = copy.deepcopy(cfg)
+    cm["render"]["supersample"] = 1
+    t1 = time.perf_counter()
+    mres = render.render(cm, progress=False, want_map=True)
+    t_map = time.perf_counter() - t1
+    rmap = mres["raymap"]
+    seen = np.isfinite(rmap[..., 4]) & np.isfinite(rmap[..., 0])  # through the liquid to the board
+    exact, _ = exact_corners(rmap, cfg["render"]["background"], seen)
+    err = corner_errors(res["rgb"][..., 1], exact)
+    st = res["stats"]
+    return dict(seconds_wall=wall, seconds_camera=st["seconds_camera"], cpu_over_wall=st["camera_cpu_over_wall"],
+                threads=st["camera_threads"], rays_per_px=st["rays_per_px"],
+                corner_rms_px_vs_raymap=float(np.sqrt(np.mean(err**2))) if len(err) else None,
+                corner_max_px_vs_raymap=float(err.max()) if len(err) else None, corners=int(len(err)),
+                seconds_raymap=t_map, width=cfg["camera"]["width"], height=cfg["camera"]["height"])
+
+
+def bench_bos(width: int = 1600, height: int = 1000, rays_per_px: int = 16) -> dict:
+    """The BOS bench's JSON figures (module docstring): the sucrose scene, and ``water``."""
+    small = bos_config(width=160, height=100, rays_per_px=rays_per_px)
+    render.render(small, progress=False, want_map=True)  # compile the kernels outside the timings
+    load0 = os.getloadavg()
+    out = run_scene(bos_config(width=width, height=height, rays_per_px=rays_per_px))
+    out["water"] = run_scene(bos_config(water=True, width=width, height=height, rays_per_px=rays_per_px))
+    out["load_average_1min"] = [load0[0], os.getloadavg()[0]]
+    out["cpu_count"] = os.cpu_count()
+    return out
