@@ -120,3 +120,19 @@ def test_simulate_raymap_writes_the_map_and_refuses_a_wrong_name(tmp_path):
     # path lengths: at least the straight distance from the camera to the plane
     cam = cammod.camera_from_config(cfg["camera"])
     assert np.all(z["background_path_m"] >= np.linalg.norm(z["background_xyz_m"] - cam.center, axis=2) - 1e-12)
+
+
+def test_bos_exact_corners_invert_a_known_map():
+    from pipeline.render import bos
+    # a smooth known map pixel -> board (x, z): affine plus a gentle quadratic term
+    H, W = 120, 160
+    v, u = np.mgrid[0:H, 0:W].astype(float)
+    x = 0.001 * u + 2e-7 * u * v
+    z = 0.12 - 0.001 * v + 1e-7 * u * u
+    rmap = np.stack([x, np.zeros_like(x), z], axis=2)
+    bg = {"square": 0.01, "origin": [0.0, 0.0], "squares": [16, 12]}
+    pix, board = bos.exact_corners(rmap, bg, np.ones((H, W), bool))
+    assert len(pix) > 20
+    a, b = pix[:, 0], pix[:, 1]
+    assert np.abs(0.001 * a + 2e-7 * a * b - board[:, 0]).max() < 1e-12
+    assert np.abs(0.12 - 0.001 * b + 1e-7 * a * a - board[:, 1]).max() < 1e-12

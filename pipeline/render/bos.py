@@ -55,7 +55,8 @@ def exact_corners(rmap: np.ndarray, bg: dict, seen: np.ndarray) -> tuple[np.ndar
     background hit (x, z) over the 5 x 5 pixel centres around each corner, solved by Newton.
 
     Returns the (k, 2) pixels and the (k, 2) board (x, z) of the corners whose detection window
-    lies wholly in ``seen``.
+    lies wholly in ``seen`` and on which the map is smooth (a quadratic to 1e-3 square): not
+    across the liquid's surface or the bottom glass's edge.
     """
     xz = rmap[..., [0, 2]]
     H, W = seen.shape
@@ -73,6 +74,8 @@ def exact_corners(rmap: np.ndarray, bg: dict, seen: np.ndarray) -> tuple[np.ndar
             m = _WIN + 3
             if not (m <= r < H - m and m <= c < W - m) or not seen[r - m:r + m + 1, c - m:c + m + 1].all():
                 continue
+            if not _smooth(xz[r - m:r + m + 1, c - m:c + m + 1], 1e-3 * sq):
+                continue  # the window spans the liquid's surface or the bottom's edge: no clean corner
             patch = xz[r - 2:r + 3, c - 2:c + 3].reshape(25, 2)
             coef = np.linalg.lstsq(A, patch, rcond=None)[0]
             u = np.zeros(2)
@@ -87,6 +90,17 @@ def exact_corners(rmap: np.ndarray, bg: dict, seen: np.ndarray) -> tuple[np.ndar
             out.append([c + u[0], r + u[1]])
             board.append(X)
     return np.array(out).reshape(-1, 2), np.array(board).reshape(-1, 2)
+
+
+def _smooth(patch: np.ndarray, tol: float) -> bool:
+    """Whether a (n, n, 2) patch of the map is a quadratic of the pixel position to ``tol`` (m)."""
+    n = patch.shape[0]
+    v, u = np.mgrid[0:n, 0:n] - (n - 1) / 2.0
+    u, v = u.ravel(), v.ravel()
+    A = np.column_stack([np.ones(n * n), u, v, u * u, u * v, v * v])
+    y = patch.reshape(-1, 2)
+    coef = np.linalg.lstsq(A, y, rcond=None)[0]
+    return bool(np.abs(A @ coef - y).max() < tol)
 
 
 def corner_errors(img: np.ndarray, exact: np.ndarray) -> np.ndarray:
