@@ -216,6 +216,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "infer": ("pipeline.workflow.bench", "bench_infer"),
     "render": ("pipeline.render.render", "bench_render"),
     "reliability": ("pipeline.workflow.reliability", "bench_reliability"),
+    "bos": ("pipeline.render.bos", "bench_bos"),
 }
 
 
