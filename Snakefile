@@ -190,15 +190,16 @@ rule fit:
 
 # The emcee backend lives at <folder>/chain/posterior.h5, which is NOT a declared output:
 # Snakemake deletes the outputs of an interrupted job before rerunning it, which would throw the
-# chain away. A rerun continues that chain; when sampling ends it is moved onto the output.
+# chain away. A rerun continues that chain; when sampling ends rrte sample moves it onto the output
+# (--move-to), and the summary names it there.
 # rrte sample exits 1 when the max_steps cap (not convergence) ended the chain; the summary then
 # exists and says so ("cap_hit"), which the default run accepts; any other failure fails the job.
 SAMPLE_SHELL = (
     "mkdir -p {params.chain_dir} && rc=0 && "
     "NUMBA_NUM_THREADS=1 rrte sample {input.csv} -c {input.config} --fit {input.fit} -o {params.chain} "
-    "--summary {output.summary} --workers {threads} --no-progress {params.cap} > {log} 2>&1 || rc=$?; "
-    "if [ $rc -ne 0 ] && ! {{ [ $rc -eq 1 ] && [ -s {output.summary} ]; }}; then exit $rc; fi; "
-    "mv -f {params.chain} {output.posterior}"
+    "--summary {output.summary} --move-to {output.posterior} --workers {threads} --no-progress {params.cap} "
+    "> {log} 2>&1 || rc=$?; "
+    "if [ $rc -ne 0 ] && ! {{ [ $rc -eq 1 ] && [ -s {output.summary} ]; }}; then exit $rc; fi"
 )
 
 

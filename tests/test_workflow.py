@@ -216,7 +216,8 @@ def test_interrupted_chain_is_continued(tmp_path):
     r = snakemake(tmp_path, "--cores", "2", config=cfg)
     summ = json.loads((res / "posterior.json").read_text())
     assert summ["resumed"] is True and summ["n_steps"] == 40, (summ, r.stdout[-2000:])
-    assert not chain.exists()  # moved onto the declared output
+    assert not chain.exists()  # moved onto the declared output ...
+    assert Path(summ["backend"]) == res / "posterior.h5"  # ... and the summary names where it is now
     with h5py.File(res / "posterior.h5", "r") as f:
         assert np.array_equal(np.array(f["mcmc"]["chain"][:20]), first)
     rows = rows_of(tmp_path / "res" / "sweeps" / "t1" / "summary.csv")

@@ -368,6 +368,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="no progress bar: a progress line (step, tau estimate, acceptance) every 10 s instead")
     parser.add_argument("--restart", action="store_true",
                         help="start a new chain even if OUTPUT holds one (e.g. of another config or centerlines)")
+    parser.add_argument("--move-to", default=None, metavar="FINAL",
+                        help="when sampling ends, rename the chain to FINAL (the summary names FINAL); the "
+                             "workflow samples into a scratch folder that survives an interrupted job")
 
 
 def _available_cores() -> int:
@@ -383,6 +386,8 @@ def command(args: argparse.Namespace) -> int:
     summary_path = Path(args.summary) if args.summary else out.with_suffix(".json")
     check_writable(out)
     check_writable(summary_path)
+    if args.move_to:
+        check_writable(args.move_to)
     with chain_mod.locked(out):  # the whole run: a second sampler on this chain is refused at once
         return _sample_command(args, out, summary_path)
 
@@ -425,6 +430,11 @@ def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> 
                             derived=_config_derived(cfg))
     post.summary["likelihood"] = _json_safe(like.settings())
     post.summary["inputs"] = [str(p) for p in args.centerlines]
+    if args.move_to:
+        # rename before the summary is written, so that the summary never names a missing file
+        os.replace(out, args.move_to)
+        out = args.move_to
+        post.summary["backend"] = str(out)
     post.write_json(summary_path)
     state = "converged" if post.summary["converged"] else "NOT converged"
     print(f"rrte sample: {state} ({post.summary['reason']}) -> {out}, {summary_path}")
