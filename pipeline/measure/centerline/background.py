@@ -26,3 +26,17 @@ def _background(sig: np.ndarray, scale_px: float) -> np.ndarray:
     small = cv2.resize(sig, (sw, sh), interpolation=cv2.INTER_AREA)
     med = cv2.medianBlur(small.astype(np.float32), 5)
     return cv2.resize(med, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def _work_signal(det: np.ndarray, cfg: dict) -> tuple[int, np.ndarray, float]:
+    """The detection signal on the work image (at most ``work_max_pixels``), background removed.
+
+    Returns the integer downscale ``f``, the signal and the ridge scale (work px).
+    """
+    import math
+    H, W = det.shape
+    f = max(1, math.ceil(math.sqrt(H * W / float(cfg["work_max_pixels"]))))
+    wh, ww = H // f, W // f
+    det_w = cv2.resize(det, (ww, wh), interpolation=cv2.INTER_AREA) if f > 1 else det.copy()
+    bg = _background(det_w, float(cfg["background_scale_px"]) / f)
+    return f, det_w - bg, max(1.0, float(cfg["beam_sigma_px"]) / f)

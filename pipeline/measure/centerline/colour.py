@@ -46,3 +46,52 @@ def _hue_deg(img: np.ndarray) -> np.ndarray:
     r, g, b = img[:, :, 0], img[:, :, 1], img[:, :, 2]
     h = np.where(mx == r, ((g - b) / c) % 6.0, np.where(mx == g, (b - r) / c + 2.0, (r - g) / c + 4.0))
     return (60.0 * h).astype(np.float32)
+
+
+def _saturation(img: np.ndarray, meta: dict, cfg: dict, loc_channels: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Clipped pixels: in any localisation channel (``sat_loc``) and in every channel (``sat_all``,
+    a white-saturated spot)."""
+    from ...imageio import srgb_to_linear
+    H, W = img.shape[:2]
+    sat_val = float(meta.get("saturation", np.inf))
+    if not np.isfinite(sat_val):
+        return np.zeros((H, W), bool), np.zeros((H, W), bool)
+    level = float(cfg["saturation_level"])
+    thr = float(srgb_to_linear(level)) * sat_val if meta.get("encoding") == "srgb" else level * sat_val
+    chans = img if img.ndim == 3 else img[:, :, None]
+    sat_loc = np.zeros((H, W), bool)
+    for c in loc_channels:
+        sat_loc |= chans[:, :, c] >= thr
+    return sat_loc, np.all(chans >= thr, axis=2)
+
+
+def _check_colour(img: np.ndarray, sig: np.ndarray, f: int, s_r: float, cfg: dict, source: str) -> tuple[float, float]:
+    """Refuse a colour setting that matches nothing; returns the colour ratio and the pixel noise.
+
+    Nothing matches when no pixel of the work-resolution signal ``sig`` stands out of the noise,
+    or when the selected colour is a small part of the image's brightest features (a red setting
+    on a green beam only sees demosaicing fringes and JPEG chroma errors).
+    """
+    import math
+
+    import cv2
+
+    from .background import _background, _robust_sigma
+    wh, ww = sig.shape
+    noise_pix = max(_robust_sigma((sig[:, 1:] - sig[:, :-1])[::2, ::2].ravel()) / math.sqrt(2.0), 1e-12)
+    smooth = cv2.GaussianBlur(sig, (0, 0), s_r)
+    noise_smooth = max(_robust_sigma(smooth[::3, ::3].ravel()), 1e-3 * float(np.abs(smooth).max()), 1e-12)
+    strong = smooth > float(cfg["min_snr"]) * noise_smooth
+    n_strong = int(strong.sum())
+    bright = (img.max(axis=2) if img.ndim == 3 else img)
+    bright_w = cv2.resize(bright, (ww, wh), interpolation=cv2.INTER_AREA) if f > 1 else bright
+    bright_s = cv2.GaussianBlur(bright_w - _background(bright_w, float(cfg["background_scale_px"]) / f), (0, 0), s_r)
+    peak_sel = float(np.percentile(smooth, 99.99))
+    peak_all = float(np.percentile(bright_s, 99.99))
+    colour_ratio = peak_sel / peak_all if peak_all > 0 else 0.0
+    if n_strong < 4 * s_r * s_r or float(smooth.max()) <= 0 or colour_ratio < 0.15:
+        raise InputError(
+            f"{source}: extract.color = '{cfg['color']}' matches nothing in the image (no pixel has a "
+            f"significant {cfg['color'] if cfg['color'] not in ('weights', 'hue') else 'selected-colour'} "
+            "signal); set extract.color to the laser's colour.")
+    return colour_ratio, noise_pix

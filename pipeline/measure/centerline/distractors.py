@@ -4,13 +4,98 @@ impure colours are told apart from the beam."""
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 
 from ...imageio import linear_to_srgb
+from ..markers import detect_markers
 from .result import Candidate
-from .ridges import _line_fit, _median_curvature, _tangents
+from .ridges import _end_dir, _line_fit, _median_curvature, _tangents
+
+#: Growth (px) of a white-saturated spot's clipped core for the profile fit: bilinear demosaicing
+#: spreads a clipped photosite over its 1-px neighbours and JPEG's 8x8 DCT rings about as far again
+#: at a hard edge; pixels farther out are the beam's and the glow's own (the flank fit still drops
+#: every pixel clipped in the laser's channel).
+_SPOT_BLOOM_PX = 2
+
+
+class Masks(NamedTuple):
+    """What extraction keeps out: ``search`` (full resolution: no ridge is searched there; the
+    spots' halos included) and ``search_w`` (the same on the work image), ``fit`` (no pixel is
+    fitted there: the spots' clipped cores only), ``spot_halo`` and ``spot_core`` (uint8 H x W) and
+    ``named`` ((name, polygon px) for the overlay and the sidecar)."""
+
+    search: np.ndarray
+    search_w: np.ndarray
+    fit: np.ndarray
+    spot_halo: np.ndarray
+    spot_core: np.ndarray
+    named: list
+
+
+def _masks(img: np.ndarray, sat_all: np.ndarray, cfg: dict, f: int, region: np.ndarray | None,
+           marker_dictionary: str) -> Masks:
+    """Mask ArUco markers, white-saturated spots, what lies outside ``extract.roi`` and outside the
+    predicted ``region`` (grown by two beam widths)."""
+    H, W = img.shape[:2]
+    wh, ww = H // f, W // f
+    masks: list[tuple[str, np.ndarray]] = []
+    excl_full = np.zeros((H, W), np.uint8)
+    if cfg["mask_markers"]:
+        gray_w = _to_gray8(cv2.resize(img, (ww, wh), interpolation=cv2.INTER_AREA) if f > 1 else img)
+        ids, corners = detect_markers(gray_w, marker_dictionary)
+        for mid, c in zip(ids, corners):
+            cf = (c + 0.5) * f - 0.5
+            ctr = cf.mean(axis=0)
+            grown = ctr + (cf - ctr) * 1.35  # the white card margin of a printed marker
+            cv2.fillPoly(excl_full, [np.round(grown).astype(np.int32)], 1)
+            masks.append((f"aruco marker {mid}", cf))
+    # A white-saturated spot (the entry spot where the laser crosses the wall, a reflection) is
+    # masked in two sizes.  Ridge detection avoids its halo (the clipped core grown by 3 beam
+    # sigmas: the rim of its glow makes ridges of its own).  The profile fit only avoids the
+    # clipped core grown by the blooming of demosaicing and JPEG (_SPOT_BLOOM_PX): in the halo the
+    # beam's unsaturated flanks are still there to fit, and the chain is extended into it
+    # (_extend_into_spots) so that the beam is measured up to where the image holds it.
+    spot_halo = np.zeros((H, W), np.uint8)
+    spot_core = np.zeros((H, W), np.uint8)
+    if sat_all.any():
+        n, lab, st, _ = cv2.connectedComponentsWithStats(sat_all.astype(np.uint8), connectivity=8)
+        rad = int(math.ceil(3.0 * float(cfg["beam_sigma_px"]) + 2))
+        for i in range(1, n):
+            x0, y0, bw, bh, area = st[i]
+            if area < 4:
+                continue
+            blob = (lab[y0:y0 + bh, x0:x0 + bw] == i).astype(np.uint8)
+            pad = rad + 1
+            sub = np.zeros((bh + 2 * pad, bw + 2 * pad), np.uint8)
+            sub[pad:pad + bh, pad:pad + bw] = blob
+            core = cv2.dilate(sub, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * _SPOT_BLOOM_PX + 1,) * 2))
+            sub = cv2.dilate(sub, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rad + 1, 2 * rad + 1)))
+            ya, xa = y0 - pad, x0 - pad
+            yb, xb = ya + sub.shape[0], xa + sub.shape[1]
+            cy0, cx0 = max(ya, 0), max(xa, 0)
+            cy1, cx1 = min(yb, H), min(xb, W)
+            spot_halo[cy0:cy1, cx0:cx1] |= sub[cy0 - ya:cy1 - ya, cx0 - xa:cx1 - xa]
+            spot_core[cy0:cy1, cx0:cx1] |= core[cy0 - ya:cy1 - ya, cx0 - xa:cx1 - xa]
+            masks.append(("saturated spot", np.array([[x0, y0], [x0 + bw, y0], [x0 + bw, y0 + bh], [x0, y0 + bh]], float)))
+    if cfg["roi"] is not None:
+        x0, y0, x1, y1 = (int(round(v)) for v in cfg["roi"])
+        roi = np.ones((H, W), np.uint8)
+        roi[max(0, y0):max(0, y1), max(0, x0):max(0, x1)] = 0
+        excl_full |= roi
+    if region is not None:
+        inside = np.zeros((H, W), np.uint8)
+        cv2.fillPoly(inside, [np.round(np.asarray(region, float)).astype(np.int32)], 1)
+        grow = int(math.ceil(2.0 * float(cfg["beam_sigma_px"]) + 2.0))
+        inside = cv2.dilate(inside, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+        excl_full |= (1 - inside).astype(np.uint8)
+        masks.append(("outside the laser plane's liquid", np.asarray(region, float)))
+    excl_fit = excl_full | spot_core
+    excl_full = excl_full | spot_halo
+    excl_w = cv2.resize(excl_full, (ww, wh), interpolation=cv2.INTER_NEAREST) > 0 if f > 1 else excl_full > 0
+    return Masks(excl_full, excl_w, excl_fit, spot_halo, spot_core, masks)
 
 
 def _is_beam_start(a: np.ndarray, d: np.ndarray, keep) -> bool:
@@ -101,6 +186,31 @@ def _remove_straight_lines(cand: np.ndarray, rd: dict, L_min: float, tol: float,
                 out[ys[drop], xs[drop]] = False
                 lines.append(np.array([a + lo * d, a + hi * d]))
     return out, lines
+
+
+def _straight_lines(cand: np.ndarray, rd: dict, cfg: dict, f: int, shape: tuple[int, int],
+                    entry_dir: np.ndarray | None):
+    """Remove the long straight lines from the work image's ridge pixels ``cand``.
+
+    Returns the remaining ridge mask, the lines' end points (work px), the minimum length of a
+    straight line (full px) and the beam's start (entry, direction, tolerance; work px) that is
+    kept whatever its straightness, or None.
+    """
+    H, W = shape
+    # glass edges and the liquid surface span much of the tank; a quarter of the diagonal keeps the
+    # nearly straight stretches of a beam (its horizontal entry, an inflection) out of the test
+    L_line = float(cfg["straight_line_min_length_px"]) or 0.25 * math.hypot(W, H)
+    keep = None
+    if cfg["entry_pixel"] is not None and entry_dir is not None:
+        # a line through the entry along the laser is the beam's start (the wall edge through the
+        # entry runs across it); tolerance: a few beam widths and the predicted entry's error
+        keep = ((np.asarray(cfg["entry_pixel"], float) + 0.5) / f - 0.5, entry_dir,
+                (4.0 * float(cfg["beam_sigma_px"]) + 6.0) / f)
+    line_cands = []
+    if L_line > 0:
+        cand, line_cands = _remove_straight_lines(cand, rd, L_line / f, max(0.3, float(cfg["straight_line_tolerance_px"]) / f),
+                                                  keep=keep)
+    return cand, line_cands, L_line, keep
 
 
 def _to_gray8(img: np.ndarray) -> np.ndarray:
@@ -194,3 +304,23 @@ def _classify(cands: list[Candidate], pts_w: list, cfg: dict, f: int, s_r: float
                         break
             if hits >= 0.6 * len(p):
                 cands[i].reason = "ghost (faint line parallel to the beam)"
+
+
+def _reject_distractors(candidates: list[Candidate], seg_data: list, line_cands: list, cfg: dict, f: int,
+                        s_r: float, L_line: float, keep_full) -> list[int]:
+    """Set the ``reason`` of every candidate that is not the beam (:func:`_classify`, and the
+    leftovers of a removed straight line: collinear with it); returns the indices of the rest."""
+    _classify(candidates, seg_data, cfg, f, s_r, L_line, keep_full)
+    # leftovers of a removed line (pieces the Hough pass did not reach): collinear with it
+    for c in candidates:
+        if c.reason or len(c.points) < 3:
+            continue
+        for ln in line_cands:
+            a = (ln[0] + 0.5) * f - 0.5
+            d = ln[1] - ln[0]
+            d = d / max(np.hypot(*d), 1e-12)
+            off = np.abs((c.points - a) @ np.array([-d[1], d[0]]))
+            if off.max() <= 2.5 * f and abs(float(_end_dir(c.points, True) @ d)) > math.cos(math.radians(5)):
+                c.reason = "straight line (glass edge or liquid surface)"
+                break
+    return [i for i, c in enumerate(candidates) if not c.reason]

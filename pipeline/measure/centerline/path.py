@@ -7,9 +7,9 @@ import math
 
 import numpy as np
 
-from ...errors import InputError
+from ...errors import InputError, NoBeamError
 from ...optics.camera import Camera, camera_from_config
-from .result import Candidate
+from .result import Candidate, Centerline
 from .ridges import _arc, _end_dir
 
 
@@ -109,6 +109,41 @@ def predict_beam_geometry(config: dict, camera: Camera | None = None, n_edge: in
     region = px[2:]
     region = region[np.all(np.isfinite(region), axis=1)]
     return {"entry_px": px[0], "entry_dir": v / nv, "region": region if len(region) >= 3 else None}
+
+
+def _beam_path(candidates: list[Candidate], live: list[int], cfg: dict, masks, f: int, shape: tuple[int, int],
+               source: str, info: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float]]:
+    """Link the ``live`` candidates into the beam's one ordered curve (entry first), extended into
+    the saturated spots and along its open ends.
+
+    Returns the polyline, its bridged points, a piece number per point (a jump through the
+    bottom glass starts a new piece) and the lengths (px) added at the open ends.  Raises
+    NoBeamError (with the candidates and masks, for an overlay) when the chain is shorter than
+    ``extract.min_length_px``; the other live candidates get the reason "not on the beam path".
+    """
+    H, W = shape
+    chain, links = _link(candidates, live, cfg)
+    if not chain or sum(candidates[i].length for i in chain) < float(cfg["min_length_px"]):
+        for i in live:
+            candidates[i].reason = candidates[i].reason or "too short for a beam"
+        err = NoBeamError(f"{source}: no laser beam found (no ridge of the selected colour longer than "
+                          f"extract.min_length_px = {cfg['min_length_px']} px).")
+        err.centerline = Centerline(*(np.zeros(0) for _ in range(15)), candidates=candidates, masks=masks.named,
+                                    info=info)
+        raise err
+    for i in live:
+        if i not in chain:
+            candidates[i].reason = "not on the beam path"
+    poly, bridge, piece = _chain_polyline(candidates, chain, links)
+    poly, bridge, piece = _orient(poly, bridge, piece, cfg, W, H)
+    if masks.spot_halo.any():
+        poly, bridge, piece = _extend_into_spots(poly, bridge, piece, masks.spot_halo > 0, masks.spot_core > 0,
+                                                 reach=3.0 * float(cfg["beam_sigma_px"]) + 3.0 * f + 2.0)
+    # the ridge detector stops a smoothing scale or so short of where a beam ends: continue the
+    # open ends so that the fits reach the end, which _beam_end then measures
+    poly, bridge, piece, ext = _extend_open_ends(poly, bridge, piece, masks.search > 0,
+                                                 reach=6.0 * float(cfg["beam_sigma_px"]) + 2.0 * f)
+    return poly, bridge, piece, ext
 
 
 def _link(cands: list[Candidate], live: list[int], cfg: dict) -> tuple[list[int], list[dict]]:
@@ -276,13 +311,6 @@ def _orient(poly, bridge, piece, cfg, W, H):
     if not first_is_entry:
         poly, bridge, piece = poly[::-1].copy(), bridge[::-1].copy(), piece.max() - piece[::-1]
     return poly, bridge, piece
-
-
-#: Growth (px) of a white-saturated spot's clipped core for the profile fit: bilinear demosaicing
-#: spreads a clipped photosite over its 1-px neighbours and JPEG's 8x8 DCT rings about as far again
-#: at a hard edge; pixels farther out are the beam's and the glow's own (the flank fit still drops
-#: every pixel clipped in the laser's channel).
-_SPOT_BLOOM_PX = 2
 
 
 def _extend_into_spots(poly: np.ndarray, bridge: np.ndarray, piece: np.ndarray, halo: np.ndarray,

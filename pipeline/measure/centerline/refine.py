@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from .gaps import _fill_gaps, _scatter_floor
-from .glow import _beam_end, _glow_error
+from .glow import _beam_end, _glow_error, _subtract_spot_glow
 from .path import _resample_chain
 from .profile import (
     _noise_model,
@@ -32,6 +33,22 @@ from .result import (
     Centerline,
 )
 from .ridges import _arc
+
+
+def _measure(loc: np.ndarray, sat_loc: np.ndarray, masks, poly: np.ndarray, bridge: np.ndarray,
+             piece: np.ndarray, ext: tuple[float, float], cfg: dict, candidates: list) -> Centerline:
+    """The sub-pixel centres along the linked curve at full resolution (:func:`_refine`), after the
+    glow of the saturated spots the beam runs into is subtracted; the rejected candidates other
+    than short pieces and straight lines are the distractors whose nearness is flagged."""
+    usable = (~cv2.dilate(sat_loc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)) & (masks.fit == 0)
+    distractors = [c.points for c in candidates if c.reason and c.reason != "short"
+                   and not c.reason.startswith("straight")]
+    loc_fit, glow = loc, None
+    sig_beam = float(cfg["beam_sigma_px"])
+    if masks.spot_halo.any():
+        loc_fit, glow = _subtract_spot_glow(loc, masks.spot_halo > 0, masks.spot_core > 0, ~usable, poly,
+                                            band=4.0 * sig_beam + 2.0, reach=2.0 * sig_beam)
+    return _refine(loc_fit, usable, sat_loc, masks.fit > 0, poly, bridge, piece, cfg, distractors, glow=glow, ext=ext)
 
 
 def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=(), glow=None,

@@ -3,10 +3,15 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
+from skimage.morphology import skeletonize
 
-from .background import _robust_sigma
+from .background import _background, _robust_sigma
+from .result import Candidate
 
 
 def _hessian(sig: np.ndarray, s: float):
@@ -47,6 +52,54 @@ def _ridge_points(sig: np.ndarray, s: float, min_snr: float, exclude: np.ndarray
     if exclude is not None:
         cand &= ~exclude
     return cand, dict(G=G, l1=l1, nx=nx, ny=ny, ox=ox, oy=oy, R=R, noise_r=noise_r, threshold=thr)
+
+
+def _segments(cand: np.ndarray, rd: dict, loc: np.ndarray, line_cands: list, cfg: dict, f: int,
+              s_r: float) -> tuple[list[Candidate], list]:
+    """The ridge pixels ``cand`` as skeleton segments, each measured (length, contrast, SNR,
+    width, colour purity) as a :class:`Candidate` in full-resolution px.
+
+    The removed straight lines ``line_cands`` come first, already rejected.  Returns the
+    candidates and, per candidate, its work-resolution points (None for the lines).
+    """
+    grown = cv2.dilate(cand.astype(np.uint8), np.ones((3, 3), np.uint8))
+    skel = skeletonize(grown > 0)
+    segs_px = _trace_segments(skel)
+    D = 3.0 * math.sqrt(s_r ** 2 + (float(cfg["beam_sigma_px"]) / f) ** 2) + 1.0
+    wh, ww = cand.shape
+    loc_w = cv2.resize(loc, (ww, wh), interpolation=cv2.INTER_AREA) if f > 1 else loc
+    G_loc = cv2.GaussianBlur(loc_w - _background(loc_w, float(cfg["background_scale_px"]) / f), (0, 0), s_r,
+                             borderType=cv2.BORDER_REFLECT)
+    candidates: list[Candidate] = [Candidate((p + 0.5) * f - 0.5, float(np.hypot(*(p[-1] - p[0]))) * f, 0.0, 0.0, 0.0,
+                                             "straight line (glass edge or liquid surface)") for p in line_cands]
+    seg_data = [None] * len(candidates)
+    for sp in segs_px:
+        r, c = sp[:, 0], sp[:, 1]
+        ok = np.abs(rd["ox"][r, c]) <= 1.0
+        px = c + np.where(ok, rd["ox"][r, c], 0.0)
+        py = r + np.where(ok, rd["oy"][r, c], 0.0)
+        pts = np.column_stack([px, py]).astype(np.float64)
+        if len(pts) >= 5:
+            pts = gaussian_filter1d(pts, 1.0, axis=0, mode="nearest")
+        length = float(_arc(pts)[-1]) if len(pts) > 1 else 0.0
+        nxs, nys = rd["nx"][r, c], rd["ny"][r, c]
+        Gc = rd["G"][r, c]
+        side = 0.5 * (_sample(rd["G"], pts + D * np.column_stack([nxs, nys])) +
+                      _sample(rd["G"], pts - D * np.column_stack([nxs, nys])))
+        inten = np.maximum(Gc - side, 0.0)
+        # the same contrast in the laser's own channel: a grey or white line (the liquid surface in
+        # room light, a marker card's edge) is bright there but has almost no colour excess
+        side_l = 0.5 * (_sample(G_loc, pts + D * np.column_stack([nxs, nys])) +
+                        _sample(G_loc, pts - D * np.column_stack([nxs, nys])))
+        inten_l = np.maximum(G_loc[r, c] - side_l, 0.0)
+        purity = float(np.median(inten) / max(float(np.median(inten_l)), 1e-30))
+        width2 = inten / np.maximum(-rd["l1"][r, c], 1e-30) - s_r ** 2
+        width = float(np.sqrt(max(np.median(width2), 0.01)))
+        snr = float(np.median(rd["R"][r, c]) / rd["noise_r"])
+        full = (pts + 0.5) * f - 0.5
+        candidates.append(Candidate(full, length * f, float(np.median(inten)), snr, width * f, purity=purity))
+        seg_data.append(pts)
+    return candidates, seg_data
 
 
 def _trace_segments(skel: np.ndarray) -> list[np.ndarray]:
