@@ -17,10 +17,14 @@ The method, in order:
    straight within ``straight_line_tolerance_px`` over ``straight_line_min_length_px`` (alone or
    with collinear pieces: glass edges, the liquid surface), too wide for the beam (glow, spots),
    curling tighter than ``min_curvature_radius_px`` (a spot's rim), or fainter and parallel to a
-   brighter one within ``ghost_max_distance_px`` (reflections) are rejected.
+   brighter one within ``ghost_max_distance_px`` (reflections) are rejected.  With a guide
+   (``rrte extract --guide fit.json`` or ``--guide prior``) segments outside the tube around the
+   forward model's predicted curve are rejected too; ``extract.keep`` / ``extract.drop`` polygons
+   override the automatic choice.
 5. *Path*: the longest segment is extended greedily at both ends by continuations or bounce
    corners (the ends' tangent lines meet ahead of both) within ``max_gap_px``, giving one ordered
-   curve, oriented from ``entry_pixel`` / ``entry_side``.
+   curve, oriented from ``entry_pixel`` / ``entry_side``.  With a guide the segments are chained
+   in their order along the predicted curve instead, across occluders and the bottom glass.
 6. *Sub-pixel centre* at full resolution: per point, a Gaussian-plus-linear-background fit of the
    pixels in a small window across the curve (saturated pixels left out: a flank fit), two passes;
    standard error from the fit's sandwich covariance with a measured noise model (variance vs
@@ -30,7 +34,8 @@ Performance: the ridge search runs on the work image; the full-resolution work i
 pixels near the curve.
 
 Modules, one a step: :mod:`.colour` (1), :mod:`.background` (2), :mod:`.ridges` (3),
-:mod:`.distractors` (4), :mod:`.path` (5), :mod:`.profile`, :mod:`.glow`, :mod:`.gaps` and
+:mod:`.distractors` (4), :mod:`.guide` (4c: the predicted beam of a fit or the prior, and the
+user's ``extract.keep`` / ``extract.drop`` regions), :mod:`.path` (5), :mod:`.profile`, :mod:`.glow`, :mod:`.gaps` and
 :mod:`.refine` (6);
 :mod:`.extract` runs them in order, :mod:`.output` writes the CSV, sidecar and overlay and is the
 ``rrte extract`` command, :mod:`.settings` holds the config section, :mod:`.result` the returned
@@ -38,8 +43,15 @@ types, :mod:`.bench` is ``rrte bench extract``.
 """
 
 from .settings import EXTRACT_DEFAULTS, extract_config  # noqa: F401
-from .bench import bench_extract, bench_render_case, compare_to_render_truth, render_truth  # noqa: F401
+from .bench import (  # noqa: F401
+    bench_extract,
+    bench_render_case,
+    compare_to_render_truth,
+    real_scene_case,
+    render_truth,
+)
 from .extract import extract  # noqa: F401
+from .guide import Guide, guide_from_fit, guide_from_prior  # noqa: F401
 from .output import (  # noqa: F401
     add_arguments,
     command,

@@ -16,6 +16,9 @@ from .result import Centerline
 from .ridges import _arc
 from .settings import EXTRACT_DEFAULTS, extract_config
 
+#: The cluttered test scene of issue 16 (tests/data/real_scene/make_real_scene.py).
+REAL_SCENE = Path(__file__).resolve().parents[3] / "tests" / "data" / "real_scene"
+
 
 # =================================================================================================
 # benchmark
@@ -35,6 +38,10 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
         ``completeness_render_clean``, ``max_false_segment_px_render``,
         ``normalised_residual_std_render`` on a reduced render of configs/bouncing_330.yaml
         (:func:`bench_render_case`; absent when the repository's configs are not at hand);
+        ``completeness_real_scene``, ``points_over_1px_real_scene``, ``rms_px_real_scene`` on the
+        cluttered test photo of tests/data/real_scene (:func:`real_scene_case`; absent without it),
+        the same with the suffix ``_x2`` on the scene at twice the resolution and ``_x2_prior_guide``
+        there with ``--guide prior``;
         ``seconds_1600x1000`` and ``seconds_24mp`` (wall time of :func:`extract` on the
         decoded photo, this machine), and ``threads``.
     """
@@ -96,6 +103,18 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
         out["completeness_render_clean"] = rr["clean"]["completeness"]
         out["max_false_segment_px_render"] = max(rr["clean"]["max_false_segment_px"], rr["photo"]["max_false_segment_px"])
         out["normalised_residual_std_render"] = rr["photo"]["normalised_residual_std"]
+    # the cluttered test photo of issue 16 (bars: completeness >= 0.95, no point over 1 px, RMS <= 0.1 px)
+    # and at twice the resolution (the bottom glass's jump ~100 px), from the image alone and with
+    # the prior's predicted envelope as guide
+    if (REAL_SCENE / "photo.jpg").is_file():
+        import tempfile
+        for key, scale, guide in (("real_scene", 1, None), ("real_scene_x2", 2, None),
+                                  ("real_scene_x2_prior_guide", 2, "prior")):
+            with tempfile.TemporaryDirectory() as td:
+                rs = real_scene_case(td, scale=scale, guide=guide)
+            out["completeness_" + key] = rs["completeness"]
+            out["points_over_1px_" + key] = rs["points_over_1px"]
+            out["rms_px_" + key] = rs["rms_px"]
     out["threads"] = int(get_num_threads())
     return out
 
@@ -152,7 +171,8 @@ def compare_to_render_truth(cl: Centerline, truth: dict, overlap_px: float, matc
     """Figures of merit of an extracted centerline against a render's truth (:func:`render_truth`).
 
     ``rms_px``: RMS perpendicular distance of the valid points within ``match_px`` of a true
-    piece; ``completeness``: fraction of the true visible length, less the stretches within
+    piece; ``completeness``: fraction of the true visible length (``truth['visible']`` when given:
+    the pieces less what an occluder hides; else ``truth['pieces']``), less the stretches within
     ``overlap_px`` of another branch, that has a valid point within ``match_px``;
     ``max_false_segment_px``: longest run of valid points farther than ``match_px`` from the truth
     (arc length, runs broken by gaps over 2 px); ``normalised_residual_std``: sd of the signed
@@ -186,7 +206,7 @@ def compare_to_render_truth(cl: Centerline, truth: dict, overlap_px: float, matc
     tree = cKDTree(xy) if len(xy) else None
     others = [o for o in truth["others"] if len(o) >= 2]
     total = covered = 0.0
-    for pc in pieces:
+    for pc in truth.get("visible", pieces):
         mid = 0.5 * (pc[1:] + pc[:-1])
         seg = np.hypot(*np.diff(pc, axis=0).T)
         free = np.ones(len(mid), bool)
@@ -260,3 +280,35 @@ def _signed_residuals(cl: Centerline, truth: np.ndarray, mask: np.ndarray | None
     fy = np.interp(s, st, truth[:, 1])
     res = (xy[:, 0] - fx) * cl.nx[m] + (xy[:, 1] - fy) * cl.ny[m]
     return res / cl.sigma_perp[m]
+
+
+
+def real_scene_case(workdir: str | os.PathLike, scene_dir: str | os.PathLike = REAL_SCENE,
+                    guide: str | os.PathLike | None = None, scale: int = 1) -> dict[str, Any]:
+    """Extract a committed cluttered test photo (rotated camera, background, markers, the bottom
+    glass's jump and its faint direct reflection, a ruler across the beam, a reflection band, a
+    label) with ``extract_file`` and the scene's config, and compare with its truth.
+
+    ``scale`` 1 is the 800 x 500 px photo, 2 the same scene rendered at 1600 x 1000 px (files
+    ``*_x2.*``); ``guide`` is passed to ``extract_file`` (a fit JSON or "prior").
+
+    Returns the figures of :func:`compare_to_render_truth` (completeness over the visible beam:
+    the truth less the stretches an opaque occluder hides), ``points_over_1px`` (valid points
+    farther than 1 px from the true beam), the centerline and the paths used.
+    """
+    import json
+
+    from ... import config as config_mod
+    scene_dir = Path(scene_dir)
+    sfx = "" if scale == 1 else f"_x{scale}"
+    cfg_path = scene_dir / f"scene{sfx}.yaml"
+    cfg = config_mod.load(cfg_path)
+    raw = json.loads((scene_dir / f"truth{sfx}.json").read_text())
+    truth = {k: [np.asarray(p, float) for p in raw[k]] for k in ("pieces", "visible", "others")}
+    overlap = 2.0 * 2.3548 * 2.0 * scale  # two FWHM of the beam (sigma 2 px at scale 1)
+    workdir = Path(workdir)
+    cl = extract_file(scene_dir / f"photo{sfx}.jpg", cfg, workdir / f"real_scene{sfx}.csv",
+                      overlay=workdir / f"real_scene{sfx}.png", config_source=str(cfg_path), guide=guide)
+    r = compare_to_render_truth(cl, truth, overlap)
+    r["points_over_1px"] = r["n_false"]
+    return {**r, "centerline": cl, "truth": truth, "occluders": raw["occluders"], "config": cfg}

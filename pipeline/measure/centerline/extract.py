@@ -11,6 +11,7 @@ from ...optics.camera import Camera
 from .background import _work_signal
 from .colour import _check_colour, _colour_signals, _saturation
 from .distractors import _masks, _reject_distractors, _straight_lines
+from .guide import Guide, apply_guide, apply_regions
 from .path import _beam_path
 from .refine import _measure
 from .result import Centerline
@@ -20,7 +21,8 @@ from .settings import extract_config
 
 def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None, camera: Camera | None = None,
             marker_dictionary: str = "DICT_4X4_50", source: str = "<image>",
-            entry: tuple[np.ndarray, np.ndarray] | None = None, region: np.ndarray | None = None) -> Centerline:
+            entry: tuple[np.ndarray, np.ndarray] | None = None, region: np.ndarray | None = None,
+            guide: Guide | None = None, max_jump_px: float | None = None) -> Centerline:
     """Extract the laser beam's centerline from a linear image.
 
     Parameters
@@ -44,6 +46,12 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     region : ndarray (k, 2), optional
         Polygon (px) the beam lies in (:func:`predict_beam_geometry`); ridges farther outside
         than two beam widths are not searched.
+    guide : Guide, optional
+        The predicted beam (:func:`guide_from_fit`, :func:`guide_from_prior`): segments outside
+        its tube are rejected, and the beam is the live segments in their order along it.
+    max_jump_px : float, optional
+        Longest jump through the bottom glass the image-only linking bridges, px (default
+        2.5 ``max_gap_px``; ``extract_file`` passes the tank's bound, see :func:`_link`).
 
     Returns
     -------
@@ -79,10 +87,19 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     # 4b. distractors
     keep_full = None if keep is None else (np.asarray(cfg["entry_pixel"], float), entry_dir, keep[2] * f)
     live = _reject_distractors(candidates, seg_data, line_cands, cfg, f, s_r, L_line, keep_full)
+    # 4c. the user's and the physics' word
+    live = apply_regions(candidates, live, cfg, (H, W))
+    guide_note = None
+    if guide is not None:
+        live, overruled = apply_guide(candidates, live, guide, cfg, min_len=max(8.0, 4.0 * s_r) * f)
+        guide_note = guide.source + (" (overruled by extract.keep)" if overruled else "")
+        guide = None if overruled else guide
     # 5. path
     info: dict[str, Any] = {"colour_ratio": colour_ratio, "work_downscale": f, "ridge_scale_px": s_r * f, "noise_detection": noise_pix,
                             "n_candidates": len(candidates)}
-    poly, bridge, piece, ext = _beam_path(candidates, live, cfg, masks, f, (H, W), source, info)
+    if guide_note is not None:
+        info["guide"] = guide_note
+    poly, bridge, piece, ext = _beam_path(candidates, live, cfg, masks, f, (H, W), source, info, guide, max_jump_px)
     # 6. sub-pixel centres at full resolution
     cl = _measure(loc, sat_loc, masks, poly, bridge, piece, ext, cfg, candidates)
     cl.candidates = candidates

@@ -20,6 +20,7 @@ from ...errors import InputError, NoBeamError
 from ...imageio import linear_to_srgb, read_image
 from ...optics.camera import camera_from_config
 from .extract import extract
+from .guide import guide_from_fit, guide_from_prior
 from .path import predict_beam_geometry
 from .result import FLAG_INVALID, FLAG_NAMES, FLAG_PREDICTED, Centerline
 from .settings import extract_config
@@ -99,7 +100,11 @@ def draw_overlay(image: np.ndarray, cl: Centerline | None, max_width: int = 2400
         cv2.polylines(out, [p], False, color, thick, cv2.LINE_AA, shift=sh)
 
     colours = {"straight": (255, 255, 0), "ghost": (0, 255, 255), "wide": (0, 140, 255), "curls": (0, 140, 255),
-               "not on": (200, 200, 200), "not the": (255, 0, 255), "short": (120, 120, 120), "too short": (200, 200, 200)}
+               "not on": (200, 200, 200), "not the": (255, 0, 255), "short": (120, 120, 120), "too short": (200, 200, 200),
+               "off the": (80, 80, 255), "dropped": (255, 0, 128)}
+    # the tag written beside each rejected segment, so the overlay says why per segment
+    tags = {"straight": "line", "ghost": "ghost", "wide": "wide", "curls": "rim", "not on": "path", "not the": "grey",
+            "too short": "short", "off the": "guide", "dropped": "drop"}
     legend = {}
     if cl is not None:
         for c in cl.candidates:
@@ -109,7 +114,11 @@ def draw_overlay(image: np.ndarray, cl: Centerline | None, max_width: int = 2400
             if key == "short":
                 continue
             pl(c.points, colours[key], 1)
-            legend[c.reason] = colours[key]
+            mid = c.points[len(c.points) // 2]
+            cv2.putText(out, tags[key], (int(round((mid[0] + 0.5) * z + 2)), int(round((mid[1] + 0.5) * z - 2))),
+                        cv2.FONT_HERSHEY_PLAIN, 0.7, colours[key], 1, cv2.LINE_AA)
+            # one legend line per kind of reason (the guide's says how far off the segment is: per segment)
+            legend[tags[key] + ": " + (c.reason.split(":")[0] if key == "off the" else c.reason)] = colours[key]
         for name, poly in cl.masks:
             q = np.round(((np.asarray(poly) + 0.5) * z - 0.5) * (1 << sh)).astype(np.int32).reshape(-1, 1, 2)
             cv2.polylines(out, [q], True, (255, 80, 0), 1, cv2.LINE_AA, shift=sh)
@@ -117,11 +126,14 @@ def draw_overlay(image: np.ndarray, cl: Centerline | None, max_width: int = 2400
         if len(cl.x):
             valid = cl.valid
             xy = np.column_stack([cl.x, cl.y])
-            # draw runs of equal validity
+            # draw runs of equal validity, broken where the curve jumps (the bottom glass, an occluder)
+            step = np.r_[0.0, np.hypot(*np.diff(xy, axis=0).T)]
+            jump = step > 5.0 * max(float(np.nanmedian(step[1:])) if len(step) > 1 else 1.0, 0.5)
             start = 0
             for i in range(1, len(xy) + 1):
-                if i == len(xy) or valid[i] != valid[start]:
-                    pl(xy[max(0, start - 1):i], (0, 255, 0) if valid[start] else (0, 0, 255), 1)
+                if i == len(xy) or valid[i] != valid[start] or jump[i]:
+                    first = start if (start == 0 or jump[start]) else start - 1
+                    pl(xy[first:i], (0, 255, 0) if valid[start] else (0, 0, 255), 1)
                     start = i
             legend["centerline (valid)"] = (0, 255, 0)
             legend["centerline (flagged)"] = (0, 0, 255)
@@ -145,7 +157,8 @@ def write_overlay(path: str | os.PathLike, image: np.ndarray, cl: Centerline | N
 
 
 def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.PathLike,
-                 overlay: str | os.PathLike | None = None, config_source: str | None = None) -> Centerline:
+                 overlay: str | os.PathLike | None = None, config_source: str | None = None,
+                 guide: str | os.PathLike | None = None, guide_photo: int = 0) -> Centerline:
     """Read an image, extract its centerline, write CSV + ``<csv>.json`` sidecar (+ overlay PNG).
 
     ``config`` is the full (validated) config dict; the ``extract``, ``camera`` and ``markers``
@@ -176,14 +189,25 @@ def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.
             rvec, tvec, rms = pose_from_markers(img, cam, mk, dictionary=dictionary, source=str(image_path))
             cam = cam.with_pose(rvec, tvec)
             pose_info = {"rvec": rvec.tolist(), "tvec": tvec.tolist(), "reprojection_rms_px": rms}
-    entry, region = None, None
+    entry, region, max_jump = None, None, None
     if cam is not None:
         geo = predict_beam_geometry(config, cam)
         if geo is not None:
             entry, region = (geo["entry_px"], geo["entry_dir"]), geo["region"]
+            # a quarter more than the geometry's bound: the ridge ends short of the glass
+            max_jump = None if geo["bottom_jump_px"] is None else 1.25 * geo["bottom_jump_px"]
+    gd = None
+    if guide is not None:
+        if str(guide) == "prior":
+            gd = guide_from_prior(config, photo=guide_photo)
+            if gd is None:
+                raise InputError(f"{config_source or 'config'}: --guide prior needs fit.parameters and a camera "
+                                 "in front of the tank (the forward model predicts the beam from them).")
+        else:
+            gd = guide_from_fit(config, guide, photo=guide_photo)
     try:
         cl = extract(img, meta, cfg, cam, marker_dictionary=dictionary, source=str(image_path), entry=entry,
-                     region=region)
+                     region=region, guide=gd, max_jump_px=max_jump)
     except NoBeamError as err:
         if overlay is not None:
             write_overlay(overlay, img, getattr(err, "centerline", None))
@@ -224,13 +248,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-c", "--config", required=True, help="experiment config (YAML) with an 'extract' section")
     parser.add_argument("-o", "--output", required=True, help="centerline CSV to write (sidecar: same name, .json)")
     parser.add_argument("--overlay", help="PNG showing the image, the centerline and the rejected candidates")
+    parser.add_argument("--guide", help="decide which segments are the beam by the physics: a fit result JSON of "
+                        "'rrte fit' (its MAP curve), or 'prior' (the envelope of the config's fit.parameters priors)")
+    parser.add_argument("--guide-photo", type=int, default=0,
+                        help="index of this photo in the config's fit.times, for --guide (default 0)")
 
 
 def command(args: argparse.Namespace) -> int:
     """Run ``rrte extract``; exit 0, or raise InputError (2) / NoBeamError (3)."""
     from ... import config as config_mod
     cfg = config_mod.load(args.config)
-    cl = extract_file(args.image, cfg, args.output, overlay=args.overlay, config_source=str(args.config))
+    cl = extract_file(args.image, cfg, args.output, overlay=args.overlay, config_source=str(args.config),
+                      guide=args.guide, guide_photo=args.guide_photo)
     n_ok, n_pred = int(cl.valid.sum()), int(cl.predicted.sum())
     print(f"{args.output}: {n_ok} of {len(cl.x)} points measured ({n_pred} more predicted across gaps), "
           f"beam length {cl.s[-1]:.0f} px, median sigma_perp {np.nanmedian(cl.sigma_perp[cl.valid]):.3f} px")

@@ -107,14 +107,38 @@ def predict_beam_geometry(config: dict, camera: Camera | None = None, n_edge: in
     if not np.all(np.isfinite(px[:2])) or nv <= 0:
         return None
     region = px[2:]
+    # image scale along the laser plane's bottom edge (the first n_edge outline points, equally
+    # spaced): what a length along the bottom, such as the jump through the bottom glass, spans
+    px_per_m = None
+    if len(region_pts) >= n_edge:
+        steps = np.hypot(*np.diff(region[:n_edge], axis=0).T)
+        ds = float(np.hypot(*(region_pts[1][:2] - region_pts[0][:2])))
+        if np.all(np.isfinite(steps)) and ds > 0:
+            px_per_m = float(np.median(steps)) / ds
     region = region[np.all(np.isfinite(region), axis=1)]
-    return {"entry_px": px[0], "entry_dir": v / nv, "region": region if len(region) >= 3 else None}
+    return {"entry_px": px[0], "entry_dir": v / nv, "region": region if len(region) >= 3 else None,
+            "px_per_m": px_per_m, "bottom_jump_px": None if px_per_m is None else px_per_m * _max_bottom_jump(tank)}
+
+
+#: Highest refractive index of a sucrose solution (saturated, ~67 % w/w at 20 C: 1.457).
+_N_LIQUID_MAX = 1.46
+
+
+def _max_bottom_jump(tank: dict) -> float:
+    """Longest jump (m) of a beam through the bottom glass: refracted into it, totally reflected at
+    its underside, back into the liquid 2 t tan(theta_g) on, theta_g from the normal; at grazing
+    incidence sin(theta_g) = n_liquid / n_glass, at most _N_LIQUID_MAX / n_glass."""
+    s = min(_N_LIQUID_MAX / float(tank.get("glass_index", 1.5168)), 0.99)
+    return 2.0 * float(tank.get("bottom_thickness", 0.005)) * s / math.sqrt(1.0 - s * s)
 
 
 def _beam_path(candidates: list[Candidate], live: list[int], cfg: dict, masks, f: int, shape: tuple[int, int],
-               source: str, info: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float]]:
+               source: str, info: dict, guide=None, max_jump_px: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float]]:
     """Link the ``live`` candidates into the beam's one ordered curve (entry first), extended into
     the saturated spots and along its open ends.
+
+    With a ``guide`` (:class:`pipeline.measure.centerline.guide.Guide`) the links follow it
+    (:func:`_link_along`); without one they are found from the image alone (:func:`_link`).
 
     Returns the polyline, its bridged points, a piece number per point (a jump through the
     bottom glass starts a new piece) and the lengths (px) added at the open ends.  Raises
@@ -122,7 +146,8 @@ def _beam_path(candidates: list[Candidate], live: list[int], cfg: dict, masks, f
     ``extract.min_length_px``; the other live candidates get the reason "not on the beam path".
     """
     H, W = shape
-    chain, links = _link(candidates, live, cfg)
+    chain, links = (_link(candidates, live, cfg, max_jump_px) if guide is None
+                    else _link_along(candidates, live, cfg, guide))
     if not chain or sum(candidates[i].length for i in chain) < float(cfg["min_length_px"]):
         for i in live:
             candidates[i].reason = candidates[i].reason or "too short for a beam"
@@ -146,8 +171,49 @@ def _beam_path(candidates: list[Candidate], live: list[int], cfg: dict, masks, f
     return poly, bridge, piece, ext
 
 
-def _link(cands: list[Candidate], live: list[int], cfg: dict) -> tuple[list[int], list[dict]]:
+def _link_along(cands: list[Candidate], live: list[int], cfg: dict, guide) -> tuple[list[int], list[dict]]:
+    """Chain the live segments in their order along the predicted beam.
+
+    Each segment's extent along the guide is the arc length of its points' feet on it; a segment
+    whose extent lies mostly (over a third of it) within that of a brighter, longer one already
+    on the chain is a branch or a ghost beside the beam ("not on the beam path").  Consecutive
+    segments that continue each other across at most ``max_gap_px`` are bridged; any other gap
+    (an occluder, the bottom glass's jump, a bounce corner) starts a new piece, so no point is
+    fitted where the image does not show the beam.  Same return as :func:`_link`.
+    """
+    if not live:
+        return [], []
+    ext = {}
+    for i in live:
+        _, s, _ = guide.locate(cands[i].points)
+        ext[i] = (float(s.min()), float(s.max()), bool(s[-1] >= s[0]))
+    chosen: list[int] = []
+    for i in sorted(live, key=lambda i: -cands[i].length * max(cands[i].intensity, 1e-12)):
+        a, b, _ = ext[i]
+        covered = sum(max(0.0, min(b, ext[j][1]) - max(a, ext[j][0])) for j in chosen)
+        if covered <= max(b - a, 1e-9) / 3.0:
+            chosen.append(i)
+    chain = sorted(chosen, key=lambda i: ext[i][0])
+    max_gap = float(cfg["max_gap_px"])
+    links = []
+    for i, j in zip(chain[:-1], chain[1:], strict=True):
+        e_from = (i, 1 if ext[i][2] else 0)
+        e_to = (j, 0 if ext[j][2] else 1)
+        p, t = cands[i].points[-1 if ext[i][2] else 0], _end_dir(cands[i].points, ext[i][2])
+        q, tq = cands[j].points[0 if ext[j][2] else -1], _end_dir(cands[j].points, not ext[j][2])
+        g = float(np.hypot(*(q - p)))
+        cont = g < 2.0 or (g <= max_gap and float(t @ (q - p)) / g > math.cos(math.radians(20))
+                           and float(t @ -tq) > math.cos(math.radians(20)))
+        links.append({"ends": (e_from, e_to), "corner": None, "jump": not cont})
+    return chain, links
+
+
+def _link(cands: list[Candidate], live: list[int], cfg: dict,
+          max_jump_px: float | None = None) -> tuple[list[int], list[dict]]:
     """Greedy chaining of segments into the beam: continuations and bounce corners.
+
+    A jump through the bottom glass may span up to ``max_jump_px`` (the geometry's bound,
+    :func:`predict_beam_geometry`'s ``bottom_jump_px`` with a margin), at least 2.5 ``max_gap_px``.
 
     Returns the chain of candidate indices (from one end) and, for each consecutive pair, the
     link (which ends, corner point or None).
@@ -166,7 +232,7 @@ def _link(cands: list[Candidate], live: list[int], cfg: dict) -> tuple[list[int]
     # at its underside and re-enters the liquid displaced along the tank by 2 t tan(theta_glass),
     # t the glass thickness (~2 cm for 5 mm glass at grazing incidence: 40-60 px on the shipped
     # scenes); the two legs are mirror images about the bottom, joined by no visible ridge
-    max_jump = 2.5 * max_gap
+    max_jump = 2.5 * max_gap if max_jump_px is None else max(2.5 * max_gap, float(max_jump_px))
 
     def glass_bounce(p, t, q, tq, g):
         u = (q - p) / g

@@ -56,6 +56,7 @@ class Candidate:
     width: float
     reason: str = ""
     purity: float = float("nan")  # colour excess / laser-channel brightness of the ridge (1: pure laser colour)
+    kept: bool = False  # inside an extract.keep polygon: the beam, whatever the rules and the guide say
 
 
 @dataclass

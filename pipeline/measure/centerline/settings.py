@@ -35,6 +35,10 @@ EXTRACT_DEFAULTS: dict[str, Any] = {
     "min_curvature_radius_px": 25.0,
     "mask_markers": True,
     "roi": None,
+    "guide_sigmas": 4.0,
+    "guide_min_px": 3.0,
+    "keep": None,
+    "drop": None,
 }
 
 
@@ -55,7 +59,7 @@ def extract_config(section: dict | None) -> dict:
     if unknown:
         raise InputError(f"extract.{unknown[0]}: unknown key; allowed keys are {', '.join(sorted(EXTRACT_DEFAULTS))}.")
     out = dict(EXTRACT_DEFAULTS)
-    out.update({k: v for k, v in sec.items() if v is not None or k in ("channel_weights", "entry_pixel", "roi")})
+    out.update({k: v for k, v in sec.items() if v is not None or k in ("channel_weights", "entry_pixel", "roi", "keep", "drop")})
     if out["color"] not in ("green", "red", "blue", "white", "weights", "hue"):
         raise InputError(f"extract.color = {out['color']!r} must be one of green, red, blue, white, weights, hue.")
     if out["color"] == "weights" and (out["channel_weights"] is None or len(out["channel_weights"]) != 3):
@@ -64,4 +68,16 @@ def extract_config(section: dict | None) -> dict:
         raise InputError(f"extract.entry_side = {out['entry_side']!r} must be one of left, right, top, bottom.")
     if out["beam_sigma_px"] <= 0:
         raise InputError("extract.beam_sigma_px: must be positive.")
+    for key in ("keep", "drop"):
+        polys = out[key]
+        if polys is None:
+            continue
+        if not isinstance(polys, (list, tuple)):
+            raise InputError(f"extract.{key}: must be a list of polygons, each a list of [x, y] pixel vertices.")
+        for j, poly in enumerate(polys):
+            ok = isinstance(poly, (list, tuple)) and len(poly) >= 3 and all(
+                isinstance(v, (list, tuple)) and len(v) == 2 and all(isinstance(c, (int, float)) and not isinstance(c, bool)
+                                                                   for c in v) for v in poly)
+            if not ok:
+                raise InputError(f"extract.{key}[{j}]: a polygon needs at least 3 vertices, each [x, y] in pixels.")
     return out

@@ -1,0 +1,238 @@
+"""Step 4c, the physics' word: the beam the forward model predicts (a fit's MAP curve, or the prior's
+envelope before any fit) decides which segments belong to the beam, and the user's
+``extract.keep`` / ``extract.drop`` regions override both.
+
+A :class:`Guide` is a predicted centerline with an allowed distance along it: a tube.  From a fit
+(``rrte extract --guide fit.json``) the tube is the MAP curve of
+:func:`pipeline.infer.forward.build_forward_model` with the spread of the curves drawn from the
+fit's Laplace covariance; from the prior (:func:`guide_from_prior`) it is the curve at the config's
+values with the spread of curves drawn from ``fit.parameters``' priors.  The allowed distance at
+each point is ``extract.guide_min_px + extract.guide_sigmas * sd`` with ``sd`` the RMS distance of
+the drawn curves from the reference there.  A live segment is cut to its longest run of points
+inside the tube; what is left outside is rejected with the reason (how far off, what was allowed).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ...errors import InputError
+from .result import Candidate
+from .ridges import _arc
+
+
+@dataclass
+class Guide:
+    """A predicted beam: ``curve`` (M, 2) px in beam order, the RMS spread ``sd`` (M,) px of the
+    drawn curves about it, and ``source`` (for messages: "fit MAP", "prior")."""
+
+    curve: np.ndarray
+    sd: np.ndarray
+    source: str
+
+    def tolerance(self, cfg: dict) -> np.ndarray:
+        """Allowed distance (px) from the curve at each of its points."""
+        return float(cfg["guide_min_px"]) + float(cfg["guide_sigmas"]) * self.sd
+
+    def locate(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distance of ``pts`` to the curve, the arc length of their feet along it and the index of
+        the curve point nearest each foot.  The curve's visible pieces are measured apart: the
+        chord across a stretch the camera cannot see (the bottom glass) is no part of the beam."""
+        from ...workflow.synthetic_beam import distance_to_polyline
+        pts = np.asarray(pts, float)
+        arc = _arc(self.curve)
+        d = np.full(len(pts), np.inf)
+        s = np.zeros(len(pts))
+        start = 0
+        for pc in _pieces(self.curve):
+            if len(pc) >= 2:
+                dd, ss = distance_to_polyline(pts, pc)
+                better = dd < d
+                d[better], s[better] = dd[better], ss[better] + arc[start]
+            start += len(pc)
+        if not np.isfinite(d).any():  # a curve of single points: the nearest one
+            dd = np.hypot(*(pts[:, None, :] - self.curve[None, :, :]).transpose(2, 0, 1))
+            d, s = dd.min(axis=1), arc[np.argmin(dd, axis=1)]
+        idx = np.clip(np.searchsorted(arc, s), 0, len(arc) - 1)
+        return d, s, idx
+
+
+def _pieces(curve: np.ndarray) -> list[np.ndarray]:
+    """Split a predicted curve where it leaves the view: a step over four times the median (the
+    forward model's points are ~1 mm apart and it drops those the camera cannot see)."""
+    if len(curve) < 2:
+        return [curve]
+    step = np.hypot(*np.diff(curve, axis=0).T)
+    brk = np.nonzero(step > max(5.0, 4.0 * float(np.median(step))))[0]
+    return [p for p in np.split(curve, brk + 1) if len(p)]
+
+
+def _spread(ref: np.ndarray, draws: list[np.ndarray]) -> np.ndarray:
+    """RMS over the drawn curves of each reference point's distance to the nearest drawn curve."""
+    from ...workflow.synthetic_beam import distance_to_polyline
+    if not draws:
+        return np.zeros(len(ref))
+    d2 = np.zeros(len(ref))
+    for c in draws:
+        d = np.full(len(ref), np.inf)
+        for pc in _pieces(c):
+            if len(pc) >= 2:
+                d = np.minimum(d, distance_to_polyline(ref, pc)[0])
+        d2 += np.where(np.isfinite(d), d, 0.0) ** 2
+    return np.sqrt(d2 / len(draws))
+
+
+def _curves(config: dict, thetas: list[dict], photo: int) -> list[np.ndarray]:
+    from ...infer.forward import build_forward_model
+    fm = build_forward_model(config)
+    if not 0 <= photo < len(fm.times):
+        raise InputError(f"--guide-photo {photo}: the config's fit.times has {len(fm.times)} photos.")
+    out = []
+    for th in thetas:
+        try:
+            out.append(np.asarray(fm(th, photo), float))
+        except InputError:
+            continue  # a draw outside what the model accepts (e.g. a laser outside the scene)
+    return out
+
+
+def guide_from_fit(config: dict, fit_path: str | os.PathLike, photo: int = 0, n_draws: int = 24,
+                   seed: int = 0) -> Guide:
+    """The MAP curve of ``rrte fit``'s result ``fit_path`` for photo ``photo`` (its index in
+    ``fit.times``) and the spread of curves drawn from the fit's Laplace covariance (none when the
+    fit has no covariance: the tube is ``guide_min_px`` wide)."""
+    from ...infer.priors import ParameterSet
+    path = Path(fit_path)
+    try:
+        fit = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: cannot read the fit result ({exc}).") from None
+    point = fit.get("estimates") or fit.get("last_point") if isinstance(fit, dict) else None
+    if not isinstance(point, dict) or not point:
+        raise InputError(f"{path}: has no 'estimates' or 'last_point'; is it the JSON of rrte fit?")
+    fs = config.get("fit") or {}
+    if not fs.get("parameters"):
+        raise InputError(f"{path}: the config has no fit.parameters to read the fit's parameters with.")
+    params = ParameterSet.from_config(fs["parameters"])
+    fixed = {p.name: float(p.fixed) for p in params.parameters if p.fixed is not None}
+    theta_map = {**fixed, **{k: float(v) for k, v in point.items() if v is not None}}
+    thetas = [theta_map]
+    cov = fit.get("laplace_cov")
+    if cov is not None:
+        C = np.asarray(cov, float)
+        if C.shape == (params.ndim, params.ndim):
+            rng = np.random.default_rng(seed)
+            x0 = params.from_dict(theta_map)
+            L = np.linalg.cholesky(C + 1e-15 * np.eye(len(C)))
+            for z in rng.standard_normal((n_draws, params.ndim)):
+                x = np.clip(x0 + L @ z, params.lower, params.upper)
+                thetas.append({**fixed, **params.to_dict(x)})
+    curves = _curves(config, thetas, photo)
+    if not curves or len(curves[0]) < 2:
+        raise InputError(f"{path}: the fit's MAP curve does not reach the image.")
+    return Guide(curves[0], _spread(curves[0], curves[1:]), "fit MAP")
+
+
+def guide_from_prior(config: dict, photo: int = 0, n_draws: int = 24, seed: int = 0) -> Guide | None:
+    """The curve at the config's values and the spread of curves drawn from ``fit.parameters``'
+    priors for photo ``photo``; None when the config has no ``fit.parameters`` or the forward model
+    cannot be built for it (no camera in front of the tank, a medium model it cannot fit)."""
+    from ...infer.priors import ParameterSet
+    fs = config.get("fit") or {}
+    if not fs.get("parameters"):
+        return None
+    try:
+        params = ParameterSet.from_config(fs["parameters"])
+        fixed = {p.name: float(p.fixed) for p in params.parameters if p.fixed is not None}
+        thetas = [dict(fixed)] + [{**fixed, **params.to_dict(x)}
+                                  for x in params.sample_prior(n_draws, np.random.default_rng(seed))]
+        curves = _curves(config, thetas, photo)
+    except (InputError, KeyError, TypeError, ValueError):
+        return None
+    if not curves or len(curves[0]) < 2:
+        return None
+    return Guide(curves[0], _spread(curves[0], curves[1:]), "prior")
+
+
+def _longest_run(ok: np.ndarray) -> tuple[int, int]:
+    best, start = (0, 0), None
+    for i, v in enumerate(np.append(ok, False)):
+        if v and start is None:
+            start = i
+        elif not v and start is not None:
+            if i - start > best[1] - best[0]:
+                best = (start, i)
+            start = None
+    return best
+
+
+def apply_guide(candidates: list[Candidate], live: list[int], guide: Guide, cfg: dict,
+                min_len: float) -> tuple[list[int], bool]:
+    """Keep the live segments inside the guide's tube, each cut to its longest run of points
+    inside; the rest get the reason.  Segments the user kept (``extract.keep``) stay as they are.
+    Returns the live indices left and whether a kept segment lies mostly outside the tube (the
+    guide is then wrong here: the path is linked from the image alone)."""
+    tol = guide.tolerance(cfg)
+    out = []
+    overruled = False
+    for i in live:
+        c = candidates[i]
+        d, _, idx = guide.locate(c.points)
+        inside = d <= tol[idx]
+        if c.kept:
+            overruled |= bool(np.mean(inside) < 0.5)
+            out.append(i)
+            continue
+        a, b = _longest_run(inside)
+        if b - a >= 2 and float(_arc(c.points[a:b])[-1]) >= min_len:
+            if (a, b) != (0, len(c.points)):
+                c.points = c.points[a:b]
+                c.length = float(_arc(c.points)[-1])
+            out.append(i)
+            continue
+        k = int(np.argmin(d - tol[idx]))
+        c.reason = (f"off the predicted beam ({guide.source}): {float(np.median(d)):.1f} px from it, "
+                    f"{float(tol[idx[k]]):.1f} px allowed")
+    return out, overruled
+
+
+def _region_masks(polys, shape: tuple[int, int]) -> np.ndarray | None:
+    if not polys:
+        return None
+    m = np.zeros(shape, np.uint8)
+    for p in polys:
+        cv2.fillPoly(m, [np.round(np.asarray(p, float)).astype(np.int32)], 1)
+    return m > 0
+
+
+def apply_regions(candidates: list[Candidate], live: list[int], cfg: dict, shape: tuple[int, int]) -> list[int]:
+    """The user's override: a segment with most of its points in an ``extract.drop`` polygon is
+    rejected ("dropped by extract.drop"); one with most of its points in an ``extract.keep``
+    polygon is live and ``kept`` whatever the distractor rules said (and the guide will say).
+    Returns the live indices."""
+    H, W = shape
+    keep = _region_masks(cfg.get("keep"), shape)
+    drop = _region_masks(cfg.get("drop"), shape)
+    if keep is None and drop is None:
+        return live
+
+    def share(c, m):
+        ix = np.clip(np.round(c.points[:, 0]).astype(int), 0, W - 1)
+        iy = np.clip(np.round(c.points[:, 1]).astype(int), 0, H - 1)
+        return float(np.mean(m[iy, ix])) if len(ix) else 0.0
+
+    out = []
+    for i, c in enumerate(candidates):
+        if drop is not None and share(c, drop) > 0.5:
+            c.reason = "dropped by extract.drop"
+        elif keep is not None and share(c, keep) > 0.5 and c.reason != "short":
+            c.reason, c.kept = "", True
+        if not c.reason:
+            out.append(i)
+    return out

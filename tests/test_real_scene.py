@@ -1,0 +1,198 @@
+"""Extraction on a cluttered lab-like photo (issue 16): tests/data/real_scene.
+
+The photo is configs/bouncing_330.yaml rendered by rrte (800 x 500 px) with a camera rotated by
+yaw 3 deg, pitch -2 deg, roll 1.2 deg, a checkerboard background seen through and around the
+tank, two ArUco markers, the bottom glass's jump (the beam refracts into the glass, is totally
+reflected at its underside and re-enters ~2 cm on) and the faint direct reflection there; a
+steel ruler across the falling leg, a bright white reflection band across the rising leg and a
+paper label beside the beam are painted into the radiance before the photo pipeline (Bayer,
+noise, clipped core, JPEG).  tests/data/real_scene/make_real_scene.py made it; its truth is the
+render's projected main branch, less what the ruler and the label hide (grown by three beam
+sigmas), and the other Fresnel branches.
+
+Bars (the issue's): completeness >= 0.95 of the visible beam, no valid point farther than 1 px
+from it, RMS <= 0.1 px.
+"""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline import cli
+from pipeline.errors import InputError
+from pipeline.measure import centerline as C
+from pipeline.workflow.synthetic_beam import distance_to_polyline
+
+SCENE = C.bench.REAL_SCENE
+#: The scene's true medium (configs/bouncing_330.yaml).
+TRUE = {"D": 4.6e-10, "sigma0": 0.002, "h0": 0.03, "w_bottom": 0.6}
+
+
+def _scene_dir(tmp_path, extract=None):
+    """A copy of the scene with the given extract section in its config."""
+    d = tmp_path / "scene"
+    d.mkdir()
+    for name in ("photo.jpg", "truth.json"):
+        shutil.copy(SCENE / name, d / name)
+    raw = yaml.safe_load((SCENE / "scene.yaml").read_text())
+    if extract:
+        raw["extract"] = extract
+    (d / "scene.yaml").write_text(yaml.safe_dump(raw))
+    return d
+
+
+def _fit_json(path, estimates, sd=(0.02, 0.02, 0.01, 0.01)):
+    """A result of rrte fit as extraction reads it: the estimates and the Laplace covariance
+    (internal coordinates: ln D, sigma0, h0, w_bottom)."""
+    cov = np.diag(np.asarray(sd) * np.array([1.0, 0.002, 0.002, 0.01])) ** 2
+    path.write_text(json.dumps({"estimates": estimates, "converged": True, "laplace_cov": cov.tolist()}))
+    return path
+
+
+def _bars(r):
+    assert r["true_length_px"] > 400  # both legs, less the stretches near other branches
+    assert r["completeness"] >= 0.95
+    assert r["points_over_1px"] == 0
+    assert r["rms_px"] <= 0.1
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    return C.real_scene_case(tmp_path_factory.mktemp("plain"))
+
+
+def test_whole_visible_beam_without_guide(plain):
+    _bars(plain)
+
+
+def test_beam_is_followed_past_the_ruler_and_the_bottom_glass(plain):
+    cl, truth = plain["centerline"], plain["truth"]
+    xy = cl.xy()
+    vis = truth["visible"]
+    assert len(vis) == 3  # entry to ruler, ruler to the bottom, the re-entering rising leg
+    # valid points on every visible piece, in beam order
+    leg = np.argmin(np.array([distance_to_polyline(xy, p)[0] for p in vis]), axis=0)
+    assert set(leg) == {0, 1, 2}
+    assert np.all(np.diff(leg) >= 0)
+    # no valid point under the ruler or the label
+    import cv2
+    for name in ("ruler", "label"):
+        poly = np.asarray(plain["occluders"][name], np.float32).reshape(-1, 1, 2)
+        assert max(cv2.pointPolygonTest(poly, (float(x), float(y)), False) for x, y in xy) < 0
+
+
+@pytest.fixture(scope="module")
+def guided(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("guided")
+    d = _scene_dir(tmp)
+    fit = _fit_json(tmp / "fit.json", TRUE)
+    return C.real_scene_case(tmp, d, guide=fit)
+
+
+def test_fit_guide_keeps_the_beam_and_says_why_the_rest_goes(guided):
+    _bars(guided)
+    cl = guided["centerline"]
+    assert cl.info["guide"] == "fit MAP"
+    off = [c for c in cl.candidates if c.reason.startswith("off the predicted beam (fit MAP)")]
+    assert off, "the segments beside the beam must be rejected by the guide"
+    truth = guided["truth"]["pieces"]
+    for c in off:  # each one really lies off the true beam
+        d = np.min([distance_to_polyline(c.points, p)[0] for p in truth], axis=0)
+        assert np.median(d) > 5.0
+
+
+def test_prior_guide(tmp_path):
+    r = C.real_scene_case(tmp_path, guide="prior")
+    _bars(r)
+    assert r["centerline"].info["guide"] == "prior"
+
+
+@pytest.mark.parametrize("guide", [None, "prior"])
+def test_whole_beam_at_twice_the_resolution(tmp_path, guide):
+    """The same scene rendered at 1600 x 1000 px: the jump through the bottom glass is ~100 px.
+    A fixed 2.5 max_gap_px (100 px) bound on that jump kept the falling leg only (completeness
+    0.42, like the issue's photos); the bound now comes from the tank (2 t tan theta_g at grazing
+    incidence, in px at the bottom), and the prior's predicted envelope links across it too,
+    leaving the faint direct reflection and the mirror images out."""
+    r = C.real_scene_case(tmp_path, guide=guide, scale=2)
+    assert r["true_length_px"] > 800
+    assert r["completeness"] >= 0.95
+    assert r["points_over_1px"] == 0
+    assert r["rms_px"] <= 0.1
+    xy = r["centerline"].xy()
+    rise = r["truth"]["visible"][-1]
+    assert np.sum(distance_to_polyline(xy, rise)[0] < 1.0) > 0.9 * len(rise)
+
+
+def test_keep_overrides_a_wrong_guide_and_drop_removes(tmp_path):
+    # a wrong fit (the sugar layer 6 mm higher) puts the predicted rising leg off the photo's beam
+    wrong = _fit_json(tmp_path / "wrong.json", {**TRUE, "h0": 0.036})
+    (tmp_path / "w").mkdir()
+    r = C.real_scene_case(tmp_path / "w", _scene_dir(tmp_path / "w"), guide=wrong)
+    assert r["completeness"] < 0.9
+    assert any(c.reason.startswith("off the predicted beam") for c in r["centerline"].candidates)
+    # the user says where the beam is: polygons 8 px either side of the true beam
+    truth = r["truth"]["pieces"]
+    import cv2
+    band = np.zeros((500, 800), np.uint8)
+    for pc in truth:
+        cv2.polylines(band, [np.round(pc).astype(np.int32).reshape(-1, 1, 2)], False, 1, 17)
+    contours, _ = cv2.findContours(band, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    keep = [c.reshape(-1, 2).astype(float).tolist() for c in contours if len(c) >= 3]
+    (tmp_path / "k").mkdir()
+    r2 = C.real_scene_case(tmp_path / "k", _scene_dir(tmp_path / "k", extract={"keep": keep}), guide=wrong)
+    _bars(r2)
+    assert r2["centerline"].info["guide"] == "fit MAP (overruled by extract.keep)"
+    # drop: a box around the rising leg removes it
+    rise = truth[-1]
+    x0, y0 = (float(v) for v in rise.min(axis=0) - 5)
+    x1, y1 = (float(v) for v in rise.max(axis=0) + 5)
+    (tmp_path / "dr").mkdir()
+    d3 = _scene_dir(tmp_path / "dr", extract={"drop": [[[x0, y0], [x1, y0], [x1, y1], [x0, y1]]]})
+    r3 = C.real_scene_case(tmp_path / "dr", d3)
+    xy = r3["centerline"].xy()
+    assert np.all(distance_to_polyline(xy, rise)[0] > 3.0)
+    assert any(c.reason == "dropped by extract.drop" for c in r3["centerline"].candidates)
+    assert r3["points_over_1px"] == 0
+
+
+def test_cli_guide_and_overlay(tmp_path, capsys):
+    d = _scene_dir(tmp_path)
+    fit = _fit_json(tmp_path / "fit.json", TRUE)
+    rc = cli.main(["extract", str(d / "photo.jpg"), "-c", str(d / "scene.yaml"), "-o", str(tmp_path / "c.csv"),
+                   "--overlay", str(tmp_path / "o.png"), "--guide", str(fit)])
+    assert rc == 0
+    side = json.loads((tmp_path / "c.json").read_text())
+    assert any(c["reason"].startswith("off the predicted beam") for c in side["rejected_candidates"])
+    assert (tmp_path / "o.png").stat().st_size > 1000
+    # a fit result that is not one: exit 2 with the file named
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    rc = cli.main(["extract", str(d / "photo.jpg"), "-c", str(d / "scene.yaml"), "-o", str(tmp_path / "c2.csv"),
+                   "--guide", str(bad)])
+    assert rc == 2
+    assert "bad.json" in capsys.readouterr().err
+    assert not (tmp_path / "c2.csv").exists()
+
+
+@pytest.mark.parametrize("value, msg", [
+    ([[[0, 0], [10, 0]]], "extract.keep[0]: a polygon needs at least 3 vertices"),
+    ([[[0, 0], [10, 0], [10, "a"]]], "extract.keep[0]"),
+    ({"x": 1}, "extract.keep: must be a list of polygons"),
+])
+def test_keep_validation(value, msg):
+    with pytest.raises(InputError, match=msg.replace("[", r"\[").replace("]", r"\]")):
+        C.extract_config({"keep": value})
+
+
+def test_keep_in_schema(tmp_path):
+    from pipeline import config
+    raw = yaml.safe_load((SCENE / "scene.yaml").read_text())
+    raw["extract"] = {"drop": [[[0, 0], [1, 0]]]}
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump(raw))
+    with pytest.raises(InputError, match="extract.drop"):
+        config.load(p)
