@@ -53,17 +53,9 @@ def _measure(loc: np.ndarray, sat_loc: np.ndarray, masks, poly: np.ndarray, brid
 
 def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=(), glow=None,
             ext=(0.0, 0.0)) -> Centerline:
-    from scipy.spatial import cKDTree
-    dtree = None
-    if distractors:
-        dpts = np.vstack(distractors)
-        dnrm = np.vstack([_normals(p, 3) if len(p) > 1 else np.array([[0.0, 1.0]]) for p in distractors])
-        # pieces of the beam itself that were not chained (debris at junctions) are not distractors
-        dist_to_beam, _ = cKDTree(poly).query(dpts)
-        keep = dist_to_beam > 2.0 * float(cfg["beam_sigma_px"]) + 1.5
-        if keep.any():
-            dpts, dnrm = dpts[keep], dnrm[keep]
-            dtree = cKDTree(dpts)
+    """Profile fits along the linked curve in two passes (the second re-centred, with the widths of
+    the first), the beam's ends, flags, standard errors and the gaps filled: the Centerline."""
+    dtree, dpts, dnrm = _distractor_tree(distractors, poly, cfg)
     step = float(cfg["step_px"])
     sig0 = float(cfg["beam_sigma_px"])
     half_len = 0.5 * float(cfg["window_length_px"])
@@ -84,48 +76,7 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
         # saturated half-width along the normal, for the flank window
         sat_half = _saturated_halfwidth(sat_loc, pts, nrm, 6.0 * sig0 + 10)
         half_w = hw_sig * sigma_est + sat_half
-        # the other branch: nearest point of the curve farther than a window along the arc
-        tree = cKDTree(pts)
-        s = np.arange(len(pts)) * step
-        has_o = np.zeros(len(pts), np.bool_)
-        o = np.zeros((len(pts), 2))
-        on = np.zeros((len(pts), 2))
-        sep = np.full(len(pts), np.inf)
-        sep_d = np.full(len(pts), np.inf)
-        rad = float(np.max(half_w)) + 3.0 * sig0
-        for k, lst in enumerate(tree.query_ball_point(pts, rad)):
-            if len(lst) == 0:
-                continue
-            jj = np.asarray(lst)
-            dd = np.hypot(pts[jj, 0] - pts[k, 0], pts[jj, 1] - pts[k, 1])
-            # another branch: the curve between the two points has folded back on itself
-            other = np.abs(s[jj] - s[k]) > 1.3 * dd + 2.0
-            if not other.any():
-                continue
-            bj = jj[other][np.argmin(dd[other])]
-            # the nearest point of the other branch (not its tangent line, which runs on past a bounce)
-            sep[k] = float(dd[other].min())
-            if sep[k] < half_w[k] + 3.0 * sig0:
-                has_o[k] = True
-                o[k] = pts[bj]
-                on[k] = nrm[bj]
-        if dtree is not None:
-            # a rejected ridge (ghost, stray line) inside the window: split the pixels between them
-            dd, jj = dtree.query(pts, distance_upper_bound=float(np.max(half_w)) + 3.0 * sig0)
-            for k in np.nonzero(np.isfinite(dd))[0]:
-                j = jj[k]
-                d_line = float(dd[k])
-                if d_line < half_w[k] + 3.0 * sig0 and d_line < sep[k]:
-                    has_o[k] = True
-                    o[k] = dpts[j]
-                    # the pixels are split at the distractor's tangent line through its nearest
-                    # point; for a smooth ridge the direction to that point is its normal, but
-                    # at a corner or an end of the ridge (a ghost's bounce tip) the tangent line
-                    # runs on past it and cuts off this beam's own pixels: there the line across
-                    # the direction to the nearest point is the boundary between the two
-                    u = (pts[k] - dpts[j]) / max(d_line, 1e-9)
-                    on[k] = dnrm[j] if abs(float(u @ dnrm[j])) >= math.cos(math.radians(30.0)) else u
-                    sep_d[k] = d_line
+        has_o, o, on, sep, sep_d = _neighbours(pts, nrm, half_w, step, sig0, dtree, dpts, dnrm)
         max_pix = int((2 * half_len + 3) * (2 * float(np.max(half_w)) + 3) * 2.2) + 16
         args = (loc64, usable_c, np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
                 np.ascontiguousarray(nrm[:, 0]), np.ascontiguousarray(nrm[:, 1]), has_o,
@@ -133,21 +84,8 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
                 np.ascontiguousarray(on[:, 0]), np.ascontiguousarray(on[:, 1]), half_len,
                 np.ascontiguousarray(half_w))
         params, stats, acf, acfn, vm, vr = fit_profiles(*args, np.ascontiguousarray(sigma_est), max_pix, 60)
-        fl = flags.copy()
-        fail = stats[:, 0] != 0
-        fl[fail] |= FLAG_FIT_FAILED
-        A, mu0, sg = params[:, 0], params[:, 1], params[:, 3]
-        good = ~fail
-        med_sig = float(np.median(sg[good])) if good.any() else sig0
-        bad = good & ((np.abs(mu0) > np.maximum(1.5, 0.75 * med_sig)) | (sg < 0.4 * med_sig) | (sg > 2.5 * med_sig)
-                      | (A < 5.0 * np.sqrt(np.maximum(stats[:, 1] / np.maximum(stats[:, 2] - 6, 1), 0))))
-        fl[bad] |= FLAG_OUTLIER
-        fl[has_o] |= FLAG_NEAR_BRANCH
-        fl[np.minimum(sep, sep_d) < 2.5 * med_sig] |= FLAG_OVERLAP
-        fl[sat_half > 0] |= FLAG_SATURATED
-        ix = np.clip(np.round(pts[:, 0]).astype(int), 0, W - 1)
-        iy = np.clip(np.round(pts[:, 1]).astype(int), 0, H - 1)
-        fl[excluded[iy, ix]] |= FLAG_MASKED
+        fl = _flag_fits(params, stats, flags, has_o, sep, sep_d, sat_half, excluded, pts, sig0)
+        mu0, sg = params[:, 1], params[:, 3]
         ok = (fl & FLAG_INVALID) == 0
         new = pts + mu0[:, None] * nrm
         # a failed or implausible fit is no position: keep the point where the ridge put it
@@ -162,11 +100,131 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
                 sigma_est = np.where(ok, np.clip(sg, 0.5 * sig0, 3 * sig0), float(np.median(sg[ok])))
                 sigma_est = np.clip(gaussian_filter1d(sigma_est, 5.0, mode="nearest"), 0.5, None)
     pts0, nrm, params, stats, acf, acfn, vm, vr, fl, args, max_pix, new, ok, sat_half = result
-    # -- the beam's ends: the open ends were extended past the detected ridge; measure where the
-    # beam ends and drop the points beyond it.  No slack: on the photo-like images the measured end
-    # lies 0.4-0.7 px beyond the true one (JPEG blurs the step in sRGB, which moves the linear
-    # half level outward), so the last point kept is within 0.7 px of the end.  An end that cannot
-    # be measured keeps only the detected ridge.
+    # the open ends were extended past the detected ridge: drop the points beyond the beam's end
+    beyond = _beyond_ends(loc64, usable_c, pts0, piece, ext, new, ok, params, sat_half, sig0)
+    fl[beyond] |= FLAG_OUTLIER
+    ok = ok & ~beyond
+    sigma_perp, floor, rho, vcoef = _standard_errors(args, params, stats, acf, acfn, vm, vr, ok, fl, glow, pts0, new, nrm,
+                                         piece, step, max_pix)
+    keep = ~beyond
+    new, sigma_perp, nrm, params, fl, piece = (a[keep] for a in (new, sigma_perp, nrm, params, fl, piece))
+    new, sigma_perp, nrm, params, fl, n_pred = _fill_gaps(
+        new, sigma_perp, nrm, params, fl, piece, step, max_gap=float(cfg["max_gap_px"]),
+        fit_len=max(30.0, 15.0 * sig0), corr_pts=max(1.0, 2.0 * half_len / step), sig_beam=sig0)
+    # never report a point outside the image (a centre fitted past the border of a cut-off beam)
+    inside = (new[:, 0] >= -0.5) & (new[:, 0] <= W - 0.5) & (new[:, 1] >= -0.5) & (new[:, 1] <= H - 0.5)
+    new, sigma_perp, nrm, params, fl = new[inside], sigma_perp[inside], nrm[inside], params[inside], fl[inside]
+    measured = ((fl & FLAG_INVALID) == 0) & ((fl & FLAG_PREDICTED) == 0)
+    x, y = new[:, 0], new[:, 1]
+    xy = np.column_stack([x, y])
+    sarc = _arc(xy)
+    cl = Centerline(s=sarc, x=x, y=y, x_undist=x.copy(), y_undist=y.copy(), sigma_perp=sigma_perp,
+                    sigma_x=sigma_perp * np.abs(nrm[:, 0]), sigma_y=sigma_perp * np.abs(nrm[:, 1]),
+                    sigma_x_undist=sigma_perp * np.abs(nrm[:, 0]), sigma_y_undist=sigma_perp * np.abs(nrm[:, 1]),
+                    nx=nrm[:, 0], ny=nrm[:, 1], width=params[:, 3], intensity=params[:, 0], flags=fl)
+    cl.info.update({"unmodelled_error_floor_px": float(floor), "n_predicted": int(n_pred), "noise_autocorrelation": rho.tolist(), "noise_variance_model": list(map(float, vcoef)),
+                    "n_points": int(len(x)), "n_valid": int(((fl & FLAG_INVALID) == 0).sum()),
+                    "median_width_px": float(np.median(params[measured, 3])) if measured.any() else float("nan")})
+    return cl
+
+
+def _distractor_tree(distractors, poly: np.ndarray, cfg: dict):
+    """KD-tree of the rejected ridges' points (with their normals) that lie off the beam; None
+    when there are none."""
+    from scipy.spatial import cKDTree
+    if not distractors:
+        return None, None, None
+    dpts = np.vstack(distractors)
+    dnrm = np.vstack([_normals(p, 3) if len(p) > 1 else np.array([[0.0, 1.0]]) for p in distractors])
+    # pieces of the beam itself that were not chained (debris at junctions) are not distractors
+    dist_to_beam, _ = cKDTree(poly).query(dpts)
+    keep = dist_to_beam > 2.0 * float(cfg["beam_sigma_px"]) + 1.5
+    if not keep.any():
+        return None, dpts, dnrm
+    dpts, dnrm = dpts[keep], dnrm[keep]
+    return cKDTree(dpts), dpts, dnrm
+
+
+def _neighbours(pts: np.ndarray, nrm: np.ndarray, half_w: np.ndarray, step: float, sig0: float, dtree, dpts, dnrm):
+    """Per point, the nearest other branch of the curve or rejected ridge within its window: whether
+    there is one, its point and the normal of the line the pixels are split at, and the distances
+    to the other branch (``sep``) and to a distractor (``sep_d``)."""
+    from scipy.spatial import cKDTree
+    # the other branch: nearest point of the curve farther than a window along the arc
+    tree = cKDTree(pts)
+    s = np.arange(len(pts)) * step
+    has_o = np.zeros(len(pts), np.bool_)
+    o = np.zeros((len(pts), 2))
+    on = np.zeros((len(pts), 2))
+    sep = np.full(len(pts), np.inf)
+    sep_d = np.full(len(pts), np.inf)
+    rad = float(np.max(half_w)) + 3.0 * sig0
+    for k, lst in enumerate(tree.query_ball_point(pts, rad)):
+        if len(lst) == 0:
+            continue
+        jj = np.asarray(lst)
+        dd = np.hypot(pts[jj, 0] - pts[k, 0], pts[jj, 1] - pts[k, 1])
+        # another branch: the curve between the two points has folded back on itself
+        other = np.abs(s[jj] - s[k]) > 1.3 * dd + 2.0
+        if not other.any():
+            continue
+        bj = jj[other][np.argmin(dd[other])]
+        # the nearest point of the other branch (not its tangent line, which runs on past a bounce)
+        sep[k] = float(dd[other].min())
+        if sep[k] < half_w[k] + 3.0 * sig0:
+            has_o[k] = True
+            o[k] = pts[bj]
+            on[k] = nrm[bj]
+    if dtree is not None:
+        # a rejected ridge (ghost, stray line) inside the window: split the pixels between them
+        dd, jj = dtree.query(pts, distance_upper_bound=float(np.max(half_w)) + 3.0 * sig0)
+        for k in np.nonzero(np.isfinite(dd))[0]:
+            j = jj[k]
+            d_line = float(dd[k])
+            if d_line < half_w[k] + 3.0 * sig0 and d_line < sep[k]:
+                has_o[k] = True
+                o[k] = dpts[j]
+                # the pixels are split at the distractor's tangent line through its nearest
+                # point; for a smooth ridge the direction to that point is its normal, but
+                # at a corner or an end of the ridge (a ghost's bounce tip) the tangent line
+                # runs on past it and cuts off this beam's own pixels: there the line across
+                # the direction to the nearest point is the boundary between the two
+                u = (pts[k] - dpts[j]) / max(d_line, 1e-9)
+                on[k] = dnrm[j] if abs(float(u @ dnrm[j])) >= math.cos(math.radians(30.0)) else u
+                sep_d[k] = d_line
+    return has_o, o, on, sep, sep_d
+
+
+def _flag_fits(params: np.ndarray, stats: np.ndarray, flags: np.ndarray, has_o: np.ndarray, sep: np.ndarray,
+               sep_d: np.ndarray, sat_half: np.ndarray, excluded: np.ndarray, pts: np.ndarray,
+               sig0: float) -> np.ndarray:
+    """The flags of one pass's fits: failed, implausible (centre, width or amplitude), near another
+    branch, overlapping it, saturated core, masked."""
+    H, W = excluded.shape
+    fl = flags.copy()
+    fail = stats[:, 0] != 0
+    fl[fail] |= FLAG_FIT_FAILED
+    A, mu0, sg = params[:, 0], params[:, 1], params[:, 3]
+    good = ~fail
+    med_sig = float(np.median(sg[good])) if good.any() else sig0
+    bad = good & ((np.abs(mu0) > np.maximum(1.5, 0.75 * med_sig)) | (sg < 0.4 * med_sig) | (sg > 2.5 * med_sig)
+                  | (A < 5.0 * np.sqrt(np.maximum(stats[:, 1] / np.maximum(stats[:, 2] - 6, 1), 0))))
+    fl[bad] |= FLAG_OUTLIER
+    fl[has_o] |= FLAG_NEAR_BRANCH
+    fl[np.minimum(sep, sep_d) < 2.5 * med_sig] |= FLAG_OVERLAP
+    fl[sat_half > 0] |= FLAG_SATURATED
+    ix = np.clip(np.round(pts[:, 0]).astype(int), 0, W - 1)
+    iy = np.clip(np.round(pts[:, 1]).astype(int), 0, H - 1)
+    fl[excluded[iy, ix]] |= FLAG_MASKED
+    return fl
+
+
+def _beyond_ends(loc64, usable_c, pts0, piece, ext, new, ok, params, sat_half, sig0) -> np.ndarray:
+    """The points past where the beam ends, on the stretches the open ends were extended by
+    (``ext``: px at the head and the tail).  No slack: on the photo-like images the measured end
+    lies 0.4-0.7 px beyond the true one (JPEG blurs the step in sRGB, which moves the linear half
+    level outward), so the last point kept is within 0.7 px of the end.  An end that cannot be
+    measured keeps only the detected ridge."""
     beyond = np.zeros(len(pts0), bool)
     s_p = np.concatenate([_arc(pts0[piece == k]) for k in np.unique(piece)])  # arc within each piece
     for at_end, length in ((False, ext[0]), (True, ext[1])):
@@ -188,8 +246,16 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
         p0, t, u_e = be
         ue = (new[order[e_ord]] - p0) @ t
         beyond[order[e_ord][ue > u_e]] = True
-    fl[beyond] |= FLAG_OUTLIER
-    ok = ok & ~beyond
+    return beyond
+
+
+def _standard_errors(args, params, stats, acf, acfn, vm, vr, ok, fl, glow, pts0, new, nrm, piece, step,
+                     max_pix) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Standard errors across the beam: the sandwich variance with the noise model measured from the
+    pooled residuals, the error floor from the curve's scatter, the subtracted glow's error; points
+    whose error is not finite or ten times their neighbours' are flagged in ``fl`` (in place).
+    Returns ``sigma_perp``, the floor and the noise model (autocorrelation, variance coefficients)."""
+    H, W = args[0].shape
     # -- noise model from the pooled residuals of the valid fits ---------------------------------
     rho, vcoef, local = _noise_model(acf, acfn, vm, vr, ok)
     glow_pt = np.zeros(len(pts0), bool)
@@ -219,23 +285,4 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
             __import__("warnings").simplefilter("ignore", RuntimeWarning)  # all-NaN windows: no reference
             loc_med = np.nanmedian(np.lib.stride_tricks.sliding_window_view(ref, 51), axis=1)
         fl[okv & (sigma_perp > 10.0 * np.nan_to_num(loc_med, nan=np.inf))] |= FLAG_OUTLIER
-    keep = ~beyond
-    new, sigma_perp, nrm, params, fl, piece = (a[keep] for a in (new, sigma_perp, nrm, params, fl, piece))
-    new, sigma_perp, nrm, params, fl, n_pred = _fill_gaps(
-        new, sigma_perp, nrm, params, fl, piece, step, max_gap=float(cfg["max_gap_px"]),
-        fit_len=max(30.0, 15.0 * sig0), corr_pts=max(1.0, 2.0 * half_len / step), sig_beam=sig0)
-    # never report a point outside the image (a centre fitted past the border of a cut-off beam)
-    inside = (new[:, 0] >= -0.5) & (new[:, 0] <= W - 0.5) & (new[:, 1] >= -0.5) & (new[:, 1] <= H - 0.5)
-    new, sigma_perp, nrm, params, fl = new[inside], sigma_perp[inside], nrm[inside], params[inside], fl[inside]
-    measured = ((fl & FLAG_INVALID) == 0) & ((fl & FLAG_PREDICTED) == 0)
-    x, y = new[:, 0], new[:, 1]
-    xy = np.column_stack([x, y])
-    sarc = _arc(xy)
-    cl = Centerline(s=sarc, x=x, y=y, x_undist=x.copy(), y_undist=y.copy(), sigma_perp=sigma_perp,
-                    sigma_x=sigma_perp * np.abs(nrm[:, 0]), sigma_y=sigma_perp * np.abs(nrm[:, 1]),
-                    sigma_x_undist=sigma_perp * np.abs(nrm[:, 0]), sigma_y_undist=sigma_perp * np.abs(nrm[:, 1]),
-                    nx=nrm[:, 0], ny=nrm[:, 1], width=params[:, 3], intensity=params[:, 0], flags=fl)
-    cl.info.update({"unmodelled_error_floor_px": float(floor), "n_predicted": int(n_pred), "noise_autocorrelation": rho.tolist(), "noise_variance_model": list(map(float, vcoef)),
-                    "n_points": int(len(x)), "n_valid": int(((fl & FLAG_INVALID) == 0).sum()),
-                    "median_width_px": float(np.median(params[measured, 3])) if measured.any() else float("nan")})
-    return cl
+    return sigma_perp, floor, rho, vcoef
