@@ -13,8 +13,10 @@ import yaml
 from pipeline.errors import InputError
 from pipeline.infer.fit import (
     GLOBAL_ALGS,
+    NOISE_AVERAGE,
     NOISE_ROUNDS,
     NOISE_RTOL,
+    _noise_step,
     build_problem,
     fit_map,
     fit_with_correlation,
@@ -23,7 +25,7 @@ from pipeline.infer.fit import (
 )
 from pipeline.infer.likelihood import CenterlineData, Likelihood, LogPosterior
 from pipeline.infer.priors import Parameter, ParameterSet
-from pipeline.infer.toy_curves import ToyBounce, simulate_observation
+from pipeline.infer.toy_curves import ToyBounce, ToyDiffusion, simulate_observation
 
 ROOT = Path(__file__).resolve().parent.parent
 TRUTH = {"ell": math.sqrt(2 * 4.6e-10 * 86400.0), "h": 0.030, "z0": 0.033, "theta0": 0.002, "s_extra_px": 0.1}
@@ -272,3 +274,91 @@ def test_schema_enums_are_the_choices_the_code_accepts():
     assert tuple(fs["likelihood"]["properties"]["noise"]["enum"]) == likelihood.NOISE
     assert tuple(fs["likelihood"]["properties"]["correlation"]["enum"]) == likelihood.CORRELATION
     assert tuple(par["prior"]["enum"]) == priors.PRIORS and tuple(par["scale"]["enum"]) == priors.SCALES
+
+
+@pytest.mark.parametrize("slope", [-1.5, -0.8, 0.85])
+def test_noise_step_reaches_the_fixed_point_where_plain_iteration_does_not(slope):
+    # a linear re-estimate map g(x) = x* + slope (x - x*): plain iteration x <- g(x) diverges in an
+    # oscillation (slope -1.5), oscillates slowly (-0.8) or creeps (0.85); from a factor e away
+    # none of them settles (re-estimate within NOISE_RTOL) in NOISE_ROUNDS rounds, the
+    # damped/extrapolated steps do, at the fixed point
+    star = np.array([math.log(20.0), math.log(1.5)])
+
+    def g(x):
+        return star + slope * (x - star)
+
+    x = star + 1.0
+    for _ in range(NOISE_ROUNDS):
+        x = g(x)
+    assert np.max(np.abs(g(x) - x)) > NOISE_RTOL
+    x, d_prev, damping = star + 1.0, None, np.ones(2)
+    for _ in range(NOISE_ROUNDS):
+        d = g(x) - x
+        if np.max(np.abs(d)) < NOISE_RTOL:
+            break
+        x = x + _noise_step(d, d_prev, damping)
+        d_prev = d
+    assert np.max(np.abs(g(x) - x)) < NOISE_RTOL, (slope, x, star)
+    assert np.max(np.abs(x - star)) < NOISE_RTOL / abs(1 - slope)
+
+
+def misfit_photo(corr_length_px: float = 5.0, amp_px: float = 1.0, wave_px: float = 200.0, seed: int = 1):
+    """A single toy photo with sigma0 free whose curve the model cannot follow: a wave of
+    ``amp_px`` along the beam on top of AR(1) noise (what an inexact camera leaves)."""
+    m = ToyDiffusion()
+    truth = {"D": 5.2e-10, "sigma0": 0.003, "h": 0.030, "z0": 0.033, "theta0": 0.002, "s_extra_px": 0.1}
+    obs = simulate_observation(m.toy, {**truth, "ell": m.ell(truth)}, np.random.default_rng(seed),
+                               corr_length_px=corr_length_px)
+    tang = np.gradient(obs.truth_points, axis=0)
+    tang /= np.linalg.norm(tang, axis=1)[:, None]
+    normal = np.column_stack((-tang[:, 1], tang[:, 0]))
+    pts = obs.points + (amp_px * np.sin(2 * np.pi * obs.s / wave_px))[:, None] * normal
+    s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(pts, axis=0).T))]
+    return m, CenterlineData(pts, obs.sigma, s, name="misfit")
+
+
+def test_oscillating_noise_settings_still_give_estimates(tmp_path):
+    # With the 'thin' likelihood the fit is a step function of the correlation length (the
+    # thinning step), and on this photo the plain alternation of fit and estimate cycled between
+    # (31 px, 2.04) and (37 px, 2.17) for all 10 rounds: rrte fit used to report estimates: null
+    m, data = misfit_photo()
+    params = m.default_parameters()
+    like = Likelihood([data], m, correlation="thin", corr_length_px=None, sigma_scale=None)
+    res = fit_with_correlation(like, params, n_starts=2, maxeval=1500, seed=0)
+    assert res.converged and res.estimates is not None, res.reason
+    hist = res.extra["noise_history"]
+    d = np.array([[math.log(h["estimate"]["corr_length_px"][0] / h["used"]["corr_length_px"][0])] for h in hist])
+    assert np.any(d[1:] * d[:-1] < 0)  # the re-estimate overshot: an oscillation
+    if res.extra.get("warnings"):
+        # it did not settle: the settings are the geometric mean of the last rounds, said in a warning
+        assert res.extra["noise_rounds"] == NOISE_ROUNDS and "did not settle" in res.reason
+        tail = hist[-NOISE_AVERAGE:]
+        for name in ("corr_length_px", "sigma_scale"):
+            vals = [h[k][name][0] for h in tail for k in ("used", "estimate")]
+            assert like.settings()[name][0] == pytest.approx(math.exp(np.mean(np.log(vals))), rel=1e-12)
+    else:
+        assert res.extra["noise_rounds"] < NOISE_ROUNDS
+    out = tmp_path / "fit.json"
+    res.write_json(out)
+    saved = json.loads(out.read_text())
+    assert saved["estimates"] is not None and saved["extra"].get("warnings") == res.extra.get("warnings")
+
+
+def test_noise_rounds_that_never_settle_end_with_averaged_settings(monkeypatch):
+    # the rule that ends every run: with too few rounds to settle, a last fit at the averaged
+    # settings, a warning, and estimates
+    import pipeline.infer.fit as fitmod
+
+    monkeypatch.setattr(fitmod, "NOISE_ROUNDS", 2)
+    m, data = misfit_photo(amp_px=2.0, wave_px=400.0, seed=0)
+    params = m.default_parameters()
+    like = Likelihood([data], m, correlation="ar1", corr_length_px=None, sigma_scale=None)
+    res = fitmod.fit_with_correlation(like, params, n_starts=1, maxeval=1500, seed=0)
+    assert res.converged and res.estimates is not None, res.reason
+    assert res.extra["noise_rounds"] == 2 and len(res.extra["warnings"]) == 1
+    assert "did not settle in 2 rounds" in res.extra["warnings"][0] and "warning:" in res.reason
+    hist = res.extra["noise_history"]
+    for name in ("corr_length_px", "sigma_scale"):
+        vals = [h[k][name][0] for h in hist for k in ("used", "estimate")]
+        assert like.sigma_scale is not None and like.settings()[name][0] == pytest.approx(
+            math.exp(np.mean(np.log(vals))), rel=1e-12)

@@ -88,6 +88,10 @@ class FitResult:
         write_json(path, self.to_dict())
 
 
+def _fmt_list(values: Sequence[float]) -> str:
+    return "[" + ", ".join(f"{v:.3g}" for v in values) + "]"
+
+
 def _json_safe(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): _json_safe(v) for k, v in obj.items()}
@@ -443,6 +447,30 @@ def fit_map(logpost: Callable[[np.ndarray], float], params: ParameterSet, *, glo
 #: Rounds of noise estimation and fit, and the change (in log) of every setting at which they stop.
 NOISE_ROUNDS = 10
 NOISE_RTOL = 0.02
+#: Rounds whose settings (used and re-estimated) are averaged when the rounds did not settle.
+NOISE_AVERAGE = 4
+#: Largest factor by which a creeping setting's step is extrapolated (Aitken's delta^2 rule).
+_NOISE_MAX_EXTRAPOLATION = 5.0
+
+
+def _noise_step(d: np.ndarray, d_prev: np.ndarray | None, damping: np.ndarray) -> np.ndarray:
+    """The next change of the log noise settings, given the last two re-estimate-minus-used changes.
+
+    The re-estimate ``g(x)`` of a setting ``x`` is a map whose fixed point is wanted. Where ``d``
+    flips sign from the previous round the map overshoots (it oscillates: with the 'thin'
+    likelihood ``g`` is even a step function, and it cycles between two or three values), so that
+    setting's step is halved from then on (``damping``, updated in place); where it keeps its
+    sign and shrinks by a ratio ``q < 1`` the iteration creeps towards the fixed point
+    geometrically (curve and noise trade off), and the step is extrapolated to the limit of that
+    geometric series, ``d / (1 - q)`` (Aitken), at most :data:`_NOISE_MAX_EXTRAPOLATION` ``d``.
+    """
+    if d_prev is None:
+        return damping * d
+    damping[d * d_prev < 0] *= 0.5
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(d * d_prev > 0, d / d_prev, 0.0)
+    gain = np.where((q > 0) & (q < 1), np.minimum(1.0 / (1.0 - q), _NOISE_MAX_EXTRAPOLATION), 1.0)
+    return damping * gain * d
 
 
 def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any) -> FitResult:
@@ -454,9 +482,13 @@ def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any
     missing settings are estimated from its residuals by maximum likelihood
     (:meth:`~pipeline.infer.likelihood.Likelihood.estimate_noise`), and a second fit, started from the
     first, uses them; estimation and fit alternate until no setting changes by more than
-    :data:`NOISE_RTOL` (at most :data:`NOISE_ROUNDS` fits; a fit whose settings did not settle is
-    reported as not converged). The estimates are stored in the likelihood and reported in
-    ``extra`` (``noise_rounds``: the fits after the first).
+    :data:`NOISE_RTOL` in log. The rounds always end: a setting that oscillates is damped, one that
+    creeps is extrapolated (:func:`_noise_step`), and after :data:`NOISE_ROUNDS` fits without
+    settling a last fit uses the geometric mean of the settings of the last :data:`NOISE_AVERAGE`
+    rounds (used and re-estimated), with a warning in ``extra['warnings']`` and in the reason; the
+    fit's convergence is then that last fit's. The estimates are stored in the likelihood and
+    reported in ``extra`` (``noise_rounds``: the fits after the first; ``noise_history``: the
+    settings each used and their re-estimate at its optimum).
     """
     need = likelihood.noise_to_estimate(params.names)
     if need:
@@ -482,33 +514,68 @@ def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any
         # is a stationary point of their joint likelihood): the first fit's residuals still hold
         # the slow trends a correlated fit removes, and on a clean render they overstate the
         # correlation length by a factor 40.
+        n_data = len(likelihood.datasets)
+
+        def pack(values: Mapping[str, Sequence[float]]) -> np.ndarray:
+            return np.log(np.maximum(np.concatenate([np.asarray(values[n], float) for n in need]), 1e-300))
+
+        def unpack(x: np.ndarray) -> None:
+            for j, name in enumerate(need):
+                setattr(likelihood, name, [float(v) for v in np.exp(x[j * n_data:(j + 1) * n_data])])
+
         rounds, change = 0, math.inf
         evaluations, seconds = first.evaluations["total"], first.time_s
         x0 = np.asarray(first.theta)
+        used = pack({name: getattr(likelihood, name) for name in need})
+        damping = np.ones_like(used)
+        d_prev = None
+        history: list[dict[str, Any]] = []
+        warnings: list[str] = []
         while True:
             res = fit_map(LogPosterior(params, likelihood), params, **dict(kw, x0=x0, global_maxeval=0, n_starts=1))
             rounds += 1
             evaluations += res.evaluations["total"]
             seconds += res.time_s
-            if not (res.converged and math.isfinite(res.objective)) or rounds >= NOISE_ROUNDS:
+            if not (res.converged and math.isfinite(res.objective)):
                 break
-            used = {name: getattr(likelihood, name) for name in need}
             for name in need:
                 setattr(likelihood, name, None)
             new = likelihood.estimate_noise(res.last_point)
-            change = max(abs(math.log(max(b, 1e-300) / max(a, 1e-300)))
-                         for name in need for a, b in zip(used[name], new[name]))
+            est = pack(new)
+            history.append({"used": {n: list(np.exp(used[j * n_data:(j + 1) * n_data])) for j, n in enumerate(need)},
+                            "estimate": {n: list(new[n]) for n in need}})
+            d = est - used
+            change = float(np.max(np.abs(d)))
             if change < NOISE_RTOL:
-                for name in need:  # the ones this fit used, within NOISE_RTOL
-                    setattr(likelihood, name, used[name])
+                unpack(used)  # the ones this fit used, within NOISE_RTOL
                 break
+            if rounds >= NOISE_ROUNDS:
+                # did not settle: average the last rounds' settings, used and re-estimated, which
+                # straddle an oscillation's cycle, and fit once more with them
+                tail = history[-NOISE_AVERAGE:]
+                logs = [pack(h[k]) for h in tail for k in ("used", "estimate")]
+                used = np.mean(logs, axis=0)
+                unpack(used)
+                kind = "oscillating" if np.any(damping < 1) else "creeping"
+                avg = {n: getattr(likelihood, n) for n in need}
+                warnings.append(f"the noise settings ({', '.join(need)}) did not settle in {NOISE_ROUNDS} rounds of "
+                                f"estimation and fit ({kind}, last change {100 * change:.0f} %); the fit uses their "
+                                f"geometric mean over the last {len(tail)} rounds, "
+                                + ", ".join(f"{n} {_fmt_list(v)}" for n, v in avg.items()))
+                x0 = np.asarray(res.theta)
+                res = fit_map(LogPosterior(params, likelihood), params, **dict(kw, x0=x0, global_maxeval=0, n_starts=1))
+                evaluations += res.evaluations["total"]
+                seconds += res.time_s
+                break
+            used = used + _noise_step(d, d_prev, damping)
+            d_prev = d
+            unpack(used)
             x0 = np.asarray(res.theta)
         res.extra["noise_rounds"] = rounds
-        if res.converged and change >= NOISE_RTOL:
-            res.converged = False
-            res.estimates = None
-            res.reason = (f"the noise settings ({', '.join(need)}) did not settle in {NOISE_ROUNDS} rounds of "
-                          f"estimation and fit (last change {100 * change:.0f} %)")
+        res.extra["noise_history"] = history
+        if warnings:
+            res.extra["warnings"] = res.extra.get("warnings", []) + warnings
+            res.reason += "; warning: " + "; ".join(warnings)
         res.evaluations["total"] = evaluations
         res.time_s = seconds
         res.extra["first_stage"] = {"correlation": "none", "objective": first.objective,

@@ -316,3 +316,34 @@ def simulate_observation(model: ToyBounce, theta: Mapping[str, float], rng: np.r
     return SyntheticObservation(points=obs, s=s_obs, sigma=sigma, truth_points=pts, outlier=outlier,
                                 meta={"theta": dict(theta), "spacing_px": spacing_px,
                                       "corr_length_px": corr_length_px, "rho": rho})
+
+
+@dataclass
+class ToyDiffusion:
+    """:class:`ToyBounce` parametrised as the physical model is: ``D`` (m^2/s) and ``sigma0`` (m)
+    instead of ``ell``, with ``ell^2 = 2 (D t + sigma0^2 / 2)`` at photo ``i``'s time ``times[i]``
+    (the variance of a step smoothed by sigma0, then diffused for t), so that one photo constrains
+    only ``D t + sigma0^2 / 2``, as in :mod:`pipeline.infer.identified`."""
+
+    times: tuple = (86400.0,)
+    toy: ToyBounce = field(default_factory=ToyBounce)
+
+    def ell(self, theta: Mapping[str, float], dataset_index: int = 0) -> float:
+        """The toy's ``ell`` of photo ``dataset_index``."""
+        return math.sqrt(2.0 * float(theta["D"]) * self.times[dataset_index] + float(theta["sigma0"]) ** 2)
+
+    def __call__(self, theta: Mapping[str, float], dataset_index: int = 0) -> np.ndarray:
+        """Predicted centerline of photo ``dataset_index`` in pixels."""
+        return self.toy({**theta, "ell": self.ell(theta, dataset_index)}, dataset_index)
+
+    @staticmethod
+    def default_parameters(fixed: Mapping[str, float] | None = None) -> ParameterSet:
+        """:meth:`ToyBounce.default_parameters` with ``D`` (loguniform 1.5e-10-2e-9 m^2/s) and ``sigma0``
+        (uniform 0.2-8 mm, the priors of the committed photo series) in place of ``ell``."""
+        base = ToyBounce.default_parameters(fixed)
+        specs = [Parameter("D", "m^2/s", 1.5e-10, 2e-9, "loguniform", scale="log"),
+                 Parameter("sigma0", "m", 2e-4, 8e-3, "uniform")]
+        for p in specs:
+            if fixed and p.name in fixed:
+                p.fixed = float(fixed[p.name])
+        return ParameterSet(specs + [p for p in base.parameters if p.name != "ell"])
