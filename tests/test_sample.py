@@ -112,3 +112,90 @@ def test_simulation_based_calibration_small():
         assert lo <= r["coverage_" + lvl] <= hi, r
         assert lo <= r["coverage_" + lvl + "_pooled"] <= hi, r
     assert r["fits_not_converged"] <= 1
+
+
+# ----------------------------------------------------------------------------- sampling along D t + sigma0^2/2
+def ks_limit(n_eff: float, alpha: float = 1e-3) -> float:
+    """KS statistic a correct sampler exceeds with probability alpha, for n_eff independent draws."""
+    return float(stats.kstwo.isf(alpha, max(int(n_eff), 1)))
+
+
+def test_identified_coordinates_keep_the_prior_of_d_and_sigma0():
+    # the prior alone, sampled in (ln(D t + sigma0^2/2), sigma0, h): with the Jacobian of the
+    # change of coordinates the draws are the prior of D and sigma0 (without it, D's marginal
+    # would be weighted by tau / (t D), off by far more than the KS limit)
+    from pipeline.infer.identified import IdentifiedParameterSet
+
+    base = ParameterSet([Parameter("D", "m^2/s", 1.5e-10, 2e-9, "loguniform", scale="log"),
+                         Parameter("sigma0", "m", 2e-4, 8e-3, "uniform"),
+                         Parameter("h", "m", 0.025, 0.035, "normal", mu=0.03, sigma=0.002)])
+    ps = IdentifiedParameterSet(base, 86400.0)
+    z = ps.from_dict({"D": 5e-10, "sigma0": 3e-3, "h": 0.03})
+    assert ps.to_dict(z) == pytest.approx({"D": 5e-10, "sigma0": 3e-3, "h": 0.03}, rel=1e-12)
+    post = sample_posterior(ps.log_prior, ps, z, progress=False, seed=5, max_steps=20000, tau_rtol=0.05)
+    s = post.summary
+    assert s["converged"], s["reason"]
+    D, sigma0, h = post.samples.T
+    cdf = {"D": lambda x: np.log(x / 1.5e-10) / np.log(2e-9 / 1.5e-10),
+           "sigma0": lambda x: (x - 2e-4) / (8e-3 - 2e-4),
+           "h": lambda x: stats.truncnorm.cdf(x, -2.5, 2.5, loc=0.03, scale=0.002)}
+    for name, x in (("D", D), ("sigma0", sigma0), ("h", h)):
+        ks = stats.kstest(x, cdf[name]).statistic
+        assert ks < ks_limit(s["parameters"][name]["ess"]), (name, ks, s["parameters"][name]["ess"])
+    # the same test catches a prior without the Jacobian: reweight the draws by 1 / |J|
+    w = 1.0 / np.exp([ps.log_jacobian(ps.from_dict({"D": a, "sigma0": b, "h": c})) for a, b, c in post.samples])
+    idx = np.random.default_rng(0).choice(len(D), size=len(D), p=w / w.sum())
+    assert stats.kstest(D[idx], cdf["D"]).statistic > ks_limit(s["parameters"]["D"]["ess"])
+
+
+def test_single_photo_with_sigma0_free_mixes_along_the_ridge():
+    # one toy photo sees D and sigma0 only through tau = D t + sigma0^2/2: in the identified
+    # coordinates the chain reaches 50 tau well inside the cap, tau comes out narrow around the
+    # truth, and sigma0 follows its exact conditional given tau, the prior along the ridge:
+    # p(sigma0 | tau) ~ p_D(D) |dD/dtau| p(sigma0) ~ 1 / (tau - sigma0^2 / 2) for a loguniform D
+    from pipeline.infer.fit import fit_map
+    from pipeline.infer.identified import identified_summary, sampler_parameters
+    from pipeline.infer.likelihood import CenterlineData, Likelihood, LogPosterior
+    from pipeline.infer.toy_curves import ToyDiffusion, simulate_observation
+
+    t = 86400.0
+    m = ToyDiffusion(times=(t,))
+    base = m.default_parameters({"s_extra_px": 0.1, "theta0": 0.002})
+    truth = {"D": 5.2e-10, "sigma0": 0.003, "h": 0.030, "z0": 0.033, "theta0": 0.002, "s_extra_px": 0.1}
+    obs = simulate_observation(m.toy, {**truth, "ell": m.ell(truth)}, np.random.default_rng(2), spacing_px=12.0,
+                               corr_length_px=18.0)
+    like = Likelihood([CenterlineData(obs.points, obs.sigma, obs.s)], m, correlation="ar1", corr_length_px=18.0)
+    fit = fit_map(LogPosterior(base, like), base, n_starts=2, seed=0)
+    ps = sampler_parameters(base, [t])
+    assert ps.coordinates[0].startswith("ln(D t_ref")
+    cov = ps.cov_from_base(np.asarray(fit.theta), np.asarray(fit.laplace_cov)) if fit.laplace_cov else None
+    post = sample_posterior(LogPosterior(ps, like), ps, ps.from_base(np.asarray(fit.theta)), nwalkers=16,
+                            progress=False, seed=1, max_steps=6000, tau_rtol=0.05,
+                            start_sd=None if cov is None else np.sqrt(np.diag(cov)))
+    s = post.summary
+    assert s["converged"] and s["n_steps"] - s["burn_in"] > 50 * s["tau_max"], s["reason"]
+    vals = dict(zip(post.names, post.samples.T))
+    ident = identified_summary(vals, [t])
+    tau_true = truth["D"] * t + truth["sigma0"] ** 2 / 2
+    assert ident["name"] == "D t + sigma0^2/2" and ident["unit"] == "m^2"
+    assert ident["q95"][0] < tau_true < ident["q95"][1]
+    assert (ident["q95"][1] - ident["q95"][0]) / tau_true < 0.1  # a narrow combination ...
+    sig = vals["sigma0"]
+    assert np.ptp(sig) > 0.8 * (8e-3 - 2e-4)  # ... and sigma0 across its whole prior
+    # the fit states the same combination: MAP and Laplace interval of ln tau (given sigma0) agree
+    # with the posterior's to within the Monte Carlo and Laplace errors (a nearly Gaussian ln tau)
+    from pipeline.infer.fit import identified_laplace_sd
+    from pipeline.infer.identified import identified_from_fit
+
+    fid = identified_from_fit(np.asarray(fit.theta), base, [t], identified_laplace_sd(fit, base, like, [t]))
+    width = ident["q68"][1] - ident["q68"][0]
+    assert abs(fid["median"] - ident["median"]) < 0.5 * width
+    assert 0.7 < (fid["q68"][1] - fid["q68"][0]) / width < 1.4, (fid, ident)
+
+    tau = ident["median"]
+    grid = np.linspace(2e-4, 8e-3, 2001)
+    dens = 1.0 / (tau - grid**2 / 2)
+    dens[(tau - grid**2 / 2) / t < 1.5e-10] = 0.0  # D inside its prior bounds
+    cdf = np.r_[0.0, np.cumsum(0.5 * (dens[1:] + dens[:-1]) * np.diff(grid))]
+    ks = stats.kstest(sig, lambda x: np.interp(x, grid, cdf / cdf[-1])).statistic
+    assert ks < ks_limit(s["parameters"]["sigma0"]["ess"]), (ks, s["parameters"]["sigma0"]["ess"])

@@ -27,6 +27,7 @@ import numpy as np
 from .. import config
 from ..atomic import atomic_path, check_writable
 from ..errors import InputError, NotBuiltError
+from .identified import IdentifiedParameterSet, identified_from_fit, mixing_length_sq, photo_times
 from .likelihood import CenterlineData, Likelihood, LogPosterior
 from .priors import ParameterSet
 
@@ -78,6 +79,8 @@ class FitResult:
     laplace_cov: list[list[float]] | None = None
     laplace_sd: dict[str, float] | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    #: D t + sigma0^2/2 of the earliest photo with its Laplace intervals (pipeline.infer.identified)
+    identified: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (non-finite numbers become null)."""
@@ -596,6 +599,48 @@ def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any
     return res
 
 
+def identified_laplace_sd(res: FitResult, params: ParameterSet, likelihood: Likelihood,
+                          times: Sequence[float]) -> float | None:
+    """Laplace sd of ``ln(D t0 + sigma0^2/2)`` (``t0`` the earliest photo time) at the fit's MAP.
+
+    With D and sigma0 both free the Hessian of the MAP's ``(ln D, sigma0)`` is nearly singular
+    along the ridge one photo leaves (there the fit has no Laplace covariance at all), so the
+    curvature is taken in the sampler's coordinates (:class:`~pipeline.infer.identified.IdentifiedParameterSet`)
+    and the variance of ``ln tau`` is the one given sigma0, which one photo leaves to its prior and
+    ``ln tau`` hardly depends on (the posterior samples' interval is the full answer). With sigma0
+    fixed, the delta method on the Laplace covariance. None where neither is available.
+    """
+    if "D" not in params.names or not res.estimates:
+        return None
+    theta = np.asarray(res.theta, float)
+    vals = params.to_dict(theta)
+    t0 = min(float(t) for t in times)
+    if "sigma0" not in params.names:
+        if res.laplace_cov is None:
+            return None
+        g = np.zeros(params.ndim)  # d ln tau / d theta
+        pD = params["D"]
+        g[params.names.index("D")] = t0 * (vals["D"] if pD.scale == "log" else 1.0) / mixing_length_sq(
+            vals["D"], vals["sigma0"], t0)
+        return float(math.sqrt(max(g @ np.asarray(res.laplace_cov) @ g, 0.0)))
+    coords = IdentifiedParameterSet(params, t0)
+    obj = _Objective(LogPosterior(coords, likelihood), coords)
+    H = _hessian(obj, coords.to_unit(coords.from_base(theta)), np.full(coords.ndim, 1e-3))
+    if H is None:
+        return None
+    keep = [i for i in range(coords.ndim) if i != coords.iS]
+    Hk = H[np.ix_(keep, keep)]
+    try:
+        w, V = np.linalg.eigh(Hk)
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(w > 0):
+        return None
+    cov = (V / w) @ V.T
+    iu = keep.index(coords.iD)
+    return float(math.sqrt(cov[iu, iu]) * (coords.upper[coords.iD] - coords.lower[coords.iD]))
+
+
 # ----------------------------------------------------------------------------- inputs
 def read_centerline_csv(path: str | Path, coordinates: str = "seen") -> CenterlineData:
     """Read a centerline CSV (columns :data:`CSV_COLUMNS`, extra columns ignored, ``#`` comments allowed).
@@ -855,6 +900,9 @@ def command(args: argparse.Namespace) -> int:
     check_writable(args.output)
     cfg, fs, params, like = build_problem(args.centerlines, args.config)
     res = fit_with_correlation(like, params, **optimizer_kwargs(fs, args))
+    times = photo_times(cfg)
+    res.identified = identified_from_fit(np.asarray(res.theta), params, times,
+                                         identified_laplace_sd(res, params, like, times))
     res.extra["inputs"] = [str(p) for p in args.centerlines]
     res.extra["config"] = str(args.config)
     res.write_json(args.output)

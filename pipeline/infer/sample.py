@@ -90,6 +90,15 @@ class Posterior:
         write_json(path, self.summary)
 
 
+def sample_values(samples: np.ndarray, params: ParameterSet) -> dict[str, np.ndarray]:
+    """Physical samples ``(n, ndim)`` of the free parameters by name, fixed parameters included."""
+    out = {p.name: samples[:, i] for i, p in enumerate(params.free)}
+    for p in params.parameters:
+        if p.fixed is not None:
+            out[p.name] = np.full(len(samples), p.fixed)
+    return out
+
+
 def _interval_summary(x: np.ndarray) -> dict[str, Any]:
     q = np.percentile(x, QUANTILES)
     return {"median": q[2], "ci68": [q[1], q[3]], "ci95": [q[0], q[4]], "mean": float(np.mean(x)), "sd": float(np.std(x))}
@@ -274,10 +283,7 @@ def _summarise(sampler: emcee.EnsembleSampler, params: ParameterSet, converged: 
         d = _interval_summary(phys[:, i])
         d.update(tau=float(tau[i]), ess=float(ess[i]), unit=p.unit)
         per[p.name] = d
-    values = {p.name: phys[:, i] for i, p in enumerate(params.free)}
-    for p in params.parameters:
-        if p.fixed is not None:
-            values[p.name] = np.full(len(phys), p.fixed)
+    values = sample_values(phys, params)
     der = {}
     if derived is not None:
         for k, v in dict(derived(values)).items():
@@ -334,6 +340,7 @@ def _available_cores() -> int:
 def command(args: argparse.Namespace) -> int:
     """``rrte sample``: emcee posterior; 0 if converged, 1 if the cap was hit (summary says so)."""
     from .fit import build_problem, fit_with_correlation, optimizer_kwargs
+    from .identified import identified_summary, photo_times, sampler_parameters
     from .likelihood import LogPosterior
 
     out = Path(args.output)
@@ -359,23 +366,32 @@ def command(args: argparse.Namespace) -> int:
         if fitted.get("sigma_scale") is not None and like.sigma_scale is None:
             like.sigma_scale = fitted["sigma_scale"]
         start = params.from_dict(fit["estimates"])
-        sd = fit.get("laplace_sd")
+        sd, cov = fit.get("laplace_sd"), fit.get("laplace_cov")
     else:
         res = fit_with_correlation(like, params, **optimizer_kwargs(fs))
         if not res.converged:
             raise InputError(f"{args.config}: the MAP fit did not converge ({res.reason}); cannot start the sampler.")
-        start, sd = np.asarray(res.theta), res.laplace_sd
+        start, sd, cov = np.asarray(res.theta), res.laplace_sd, res.laplace_cov
     if like.noise_to_estimate(params.names):
         like.estimate_noise(params.to_dict(start))
     start_sd = None if not sd else np.array([sd[n] for n in params.names])
+    # the sampler's coordinates: along D t + sigma0^2/2 when D and sigma0 are both free
+    times = photo_times(cfg)
+    coords = sampler_parameters(params, times)
+    if coords is not params:
+        start_sd = None if cov is None else np.sqrt(np.diag(coords.cov_from_base(start, cov)))
+        start = coords.from_base(start)
     workers = args.workers or sm.get("workers") or _available_cores()
-    post = sample_posterior(LogPosterior(params, like), params, start,
+    post = sample_posterior(LogPosterior(coords, like), coords, start,
                             nwalkers=args.nwalkers or sm["nwalkers"], backend_path=out,
                             max_steps=args.max_steps or sm["max_steps"], check_every=sm["check_every"],
                             target_tau=sm["target_tau"], tau_rtol=sm["tau_rtol"], progress=not args.no_progress,
                             pool=workers if workers > 1 else None,
                             seed=args.seed if args.seed is not None else sm["seed"], start_sd=start_sd,
                             derived=_config_derived(cfg))
+    post.summary["identified"] = _json_safe(identified_summary(sample_values(post.samples, params), times))
+    if coords is not params:
+        post.summary["sampler_coordinates"] = _json_safe(coords.describe())
     post.summary["likelihood"] = _json_safe(like.settings())
     post.summary["inputs"] = [str(p) for p in args.centerlines]
     post.write_json(summary_path)

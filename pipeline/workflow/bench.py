@@ -315,13 +315,16 @@ _SBC_PRIORS = {
 }
 
 
-def bench_one_photo(workers: int | None = None) -> dict:
+def bench_one_photo(workers: int | None = None, sigma0_free: bool = False) -> dict:
     """The user's path for one photo, timed: the committed photo-like render
     ``data_synthetic/bouncing_series/photo_0.jpg`` extracted, then ``rrte fit`` and ``rrte sample``
     with the CLI defaults (the experiment's own optimizer and sampler settings removed).
 
-    One photo fixes only D t + sigma0^2 / 2 (DESIGN.md "Physics"), so sigma0 is fixed at its true
-    value here, as a user with one photo must know it; the time series separates the two.
+    One photo fixes only D t + sigma0^2 / 2 (DESIGN.md "Physics"). By default sigma0 is fixed at
+    its true value, as the time series' bench did before issue 17; with ``sigma0_free`` it keeps
+    the experiment's prior, as a user with one photo must, and the sampler moves along that
+    combination (:func:`pipeline.infer.identified.sampler_parameters`, as ``rrte sample`` does).
+    ``n_tau`` is the chain's length after burn-in in units of its largest tau.
     """
     import copy
     import tempfile
@@ -331,6 +334,7 @@ def bench_one_photo(workers: int | None = None) -> dict:
 
     from ..infer import fit as fitmod
     from ..infer import sample as samplemod
+    from ..infer.identified import identified_from_fit, identified_summary, mixing_length_sq, sampler_parameters
     from ..infer.likelihood import LogPosterior
     from ..measure import centerline
 
@@ -338,7 +342,8 @@ def bench_one_photo(workers: int | None = None) -> dict:
     truth = json.loads((data / "truth.json").read_text())
     one = copy.deepcopy(config.read_yaml(data / "experiment.yaml")[0])
     one["fit"]["times"] = one["fit"]["times"][:1]
-    one["fit"]["parameters"]["sigma0"]["fixed"] = truth["parameters"]["sigma0"]
+    if not sigma0_free:
+        one["fit"]["parameters"]["sigma0"]["fixed"] = truth["parameters"]["sigma0"]
     for section in ("optimizer", "sampler"):
         one["fit"].pop(section, None)
     with tempfile.TemporaryDirectory() as tmp:
@@ -349,28 +354,48 @@ def bench_one_photo(workers: int | None = None) -> dict:
         _, fs, params, like = fitmod.build_problem([csv], cfg_path)
         like.residuals(params.to_dict(params.from_unit(np.full(params.ndim, 0.5))), 0)  # JIT warm-up, not timed
         res = fitmod.fit_with_correlation(like, params, **fitmod.optimizer_kwargs(fs))
+        times = one["fit"]["times"]
+        coords = sampler_parameters(params, times)
+        start = np.asarray(res.theta)
+        cov = None if res.laplace_cov is None else np.asarray(res.laplace_cov)
+        if coords is params:
+            sd = None if cov is None else np.sqrt(np.diag(cov))
+        else:
+            sd = None if cov is None else np.sqrt(np.diag(coords.cov_from_base(start, cov)))
+            start = coords.from_base(start)
         sm = fs["sampler"]
         workers = workers or os.cpu_count() or 1
         t0 = time.perf_counter()
         post = samplemod.sample_posterior(
-            LogPosterior(params, like), params, np.asarray(res.theta), nwalkers=sm["nwalkers"],
+            LogPosterior(coords, like), coords, start, nwalkers=sm["nwalkers"],
             max_steps=sm["max_steps"], check_every=sm["check_every"], target_tau=sm["target_tau"],
             tau_rtol=sm["tau_rtol"], progress=False, pool=workers if workers > 1 else None, seed=sm["seed"],
-            start_sd=None if not res.laplace_sd else np.array([res.laplace_sd[n] for n in params.names]))
+            start_sd=sd)
         t_post = time.perf_counter() - t0
     s = post.summary
     d_true = truth["parameters"]["D"]
     dq = s["parameters"]["D"]
+    tau_true = float(mixing_length_sq(d_true, truth["parameters"]["sigma0"], times[0]))
+    ident = identified_summary(samplemod.sample_values(post.samples, params), times)
+    fit_ident = identified_from_fit(np.asarray(res.theta), params, times,
+                                    fitmod.identified_laplace_sd(res, params, like, times))
     return {
-        "data": "data_synthetic/bouncing_series/photo_0.jpg (sigma0 fixed at its true value)",
+        "data": "data_synthetic/bouncing_series/photo_0.jpg (sigma0 "
+                + ("free, its prior 0.2-8 mm)" if sigma0_free else "fixed at its true value)"),
         "n_points": len(like.datasets[0]), "free_parameters": params.names,
+        "sampler_coordinates": coords.coordinates if coords is not params else None,
         "map_fit_s": res.time_s, "map_evaluations": res.evaluations["total"], "map_converged": res.converged,
+        "map_warnings": res.extra.get("warnings", []),
         "map_d_rel_error": abs(res.last_point["D"] / d_true - 1.0),
         "posterior_s": t_post, "posterior_workers": workers, "posterior_converged": s["converged"],
         "posterior_steps": s["n_steps"], "nwalkers": s["nwalkers"], "tau_max": s["tau_max"],
+        "n_tau": (s["n_steps"] - s["burn_in"]) / s["tau_max"] if s["tau_max"] else None,
         "n_eff_min": s["n_eff_min"], "d_true": d_true, "d_median": dq["median"],
         "d_rel_error": abs(dq["median"] / d_true - 1.0), "d_ci95": dq.get("ci95"),
         "d_ci95_contains_truth": bool(dq["ci95"][0] <= d_true <= dq["ci95"][1]) if dq.get("ci95") else None,
+        "identified_true": tau_true, "identified": ident, "identified_fit": fit_ident,
+        "identified_rel_error": abs(ident["median"] / tau_true - 1.0),
+        "identified_q95_contains_truth": bool(ident["q95"][0] <= tau_true <= ident["q95"][1]),
     }
 
 
@@ -396,6 +421,10 @@ def bench_infer(config_path: str = DEFAULT_CONFIG, n_sbc: int = 100, sigma_px: f
     one = bench_one_photo()
     out.update({k: one[k] for k in ("map_fit_s", "posterior_s", "tau_max", "n_eff_min", "d_rel_error")})
     out["one_photo"] = one
+    # one photo with sigma0 free, as a user has it (issue 17): bar 50 tau in <= 60 s on 2 cores
+    free = bench_one_photo(sigma0_free=True)
+    out.update(single_photo_posterior_s=free["posterior_s"], single_photo_n_tau=free["n_tau"])
+    out["one_photo_sigma0_free"] = free
     out.update(_coverage(rows), sbc_noise_px=sigma_px,
                interval="MAP +- Laplace sd of ln D (posterior sampling per dataset is too slow for 100 draws)")
     noise = np.array(plugin, float)[:, 5:]

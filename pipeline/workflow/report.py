@@ -786,6 +786,10 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     from .. import imageio
     from ..infer.fit import load_inference_config
     from ..infer.forward import PHYSICAL, build_forward_model, derived_quantities
+    from ..infer.identified import NAME as IDENT_NAME
+    from ..infer.identified import UNIT as IDENT_UNIT
+    from ..infer.identified import identified_summary, mixing_length_sq, sampler_parameters
+    from ..infer.sample import sample_values
     from ..infer.priors import ParameterSet
     from ..optics.camera import camera_from_config
 
@@ -810,7 +814,8 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     fm = build_forward_model(cfg)
     if len(fm.times) < len(cls):
         raise InputError(f"{config}: fit.times lists {len(fm.times)} time(s) for {len(cls)} photos.")
-    post = load_posterior(posterior, params, summary) if posterior is not None else None
+    # the chain is in the coordinates rrte sample moved in (pipeline.infer.identified)
+    post = load_posterior(posterior, sampler_parameters(params, fm.times), summary) if posterior is not None else None
     if summary is not None and posterior is None:
         raise InputError(f"{summary}: a posterior summary needs its HDF5 backend (--posterior).")
     truth_json = load_truth(truth) if truth is not None else None
@@ -994,6 +999,20 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
             table.append({"name": key, "unit": "m" if key.startswith("diffusion_length") else "", "derived": True,
                           "map": dmap.get(key), "median": d.get("median"), "ci68": d.get("ci68"),
                           "ci95": d.get("ci95"), "truth": None})
+
+    # --- what the earliest photo identifies: D t + sigma0^2/2 (all one photo can say of D and sigma0)
+    if "D" in theta_map and "sigma0" in theta_map:
+        t_id = min(fm.times)
+        tD, ts = truth_of("D"), truth_of("sigma0")
+        row = {"name": f"{IDENT_NAME} (t = {t_id / 3600:g} h)", "unit": IDENT_UNIT, "derived": True,
+               "map": float(mixing_length_sq(theta_map["D"], theta_map["sigma0"], t_id)),
+               "truth": None if tD is None or ts is None else float(mixing_length_sq(tD, ts, t_id))}
+        if post is not None:
+            idf = identified_summary(sample_values(post.flat, params), [t_id])
+            row.update(median=idf["median"], ci68=idf["q68"], ci95=idf["q95"])
+            if row["truth"] is not None:
+                row["truth_in_95"] = bool(idf["q95"][0] <= row["truth"] <= idf["q95"][1])
+        table.append(row)
 
     keys = ("map", "truth", "laplace_sd", "median", "ci68", "ci95")
     table = [{"fixed": False, "derived": False, "unit": "", **{k: None for k in keys}, **r} for r in table]
