@@ -199,3 +199,23 @@ def test_single_photo_with_sigma0_free_mixes_along_the_ridge():
     cdf = np.r_[0.0, np.cumsum(0.5 * (dens[1:] + dens[:-1]) * np.diff(grid))]
     ks = stats.kstest(sig, lambda x: np.interp(x, grid, cdf / cdf[-1])).statistic
     assert ks < ks_limit(s["parameters"]["sigma0"]["ess"]), (ks, s["parameters"]["sigma0"]["ess"])
+
+
+def test_identified_from_fit_carries_the_interval_to_later_photos():
+    # at fixed sigma0 a change of D moves ln tau(t) by D t / tau(t) per unit ln D: the later photo's
+    # Laplace sd of ln tau is the earliest one's times the ratio of those shares
+    from pipeline.infer.identified import identified_from_fit, mixing_length_sq
+
+    ps = ParameterSet([Parameter("D", "m^2/s", 1.5e-10, 2e-9, "loguniform", scale="log"),
+                       Parameter("sigma0", "m", 2e-4, 8e-3, "uniform")])
+    theta = ps.from_dict({"D": 5e-10, "sigma0": 4e-3})
+    out = identified_from_fit(theta, ps, [172800.0, 86400.0], 0.01)
+    assert out["t_s"] == 86400.0 and out["median"] == pytest.approx(5e-10 * 86400 + 8e-6, rel=1e-12)
+    h = 1e-6
+    dl = [math.log(mixing_length_sq(5e-10 * math.exp(h), 4e-3, t) / mixing_length_sq(5e-10, 4e-3, t)) / h
+          for t in (86400.0, 172800.0)]
+    later = next(p for p in out["per_photo"] if p["t_s"] == 172800.0)
+    sd_later = math.log(later["q68"][1] / later["median"])
+    assert sd_later == pytest.approx(0.01 * dl[1] / dl[0], rel=1e-5)
+    assert math.log(out["q95"][1] / out["median"]) == pytest.approx(1.959964 * 0.01, rel=1e-6)
+    assert identified_from_fit(theta, ps, [86400.0], None)["q68"] is None

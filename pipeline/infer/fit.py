@@ -610,7 +610,7 @@ def identified_laplace_sd(res: FitResult, params: ParameterSet, likelihood: Like
     ``ln tau`` hardly depends on (the posterior samples' interval is the full answer). With sigma0
     fixed, the delta method on the Laplace covariance. None where neither is available.
     """
-    if "D" not in params.names or not res.estimates:
+    if "D" not in params.names or "sigma0" not in params or not res.estimates:
         return None
     theta = np.asarray(res.theta, float)
     vals = params.to_dict(theta)

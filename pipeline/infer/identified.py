@@ -227,12 +227,11 @@ def sampler_parameters(params: ParameterSet, times: Sequence[float]) -> Paramete
     """The coordinates ``rrte sample`` moves in: :class:`IdentifiedParameterSet` at the earliest photo
     time when D and sigma0 are both free, else ``params`` itself.
 
-    With one photo that is the ridge the data leave. With several photos at different times the
-    data fix D and sigma0 apart, but the earliest photo's ``tau`` is still their best-determined
-    combination (it holds the smallest relative share of D, whose posterior the later photos only
-    narrow), and the map is smooth, so the posterior is no less Gaussian in these coordinates
-    than in ``(ln D, sigma0)``; on the toy two-photo series it mixed at least as fast (the
-    docs/single_photo.md figures).
+    With one photo that is the ridge the data leave. With several photos the data fix D and
+    sigma0 apart and both coordinates mix alike (toy series at 1 and 2 days, docs/single_photo.md:
+    largest tau 21 steps here, 23 in ``(ln D, sigma0)``); one rule for both keeps photos taken
+    close together in time, whose posterior is nearly the one-photo ridge again, in the
+    coordinates that mix along it.
     """
     if "D" in params.names and "sigma0" in params.names:
         return IdentifiedParameterSet(params, min(float(t) for t in times))

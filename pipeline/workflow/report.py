@@ -1007,6 +1007,9 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
         row = {"name": f"{IDENT_NAME} (t = {t_id / 3600:g} h)", "unit": IDENT_UNIT, "derived": True,
                "map": float(mixing_length_sq(theta_map["D"], theta_map["sigma0"], t_id)),
                "truth": None if tD is None or ts is None else float(mixing_length_sq(tD, ts, t_id))}
+        q68 = (fitd.get("identified") or {}).get("q68")
+        if q68:  # the fit's Laplace interval of ln tau, as an sd of tau
+            row["laplace_sd"] = 0.5 * (q68[1] - q68[0])
         if post is not None:
             idf = identified_summary(sample_values(post.flat, params), [t_id])
             row.update(median=idf["median"], ci68=idf["q68"], ci95=idf["q95"])
