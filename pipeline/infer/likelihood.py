@@ -41,7 +41,8 @@ correlated (the extraction smooths along the beam); ``correlation`` selects how 
 :class:`~pipeline.infer.priors.ParameterSet` contains them; otherwise they are fixed, or estimated by
 maximum likelihood from the residuals at a point estimate and then held fixed
 (:meth:`Likelihood.estimate_noise`; :func:`pipeline.infer.fit.fit_with_correlation` alternates it with
-the fit until both settle). The estimate maximises the same likelihood the fit uses, jointly in
+the fit until both settle, damping an oscillation and averaging what does not settle). The
+estimate maximises the same likelihood the fit uses, jointly in
 ``lambda`` and ``k``, because the two trade off: on a clean render the residuals are the
 extraction's systematic errors (pixel locking, a few hundredths of a pixel in waves of 10-20 px,
 and slower drifts), both larger and longer-ranged than the standard errors and the lag-1
