@@ -89,14 +89,20 @@ def locked(path: str | os.PathLike) -> Iterator[None]:
 
 
 def provenance(config: dict, centerlines: Sequence[str | os.PathLike], fit_path: str | os.PathLike | None,
-               nwalkers: int, names: Sequence[str]) -> dict[str, Any]:
-    """The record of what a chain samples (see the module docstring)."""
+               nwalkers: int, names: Sequence[str], coordinates: Sequence[str] | None = None) -> dict[str, Any]:
+    """The record of what a chain samples (see the module docstring).
+
+    ``coordinates`` names what the chain's columns are when they are not ``names`` themselves
+    (:mod:`pipeline.infer.identified`): the same parameters sampled in other coordinates make
+    another chain.
+    """
     from ..workflow.report import sha256_file
 
     return {"config_sha256": content_sha256(config, drop=("fit.sampler",)),
             "centerlines_sha256": {str(p): sha256_file(p) for p in centerlines},
             "fit_sha256": None if fit_path is None else sha256_file(fit_path),
-            "nwalkers": int(nwalkers), "parameters": list(names)}
+            "nwalkers": int(nwalkers), "parameters": list(names),
+            "coordinates": list(coordinates if coordinates is not None else names)}
 
 
 def provenance_difference(stored: dict | None, current: dict) -> str | None:
@@ -105,6 +111,8 @@ def provenance_difference(stored: dict | None, current: dict) -> str | None:
         return "it has no provenance record (written by an older rrte or another program)"
     if stored.get("parameters") != current["parameters"]:
         return f"it samples the parameters {stored.get('parameters')}, the config fits {current['parameters']}"
+    if stored.get("coordinates", stored.get("parameters")) != current["coordinates"]:
+        return f"its columns are {stored.get('coordinates', stored.get('parameters'))}, this run samples {current['coordinates']}"
     if stored.get("nwalkers") != current["nwalkers"]:
         return f"it has {stored.get('nwalkers')} walkers, this run asks for {current['nwalkers']}"
     if stored.get("config_sha256") != current["config_sha256"]:

@@ -100,6 +100,15 @@ class Posterior:
         write_json(path, self.summary)
 
 
+def sample_values(samples: np.ndarray, params: ParameterSet) -> dict[str, np.ndarray]:
+    """Physical samples ``(n, ndim)`` of the free parameters by name, fixed parameters included."""
+    out = {p.name: samples[:, i] for i, p in enumerate(params.free)}
+    for p in params.parameters:
+        if p.fixed is not None:
+            out[p.name] = np.full(len(samples), p.fixed)
+    return out
+
+
 def _interval_summary(x: np.ndarray) -> dict[str, Any]:
     q = np.percentile(x, QUANTILES)
     return {"median": q[2], "ci68": [q[1], q[3]], "ci95": [q[0], q[4]], "mean": float(np.mean(x)), "sd": float(np.std(x))}
@@ -317,10 +326,7 @@ def _summarise(sampler: emcee.EnsembleSampler, params: ParameterSet, converged: 
         d = _interval_summary(phys[:, i])
         d.update(tau=float(tau[i]), ess=float(ess[i]), unit=p.unit)
         per[p.name] = d
-    values = {p.name: phys[:, i] for i, p in enumerate(params.free)}
-    for p in params.parameters:
-        if p.fixed is not None:
-            values[p.name] = np.full(len(phys), p.fixed)
+    values = sample_values(phys, params)
     der = {}
     if derived is not None:
         for k, v in dict(derived(values)).items():
@@ -394,13 +400,19 @@ def command(args: argparse.Namespace) -> int:
 
 def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> int:
     from .fit import build_problem, fit_with_correlation, optimizer_kwargs
+    from .identified import identified_summary, photo_times, sampler_parameters
     from .likelihood import LogPosterior
 
     cfg, fs, params, like = build_problem(args.centerlines, args.config)
     sm = fs["sampler"]
     fit = _read_fit(args.fit, params.names) if args.fit else None
     nwalkers = default_walkers(args.nwalkers or sm["nwalkers"], params.ndim)
-    prov = chain_mod.provenance(cfg, args.centerlines, args.fit, nwalkers, params.names)
+    # the sampler's coordinates: along D t + sigma0^2/2 when D and sigma0 are both free; the chain
+    # records them, so that a chain sampled in other coordinates is never continued
+    times = photo_times(cfg)
+    coords = sampler_parameters(params, times)
+    prov = chain_mod.provenance(cfg, args.centerlines, args.fit, nwalkers, params.names,
+                                None if coords is params else coords.coordinates)
     # refuse a chain of another experiment before spending time on a fit
     chain = chain_mod.Chain.open(out, nwalkers, params.ndim, provenance=prov, restart=args.restart)
     if fit is not None:
@@ -410,17 +422,20 @@ def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> 
         if fitted.get("sigma_scale") is not None and like.sigma_scale is None:
             like.sigma_scale = fitted["sigma_scale"]
         start = params.from_dict(fit["estimates"])
-        sd = fit.get("laplace_sd")
+        sd, cov = fit.get("laplace_sd"), fit.get("laplace_cov")
     else:
         res = fit_with_correlation(like, params, **optimizer_kwargs(fs))
         if not res.converged:
             raise InputError(f"{args.config}: the MAP fit did not converge ({res.reason}); cannot start the sampler.")
-        start, sd = np.asarray(res.theta), res.laplace_sd
+        start, sd, cov = np.asarray(res.theta), res.laplace_sd, res.laplace_cov
     if like.noise_to_estimate(params.names):
         like.estimate_noise(params.to_dict(start))
     start_sd = None if not sd else np.array([sd[n] for n in params.names])
+    if coords is not params:
+        start_sd = None if cov is None else np.sqrt(np.diag(coords.cov_from_base(start, cov)))
+        start = coords.from_base(start)
     workers = args.workers or sm.get("workers") or _available_cores()
-    post = sample_posterior(LogPosterior(params, like), params, start,
+    post = sample_posterior(LogPosterior(coords, like), coords, start,
                             nwalkers=nwalkers, backend_path=chain, provenance=prov, restart=args.restart,
                             max_steps=args.max_steps or sm["max_steps"], check_every=sm["check_every"],
                             target_tau=sm["target_tau"], tau_rtol=sm["tau_rtol"], progress=not args.no_progress,
@@ -428,6 +443,9 @@ def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> 
                             pool=workers if workers > 1 else None,
                             seed=args.seed if args.seed is not None else sm["seed"], start_sd=start_sd,
                             derived=_config_derived(cfg))
+    post.summary["identified"] = _json_safe(identified_summary(sample_values(post.samples, params), times))
+    if coords is not params:
+        post.summary["sampler_coordinates"] = _json_safe(coords.describe())
     post.summary["likelihood"] = _json_safe(like.settings())
     post.summary["inputs"] = [str(p) for p in args.centerlines]
     if args.move_to:
