@@ -241,8 +241,29 @@ def read_yaml(path: str | Path) -> tuple[Any, yaml.Node | None]:
         raise InputError(f"{where}: malformed YAML ({problem}).") from None
 
 
+#: Keys of a config that name files; relative ones are relative to the config file
+PATH_KEYS: tuple[tuple[str, ...], ...] = (("camera", "calibration_file"),)
+
+
+def resolve_paths(cfg: dict, config_path: str | Path) -> dict:
+    """Make every file named in ``cfg`` (:data:`PATH_KEYS`) absolute, relative to the config file.
+
+    A relative path in a config means "next to this config", whichever directory a stage runs
+    from. ``cfg`` is changed in place and returned; absolute paths and absent keys are left alone.
+    """
+    base = Path(config_path).resolve().parent
+    for keys in PATH_KEYS:
+        node = cfg
+        for k in keys[:-1]:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict) and isinstance(node.get(keys[-1]), str) and node[keys[-1]]:
+            p = Path(node[keys[-1]]).expanduser()
+            node[keys[-1]] = str(p if p.is_absolute() else base / p)
+    return cfg
+
+
 def load(path: str | Path) -> dict:
-    """Read a YAML config file, validate it and fill defaults.
+    """Read a YAML config file, validate it, fill defaults and resolve its paths.
 
     Parameters
     ----------
@@ -252,7 +273,8 @@ def load(path: str | Path) -> dict:
     Returns
     -------
     dict
-        The validated config with every default made explicit.
+        The validated config with every default made explicit and every file it names
+        (:func:`resolve_paths`) absolute.
     """
     data, root = read_yaml(path)
-    return validate(data, str(path), root)
+    return resolve_paths(validate(data, str(path), root), path)

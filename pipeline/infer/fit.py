@@ -681,7 +681,7 @@ def load_inference_config(path: str | Path) -> tuple[dict, dict]:
         raise InputError(f"{path}: a config must be a YAML mapping of keys to values.")
     if "fit" not in data:
         raise InputError(f"{path}: missing the 'fit' section (fit.parameters with a prior and bounds per parameter).")
-    cfg = cfgmod.validate(data, str(path), root)
+    cfg = cfgmod.resolve_paths(cfgmod.validate(data, str(path), root), path)
     fit_section = validate_fit_section(cfg["fit"], str(path), root)
     cfg["fit"] = fit_section
     return cfg, fit_section
