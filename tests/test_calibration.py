@@ -10,6 +10,7 @@ from pipeline.measure.calibration import (
     calibrate,
     calibrate_files,
     make_board,
+    read_standard_errors,
 )
 from pipeline.measure.markers import markers_from_config, pose_from_markers
 from pipeline.optics.camera import look_at, read_camera_yaml
@@ -36,6 +37,22 @@ def test_calibration_recovers_intrinsics(views):
     # corners are found to a fraction of a pixel on these anti-aliased, lightly blurred views
     assert rms < 0.5 and len(per_view) == len(ims) and max(per_view) < 0.5
     assert (cam.width, cam.height) == SIZE
+
+
+def test_auto_distortion_model_adds_k3_only_where_held_out_views_support_it(views):
+    ims, _ = views
+    cam, _, _ = calibrate(ims, BOARD_DEFAULTS)  # distortion_model: auto
+    info = calibrate.last_info
+    # the truth has no k3: the held-out views do not improve with it, so it is left out
+    assert info["distortion_model"] == "k1k2p1p2" and cam.dist[4] == 0.0
+    assert set(info["held_out_rms_px"]) == {"k1k2p1p2", "k1k2p1p2k3"}
+    # a lens with a strong k3: predicted better with it, so auto estimates it
+    dist = np.array([-0.12, 0.05, 0.0, 0.0, -0.6])
+    strong, _ = charuco_views(make_board(BOARD_DEFAULTS), K_TRUE, dist, SIZE, n_views=8, seed=2)
+    cam3, _, _ = calibrate(strong, BOARD_DEFAULTS)
+    held = calibrate.last_info["held_out_rms_px"]
+    assert calibrate.last_info["distortion_model"] == "k1k2p1p2k3", held
+    assert held["k1k2p1p2k3"] < 0.9 * held["k1k2p1p2"]
 
 
 def test_calibration_refusals(views, tmp_path):
@@ -65,6 +82,12 @@ def test_calibrate_files_writes_yaml_or_nothing(views, tmp_path):
     back, info = read_camera_yaml(out)
     np.testing.assert_allclose(back.K, cam.K)
     assert info["rms"] == pytest.approx(rms)
+    # the standard errors are in the file, and the estimates are within 4 of them of the truth
+    se = read_standard_errors(out)
+    assert set(se) >= {"fx", "fy", "cx", "cy", "k1", "k2"} and all(v > 0 for v in se.values())
+    for name, true, got in (("fx", K_TRUE[0, 0], cam.K[0, 0]), ("cx", K_TRUE[0, 2], cam.K[0, 2]),
+                            ("cy", K_TRUE[1, 2], cam.K[1, 2]), ("k1", DIST_TRUE[0], cam.dist[0])):
+        assert abs(got - true) < 4 * se[name], (name, got, true, se[name])
     bad_out = tmp_path / "bad.yaml"
     with pytest.raises(InputError):
         calibrate_files(paths[:2], {"board": BOARD_DEFAULTS}, bad_out)
@@ -77,7 +100,8 @@ MARKERS = [{"id": i, "center": [x, -0.005, z], "size": 0.025}
 
 def test_pose_from_four_markers():
     cam = look_at([0.2, -0.5, 0.06], [0.2, 0.0, 0.05], fx=1400.0, fy=1395.0, cx=805.3, cy=497.1, dist=DIST_TRUE)
-    img = marker_plane_scene(cam, MARKERS, plane_y=-0.005)
+    # the scene's 8-bit values are linear intensities (not sRGB): hand them over as linear floats
+    img = marker_plane_scene(cam, MARKERS, plane_y=-0.005) / 255.0
     items = markers_from_config({"items": MARKERS})
     np.testing.assert_allclose(items[0]["corners_world"], marker_corners_world(MARKERS[0]["center"], 0.025))
     rvec, tvec, rms = pose_from_markers(img, cam, items)

@@ -3,12 +3,21 @@
 * :func:`calibrate`: ChArUco corners (``cv2.aruco.CharucoDetector``), matched to board points
   (``CharucoBoard.matchImagePoints``), then ``cv2.calibrateCameraExtended`` (Zhang's method with
   OpenCV's distortion model); refuses too few usable views, mixed image sizes and an RMS
-  reprojection error above ``calibration.max_rms_px``.
+  reprojection error above ``calibration.max_rms_px``. Its standard errors (OpenCV's
+  ``stdDeviationsIntrinsics``, the corner scatter times the Jacobian's inverse) go into the camera
+  file (``std_intrinsics``: fx, fy, cx, cy, k1, k2, p1, p2, k3, ...), where the fit reads them
+  (:func:`read_standard_errors`).
+* ``distortion_model: auto``: k2 and k3 trade off on a dozen views (k3 soaks up noise and moves k2
+  far from its true value), so k3 is estimated only where it predicts views left out of the
+  calibration better: each view is held out in turn, the others calibrate, and the held-out view's
+  corners are reprojected after solving its pose (:func:`held_out_rms`); k3 is kept if that error
+  falls by more than :data:`K3_MIN_GAIN`.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from pathlib import Path
 from typing import Any, Sequence
@@ -23,7 +32,11 @@ from .markers import aruco_dictionary, gray8
 BOARD_DEFAULTS: dict[str, Any] = {"squares_x": 7, "squares_y": 5, "square_length": 0.03, "marker_length": 0.022,
                                   "dictionary": "DICT_5X5_100", "legacy_pattern": False}
 CALIBRATION_DEFAULTS: dict[str, Any] = {"board": BOARD_DEFAULTS, "max_rms_px": 1.0, "min_views": 4,
-                                        "min_corners_per_view": 8, "distortion_model": "k1k2p1p2k3"}
+                                        "min_corners_per_view": 8, "distortion_model": "auto"}
+#: Relative fall of the held-out reprojection error that k3 must bring to be estimated (auto)
+K3_MIN_GAIN = 0.02
+#: Order of OpenCV's stdDeviationsIntrinsics
+STD_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4", "tx", "ty")
 _MODEL_FLAGS = {
     "none": cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
     "k1": cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_ZERO_TANGENT_DIST,
@@ -32,6 +45,7 @@ _MODEL_FLAGS = {
     "k1k2p1p2k3": 0,
     "rational": cv2.CALIB_RATIONAL_MODEL,
 }
+_CHOICES = _MODEL_FLAGS.keys() | {"auto"}
 
 
 def calibration_config(section: dict | None) -> dict:
@@ -47,8 +61,9 @@ def calibration_config(section: dict | None) -> dict:
         raise InputError(f"calibration.board.{extra[0]}: unknown key; allowed keys are {', '.join(sorted(BOARD_DEFAULTS))}.")
     board.update(sec.get("board") or {})
     out["board"] = board
-    if out["distortion_model"] not in _MODEL_FLAGS:
-        raise InputError(f"calibration.distortion_model = {out['distortion_model']!r} must be one of {', '.join(_MODEL_FLAGS)}.")
+    if out["distortion_model"] not in _CHOICES:
+        raise InputError(f"calibration.distortion_model = {out['distortion_model']!r} must be one of "
+                         f"{', '.join(_MODEL_FLAGS)}, auto.")
     if board["marker_length"] >= board["square_length"]:
         raise InputError("calibration.board.marker_length: must be smaller than calibration.board.square_length.")
     return out
@@ -125,18 +140,63 @@ def calibrate(images: Sequence[np.ndarray | str | os.PathLike], board: dict | "c
     if len(used) < int(c["min_views"]):
         raise InputError(f"{names[0] if names else 'calibration'}: only {len(used)} of {len(names)} photos show at least "
                          f"{c['min_corners_per_view']} ChArUco corners; calibration needs at least {c['min_views']} usable views.")
-    flags = _MODEL_FLAGS[c["distortion_model"]]
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    out = cv2.calibrateCameraExtended(objs, imgs, size, None, None, flags=flags, criteria=crit)
+    model = c["distortion_model"]
+    held_out = {}
+    if model == "auto":
+        held_out = {m: held_out_rms(objs, imgs, size, m) for m in ("k1k2p1p2", "k1k2p1p2k3")}
+        model = "k1k2p1p2k3" if held_out["k1k2p1p2k3"] < (1 - K3_MIN_GAIN) * held_out["k1k2p1p2"] else "k1k2p1p2"
+    out = _calibrate_points(objs, imgs, size, model)
     rms, K, dist = float(out[0]), out[1], out[2]
+    std = np.asarray(out[5], float).ravel()
     per_view = [float(v) for v in np.asarray(out[7]).ravel()]
     if not np.isfinite(rms) or rms > float(c["max_rms_px"]):
         raise InputError(f"{used[0]}: calibration RMS reprojection error {rms:.3f} px exceeds calibration.max_rms_px = "
                          f"{c['max_rms_px']} px; check the board description and remove blurred photos.")
     cam = Camera(K, dist.ravel(), np.zeros(3), np.zeros(3), size[0], size[1])
-    cam_info = {"views_used": used}
+    cam_info = {"views_used": used, "distortion_model": model, "std_intrinsics": std[:4 + max(dist.size, 5)],
+                "held_out_rms_px": held_out}
     calibrate.last_info = cam_info  # type: ignore[attr-defined]
     return cam, rms, per_view
+
+
+def _calibrate_points(objs: list, imgs: list, size: tuple[int, int], model: str) -> tuple:
+    """``cv2.calibrateCameraExtended`` of matched corners with the distortion ``model``."""
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    return cv2.calibrateCameraExtended(objs, imgs, size, None, None, flags=_MODEL_FLAGS[model], criteria=crit)
+
+
+def held_out_rms(objs: list, imgs: list, size: tuple[int, int], model: str) -> float:
+    """RMS reprojection error of each view left out of a calibration by the others, px.
+
+    Each view's own pose is solved (``cv2.solvePnP``) with the intrinsics of the other views, so the
+    error measures how well the lens model predicts corners it was not fitted to.
+    """
+    sq, n = 0.0, 0
+    for i in range(len(objs)):
+        rest_o, rest_i = objs[:i] + objs[i + 1:], imgs[:i] + imgs[i + 1:]
+        out = _calibrate_points(rest_o, rest_i, size, model)
+        K, dist = out[1], out[2]
+        ok, rvec, tvec = cv2.solvePnP(objs[i], imgs[i], K, dist)
+        if not ok:
+            continue
+        rvec, tvec = cv2.solvePnPRefineLM(objs[i], imgs[i], K, dist, rvec, tvec)
+        proj, _ = cv2.projectPoints(objs[i], rvec, tvec, K, dist)
+        sq += float(np.sum((proj.reshape(-1, 2) - imgs[i].reshape(-1, 2)) ** 2))
+        n += len(objs[i])
+    return math.sqrt(sq / max(n, 1))
+
+
+def read_standard_errors(path: str | os.PathLike) -> dict[str, float]:
+    """The standard errors ``rrte calibrate`` wrote into a camera file (``std_intrinsics``), by name
+    (fx, fy, cx, cy, k1, ...), of the coefficients it estimated (a fixed one has none); empty for a
+    camera file without them."""
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        node = fs.getNode("std_intrinsics")
+        vals = [] if node.empty() else np.asarray(node.mat(), float).ravel()
+    finally:
+        fs.release()
+    return {name: float(v) for name, v in zip(STD_NAMES, vals) if v > 0}
 
 
 # -- CLI ------------------------------------------------------------------------------------------
@@ -149,11 +209,13 @@ def calibrate_files(paths: Sequence[str | os.PathLike], section: dict | None, ou
             raise InputError(f"{p}: calibration photo not found.")
     cfg = calibration_config(section)
     cam, rms, per_view = calibrate(list(paths), cfg["board"], cfg, names=[str(p) for p in paths])
-    used = getattr(calibrate, "last_info", {}).get("views_used", [])
-    write_camera_yaml(out, cam, rms=rms, extra={"per_view_errors": np.asarray(per_view),
-                                                "n_views": float(len(per_view)),
-                                                "distortion_model": cfg["distortion_model"],
-                                                "views": ";".join(used)})
+    info = getattr(calibrate, "last_info", {})
+    extra = {"per_view_errors": np.asarray(per_view), "n_views": float(len(per_view)),
+             "distortion_model": info.get("distortion_model", cfg["distortion_model"]),
+             "std_intrinsics": np.asarray(info["std_intrinsics"]), "views": ";".join(info.get("views_used", []))}
+    for m, v in (info.get("held_out_rms_px") or {}).items():
+        extra[f"held_out_rms_px_{m}"] = v
+    write_camera_yaml(out, cam, rms=rms, extra=extra)
     return cam, rms, per_view
 
 
@@ -170,5 +232,6 @@ def command(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config)
     cam, rms, per_view = calibrate_files(args.photos, cfg.get("calibration"), args.output)
     print(f"{args.output}: fx={cam.K[0, 0]:.2f} fy={cam.K[1, 1]:.2f} cx={cam.K[0, 2]:.2f} cy={cam.K[1, 2]:.2f} "
-          f"dist={np.array2string(cam.dist, precision=4)} rms={rms:.3f} px from {len(per_view)} views")
+          f"dist={np.array2string(cam.dist, precision=4)} ({getattr(calibrate, 'last_info', {}).get('distortion_model')}) "
+          f"rms={rms:.3f} px from {len(per_view)} views")
     return 0
