@@ -731,6 +731,54 @@ def get_forward_model(config: dict) -> Callable[[Mapping[str, float], int], np.n
     return build(config)
 
 
+def _sidecar_of(csv_path: Path) -> Path | None:
+    """The centerline's JSON sidecar (``X.csv.json`` or ``X.json``), if there is one."""
+    return next((q for q in (csv_path.with_name(csv_path.name + ".json"), csv_path.with_suffix(".json"))
+                 if q.is_file()), None)
+
+
+def attach_camera_poses(cfg: dict, csv_paths: Sequence[str | Path]) -> None:
+    """With ``camera.pose: markers``, put the camera pose of each photo into ``cfg['fit']['camera_poses']``.
+
+    ``rrte extract`` solved each photo's pose from its markers and wrote it (with its covariance
+    and the marker corners) into the centerline's sidecar. ``camera.marker_pose: per_photo`` uses
+    those poses; ``shared`` solves one pose from the corners of all photos together (a camera that
+    did not move between them). Each entry: ``rvec``, ``tvec`` and their 6x6 ``covariance``.
+
+    Raises
+    ------
+    InputError
+        A centerline without a sidecar, or whose sidecar has no marker pose.
+    """
+    cam_sec = cfg.get("camera") or {}
+    if cam_sec.get("pose") != "markers":
+        return
+    from ..measure.markers import solve_pnp
+    from ..optics.camera import camera_from_config
+
+    found = []
+    for p in map(Path, csv_paths):
+        side = _sidecar_of(p)
+        if side is None:
+            raise InputError(f"{p}: has no JSON sidecar; camera.pose = 'markers' needs the pose rrte extract solved "
+                             "from the photo's markers (extract it with this config).")
+        try:
+            info = json.loads(side.read_text()).get("pose_from_markers")
+        except (OSError, ValueError, AttributeError):
+            raise InputError(f"{side}: sidecar is not valid JSON.") from None
+        if not info or "covariance" not in info:
+            raise InputError(f"{side}: has no marker pose (pose_from_markers); extract {p.name} again with "
+                             "camera.pose: markers and this rrte version.")
+        found.append(info)
+    if cam_sec.get("marker_pose") == "shared" and found:
+        cam = camera_from_config(cam_sec)
+        O = np.vstack([np.asarray(f["object_points"], float) for f in found])
+        P = np.vstack([np.asarray(f["image_points"], float) for f in found])
+        rvec, tvec, cov, _, _ = solve_pnp(O, P, cam, "camera.marker_pose: shared")
+        found = [{"rvec": rvec.tolist(), "tvec": tvec.tolist(), "covariance": cov.tolist()}]
+    cfg.setdefault("fit", {})["camera_poses"] = [{k: f[k] for k in ("rvec", "tvec", "covariance")} for f in found]
+
+
 def build_problem(csv_paths: Sequence[str | Path], config_path: str | Path,
                   forward: Callable | None = None) -> tuple[dict, dict, ParameterSet, Likelihood]:
     """Read inputs and assemble ``(config, fit section, parameters, likelihood)`` for the CLI."""
@@ -745,6 +793,7 @@ def build_problem(csv_paths: Sequence[str | Path], config_path: str | Path,
     if fs.get("times") is not None and len(fs["times"]) != len(csv_paths):
         raise InputError(f"{config_path}: fit.times has {len(fs['times'])} entries but {len(csv_paths)} "
                          "centerline files were given (one elapsed time per photo, in the same order).")
+    attach_camera_poses(cfg, csv_paths)
     if forward is None:
         forward = get_forward_model(cfg)
     like = Likelihood(datasets, forward, noise=lk["noise"], nu=lk["nu"], correlation=lk["correlation"],

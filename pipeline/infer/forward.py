@@ -28,7 +28,13 @@ and plots.
 Parameter names understood in ``theta`` (each may carry a per-photo suffix ``_k``, which then
 wins for photo k): ``D`` (m^2/s), ``sigma0`` (m), ``h0`` (m), ``w_bottom``, ``laser_dz`` (m),
 ``laser_tilt`` (rad, added to the elevation), ``camera_dx``, ``camera_dz`` (m, camera centre
-offsets). Anything not in ``theta`` takes the config's value.
+offsets), and the camera's uncertainty in units of its standard errors (each N(0, 1) a priori):
+``camera_fx``, ``camera_cx``, ``camera_cy``, ``camera_k1`` (the calibration's standard errors,
+``fit.camera_intrinsics_sd``; fy moves with fx) and ``camera_pose_0`` ... ``camera_pose_5`` (the
+principal components of the marker pose's covariance, largest first, ``fit.camera_poses``). A
+change of the intrinsics also moves the marker pose the way re-solving it from the same marker
+corners would (the ``coupling`` of :func:`pipeline.infer.fit.attach_camera_poses`), so that the
+markers stay where the photo shows them. Anything not in ``theta`` takes the config's value.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from __future__ import annotations
 import math
 from typing import Mapping
 
+import cv2
 import numpy as np
 from numba import njit
 
@@ -47,7 +54,12 @@ from ..physics import diffusion
 from ..physics import medium as md
 
 PHYSICAL = ("D", "sigma0", "h0", "w_bottom")
-NUISANCE = ("laser_dz", "laser_tilt", "camera_dx", "camera_dz")
+#: intrinsics moved by ``camera_<name>`` (in standard errors of the calibration)
+CAMERA_INTRINSICS = ("fx", "cx", "cy", "k1")
+CAMERA_POSE = tuple(f"camera_pose_{i}" for i in range(6))
+NUISANCE = ("laser_dz", "laser_tilt", "camera_dx", "camera_dz") + tuple(f"camera_{n}" for n in CAMERA_INTRINSICS) \
+    + CAMERA_POSE
+_CAM0 = 4 + 4  # index of camera_fx in the values tuple
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -449,14 +461,17 @@ class ForwardModel:
         self.nodes = nodes
         fit = cfg.get("fit") or {}
         self.times = list(fit.get("times") or [cfg["medium"]["time"]])
-        self.cam = cammod.camera_from_config(cfg["camera"])
+        self.cams = camera_poses(cfg)
+        self.cam = self.cams[0]
         t = cfg["tank"]
-        if self.cam.center[1] >= -t["wall_thickness"]:
-            raise InputError("camera.position: the forward model needs the camera in front of the front glass "
-                             f"(y < -{t['wall_thickness']} m).")
+        for cam in self.cams:
+            if cam.center[1] >= -t["wall_thickness"]:
+                raise InputError("camera.position: the forward model needs the camera in front of the front glass "
+                                 f"(y < -{t['wall_thickness']} m), but it is at y = {cam.center[1]:.4g} m.")
         self.H = t["liquid_height"]
         self.z = np.linspace(0.0, self.H, nodes)
-        self._scene = sc.tank_scene(cfg, liquid=md.homogeneous(1.0), extra_points=np.array([self.cam.center]))
+        self._scene = sc.tank_scene(cfg, liquid=md.homogeneous(1.0),
+                                    extra_points=np.array([c.center for c in self.cams]))
         self.free_form = fit.get("profile", "physical") == "spline"
         self.knots = int(fit.get("spline_knots", 8))
         if not self.free_form and cfg["medium"]["model"] not in {"series", "erf", "fick"}:
@@ -493,14 +508,53 @@ class ForwardModel:
         self._trace_args = (opts["frac_s"], stratified.POLICIES[opts["policy"]], opts["max_events"],
                             opts["max_length"], opts["nodes"], opts["du"], False, 100000, opts["merge_nodes"])
         cam = self.cam
-        self._R = np.ascontiguousarray(cam.R)
-        self._C = cam.center
+        self._Rs = [np.ascontiguousarray(c.R) for c in self.cams]
+        self._Cs = [c.center for c in self.cams]
+        self._R, self._C = self._Rs[0], self._Cs[0]
+        self._prepare_camera_uncertainty()
         self._lens = cammod.lens_arrays(cam.dist if self.coordinates == "seen" else np.zeros(5))
         self._K = (float(cam.K[0, 0]), float(cam.K[1, 1]), float(cam.K[0, 2]), float(cam.K[1, 2]))
         self._glass = (float(t["wall_thickness"]), float(t["glass_index"]))
         st = stratified
         self._sample_args = (float(self.spacing), st.E_KIND, st.E_RF, st.E_RT, st.E_S, st.REFRACT, sc.LIQUID)
         self._keys: dict[int, tuple] = {}
+
+    def _prepare_camera_uncertainty(self) -> None:
+        """Standard errors of the intrinsics and, per pose, the principal axes of its covariance
+        and its change with the intrinsics (from ``fit.camera_intrinsics_sd``, ``fit.camera_poses``)."""
+        fit = self.cfg.get("fit") or {}
+        sd = fit.get("camera_intrinsics_sd") or {}
+        self._intr_sd = np.array([float(sd.get(n, 0.0)) for n in CAMERA_INTRINSICS])
+        self._pose_axes, self._coupling = [], []
+        poses = fit.get("camera_poses") if self.cfg["camera"].get("pose") == "markers" else None
+        for p in poses or [None] * len(self.cams):
+            cov = np.asarray(p["covariance"], float) if p and p.get("covariance") is not None else np.zeros((6, 6))
+            lam, V = np.linalg.eigh(0.5 * (cov + cov.T))
+            order = np.argsort(lam)[::-1]
+            self._pose_axes.append(V[:, order] * np.sqrt(np.clip(lam[order], 0.0, None)))
+            A = p.get("coupling") if p else None
+            self._coupling.append(np.zeros((6, len(CAMERA_INTRINSICS))) if A is None else np.asarray(A, float))
+
+    def _camera(self, k: int, values: tuple) -> tuple:
+        """(R, C, (fx, fy, cx, cy), lens) of photo k's camera moved by the camera nuisance values."""
+        j = self._pose(k)
+        v = np.asarray(values[_CAM0:_CAM0 + len(CAMERA_INTRINSICS)], float)
+        u = np.asarray(values[_CAM0 + len(CAMERA_INTRINSICS):], float)
+        C0 = self._Cs[j]
+        if not (v.any() or u.any()):
+            return self._Rs[j], C0.copy(), self._K, self._lens
+        cam = self.cams[j]
+        d = v * self._intr_sd
+        fx, fy, cx, cy = self._K
+        K = (fx + d[0], fy * (1.0 + d[0] / fx), cx + d[1], cy + d[2])
+        lens = self._lens
+        if d[3]:
+            kk = lens[0].copy()
+            kk[0] += d[3]
+            lens = (kk, lens[1])
+        pose = np.r_[cam.rvec, cam.tvec] + self._coupling[j] @ v + self._pose_axes[j] @ u
+        R = cv2.Rodrigues(pose[:3])[0]
+        return np.ascontiguousarray(R), -R.T @ pose[3:], K, lens
 
     def _value(self, theta: Mapping[str, float], name: str, k: int, default: float) -> float:
         key = f"{name}_{k}"
@@ -588,22 +642,28 @@ class ForwardModel:
         pieces, liquid = self.beam_pieces(theta, k)
         return (np.concatenate(pieces) if pieces else np.zeros((0, 3))), liquid
 
-    def _camera_center(self, dx: float, dz: float) -> np.ndarray:
-        C = self._C.copy()
+    def _pose(self, k: int) -> int:
+        """Index of photo k's camera pose (one shared pose, or one per photo)."""
+        return k if len(self._Rs) > 1 else 0
+
+    def _camera_center(self, dx: float, dz: float, k: int = 0, C: np.ndarray | None = None) -> np.ndarray:
+        C = (self._Cs[self._pose(k)] if C is None else C).copy()
         C[0] += dx
         C[2] += dz
         return C
 
     def _pixels(self, X: np.ndarray, first: np.ndarray, params: np.ndarray, table: np.ndarray,
-                C: np.ndarray) -> np.ndarray:
+                C: np.ndarray, k: int = 0, camera: tuple | None = None) -> np.ndarray:
         """Pixels (seen or undistorted, per ``coordinates``) at which the camera sees X; NaN where
-        no camera ray reaches a point."""
+        no camera ray reaches a point. ``camera``: (R, K, lens) of :meth:`_camera` (default photo
+        k's camera as configured)."""
+        R, K, lens = camera if camera is not None else (self._Rs[self._pose(k)], self._K, self._lens)
         q = np.empty((len(X), 2))
         tw, ng = self._glass
-        _refracted_normalised(X, first, self._R, C, tw, ng, params, table, self.RAY_STEPS, self.NEWTON_TOL, q)
+        _refracted_normalised(X, first, R, C, tw, ng, params, table, self.RAY_STEPS, self.NEWTON_TOL, q)
         px = np.empty_like(q)
-        k, tilt = self._lens
-        cammod._distort_kernel(q, k, tilt, *self._K, px)
+        kk, tilt = lens
+        cammod._distort_kernel(q, kk, tilt, *K, px)
         return px
 
     def project(self, X: np.ndarray, liquid: md.Medium, theta: Mapping[str, float] | None = None,
@@ -617,9 +677,10 @@ class ForwardModel:
         if first is None:
             first = np.zeros(len(X), np.bool_)
             first[:1] = True
+        values = self._values(theta, k)
+        R, C, K, lens = self._camera(k, values)
         return self._pixels(X, np.ascontiguousarray(first, np.bool_), liquid.params, liquid.table,
-                            self._camera_center(self._value(theta, "camera_dx", k, 0.0),
-                                                self._value(theta, "camera_dz", k, 0.0)))
+                            self._camera_center(values[6], values[7], k, C), k, (R, K, lens))
 
     def _liquid_table(self, theta: Mapping[str, float], k: int, values: tuple) -> np.ndarray:
         """The packed scene's spline table with photo k's liquid in front."""
@@ -659,8 +720,23 @@ class ForwardModel:
             return np.zeros((0, 2))
         X = np.empty((n, 3))
         stratified._eval_kernel(pie, leg, pan, kind, par, tab, off, s, X, np.empty((n, 3)), np.empty(n))
-        C = self._camera_center(values[6], values[7])
-        return _visible_densified(self._pixels(X, first, par[0], tab, C), first, self.densify)
+        R, C, K, lens = self._camera(k, values)
+        C = self._camera_center(values[6], values[7], k, C)
+        return _visible_densified(self._pixels(X, first, par[0], tab, C, k, (R, K, lens)), first, self.densify)
+
+
+def camera_poses(cfg: dict) -> list[cammod.Camera]:
+    """The camera of each photo: the config's camera, or with ``camera.pose: markers`` the poses
+    solved by ``rrte extract`` that :func:`pipeline.infer.fit.attach_camera_poses` put in
+    ``fit.camera_poses`` (one per photo, or one shared)."""
+    cam = cammod.camera_from_config(cfg["camera"])
+    if cfg["camera"].get("pose") != "markers":
+        return [cam]
+    poses = (cfg.get("fit") or {}).get("camera_poses")
+    if not poses:
+        raise InputError("camera.pose = 'markers': the fit needs the pose solved from each photo's markers, which "
+                         "rrte extract writes into the centerline's JSON sidecar; extract the photos with this config.")
+    return [cam.with_pose(np.asarray(p["rvec"], float), np.asarray(p["tvec"], float)) for p in poses]
 
 
 def build_forward_model(config: dict) -> ForwardModel:

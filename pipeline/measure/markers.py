@@ -4,22 +4,35 @@ Used by calibration (``rrte calibrate``), extraction (``rrte extract`` masks the
 the pose of ``camera.pose: markers``) and the renderer (which draws them).
 
 * :func:`detect_markers`: ``cv2.aruco.ArucoDetector`` with sub-pixel corner refinement.
-* :func:`pose_from_markers`: markers fixed on the outer face of the front glass at known world
+* :func:`refine_marker_corners`: ArUco's corners of a blurred marker lie inside the true square
+  (``cornerSubPix`` finds saddle points; a marker's corner is an L whose blur pulls it inward, by
+  ~0.5 px for a 1 px blur). Each of the four outer edges is located instead, at sub-pixel, where
+  the linear intensity across it crosses half-way between the black border and the white margin
+  (unbiased for any symmetric blur), the edge points are undistorted and a straight line is fitted
+  to each side; the corners are where adjacent lines meet.
+* :func:`solve_marker_pose`: markers fixed on the outer face of the front glass at known world
   positions -> ``cv2.solvePnP`` (IPPE for coplanar markers, then Levenberg-Marquardt refinement)
-  -> world->camera pose and its RMS reprojection error.
+  -> world->camera pose, its covariance from the PnP Jacobian (the corners' scatter estimated from
+  the reprojection residuals) and the RMS reprojection error. :func:`pose_from_markers` is its
+  short form.
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass, field
 from typing import Sequence
 
 import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..imageio import linear_to_srgb, read_image
-from ..optics.camera import Camera
+from ..imageio import linear_to_srgb, read_image, srgb_to_linear
+from ..optics.camera import Camera, distort_normalised
+
+#: Floor of the corner scatter assumed for the pose covariance, px: with a handful of markers the
+#: reprojection residuals can come out smaller than the corners' real error by chance.
+MIN_CORNER_SIGMA_PX = 0.05
 
 
 def aruco_dictionary(name: str):
@@ -54,6 +67,112 @@ def detect_markers(gray8: np.ndarray, dictionary: str = "DICT_4X4_50") -> tuple[
     return ids.ravel().astype(int), [c.reshape(4, 2).astype(np.float64) for c in corners]
 
 
+def linear_gray(image: np.ndarray | str | os.PathLike) -> np.ndarray:
+    """A linear-intensity float grey image (8-bit input is taken as sRGB-encoded, as photos are)."""
+    if isinstance(image, (str, os.PathLike)):
+        image = read_image(image)[0]
+    a = np.asarray(image)
+    if a.ndim == 3:
+        a = a[..., :3].astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+    if np.asarray(image).dtype == np.uint8:
+        return srgb_to_linear(np.asarray(a, np.float64) / 255.0).astype(np.float32)
+    return np.asarray(a, np.float32)
+
+
+def _edge_points(lin: np.ndarray, a: np.ndarray, b: np.ndarray, inward: np.ndarray, reach: float) -> np.ndarray:
+    """Sub-pixel points of the straight edge from corner a to b: along normals at the middle 70 %
+    of the side, the linear intensity's half-way crossing between the dark inside (``inward``)
+    and the bright outside, within ``reach`` px of the ArUco side."""
+    length = float(np.linalg.norm(b - a))
+    t = np.linspace(0.15, 0.85, max(6, int(length * 0.7)))
+    n = -inward / np.linalg.norm(inward)  # outward normal
+    d = np.arange(-reach, reach + 1e-9, 0.25)
+    base = a[None, :] + t[:, None] * (b - a)[None, :]
+    pts = base[:, None, :] + d[None, :, None] * n[None, None, :]
+    prof = cv2.remap(lin, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    k = max(2, len(d) // 4)
+    lo, hi = prof[:, :k].mean(axis=1), prof[:, -k:].mean(axis=1)
+    out = []
+    for i in range(len(t)):
+        if not hi[i] - lo[i] > 0.2 * max(hi[i], 1e-12):  # no clear dark-to-bright edge here
+            continue
+        half = 0.5 * (lo[i] + hi[i])
+        above = np.flatnonzero(prof[i] >= half)
+        j = above[0] if len(above) else 0
+        if j == 0 or np.any(prof[i, j:] < half):  # not one clean crossing
+            continue
+        f = (half - prof[i, j - 1]) / (prof[i, j] - prof[i, j - 1])
+        out.append(base[i] + (d[j - 1] + f * (d[j] - d[j - 1])) * n)
+    return np.array(out).reshape(-1, 2)
+
+
+def _line(q: np.ndarray) -> tuple[np.ndarray, float]:
+    """Total-least-squares line through points q: unit normal m and offset c (m . x = c)."""
+    c0 = q.mean(axis=0)
+    m = np.linalg.svd(q - c0)[2][-1]
+    return m, float(m @ c0)
+
+
+def refine_marker_corners(lin: np.ndarray, corners: np.ndarray, camera: Camera | None = None) -> np.ndarray:
+    """A detected marker's corners where its four fitted edge lines meet (see the module docstring).
+
+    Parameters
+    ----------
+    lin : ndarray (H, W)
+        Linear-intensity grey image (:func:`linear_gray`).
+    corners : ndarray (4, 2)
+        ArUco's corners (TL, TR, BR, BL), px.
+    camera : Camera, optional
+        Its lens: the lines are fitted in undistorted coordinates (straight there). Without it, in
+        pixels.
+
+    Returns
+    -------
+    ndarray (4, 2)
+        The refined corners, px; ArUco's own where a side shows too few edge points.
+    """
+    c0 = np.asarray(corners, np.float64)
+    side = float(np.mean(np.linalg.norm(c0 - np.roll(c0, -1, axis=0), axis=1)))
+    # the black border is one cell of 6 (4x4 markers) or more: stay inside it and its white margin
+    reach = float(np.clip(side / 12.0, 1.0, 4.0))
+    # the dark and bright levels are read at the ends of each profile, which must be centred on the
+    # edge: from ArUco's corners (~0.5 px inside) the bright end still sees the blur and the
+    # crossing comes out inside; a second pass from the first pass's corners is centred
+    c = c0
+    for _ in range(2):
+        c = _corners_from_edges(lin, c, camera, reach)
+        if c is None:
+            return c0
+    if np.abs(c - c0).max() > reach:
+        return c0
+    return c
+
+
+def _corners_from_edges(lin: np.ndarray, c: np.ndarray, camera: Camera | None, reach: float) -> np.ndarray | None:
+    """One pass of :func:`refine_marker_corners` from corners c; None if a side has too few edge points."""
+    centre = c.mean(axis=0)
+    lines = []
+    for i in range(4):
+        a, b = c[i], c[(i + 1) % 4]
+        mid = 0.5 * (a + b)
+        pts = _edge_points(lin, a, b, centre - mid, reach)
+        if len(pts) < 4:
+            return None
+        q = camera.normalized(pts) if camera is not None else pts
+        lines.append(_line(q))
+    out = []
+    for i in range(4):  # corner i is where side i-1 (from corner i-1) meets side i
+        (m1, c1), (m2, c2) = lines[i - 1], lines[i]
+        A = np.array([m1, m2])
+        if abs(np.linalg.det(A)) < 1e-12:
+            return None
+        out.append(np.linalg.solve(A, [c1, c2]))
+    q = np.array(out)
+    px = distort_normalised(q, camera.K, camera.dist) if camera is not None else q
+    return px if np.all(np.isfinite(px)) else None
+
+
 def marker_corners_world(center: Sequence[float], size: float) -> np.ndarray:
     """World corners (ArUco order TL, TR, BR, BL) of a marker on the front glass's outer face.
 
@@ -85,48 +204,51 @@ def markers_from_config(section: dict) -> list[dict]:
     return out
 
 
-def pose_from_markers(image: np.ndarray, camera: Camera, markers: list[dict], dictionary: str = "DICT_4X4_50",
-                      source: str = "<image>") -> tuple[np.ndarray, np.ndarray, float]:
-    """Camera pose from ArUco markers at known world positions.
+@dataclass
+class MarkerPose:
+    """A camera pose solved from markers.
 
-    Parameters
+    Attributes
     ----------
-    image : ndarray
-        The photo (8-bit or linear float, grey or RGB).
-    camera : Camera
-        Intrinsics and distortion (its pose is ignored).
-    markers : list of dict
-        ``{"id": int, "corners_world": (4, 3)}`` in ArUco corner order (TL, TR, BR, BL), m.
-    dictionary : str
-        ArUco dictionary name.
-
-    Returns
-    -------
-    rvec, tvec : ndarray, shape (3,)
+    rvec, tvec : ndarray (3,)
         World -> camera pose.
-    reprojection_rms : float
-        RMS distance between detected and reprojected marker corners, px.
-
-    Raises
-    ------
-    InputError
-        None of the configured markers is found in the image.
+    covariance : ndarray (6, 6)
+        Covariance of (rvec, tvec) from the PnP Jacobian, ``s^2 (J^T J)^-1`` with ``s`` the corner
+        scatter (:attr:`corner_sigma_px`); it holds the camera's intrinsics fixed.
+    reprojection_rms_px : float
+        RMS distance between the (refined) corners and their reprojection.
+    corner_sigma_px : float
+        Scatter of one corner coordinate, from the residuals (floored at
+        :data:`MIN_CORNER_SIGMA_PX`).
+    object_points, image_points : ndarray (n, 3), (n, 2)
+        The marker corners used: world (m) and image (px).
+    ids : list of int
+        The markers found.
     """
-    g = gray8(image, source)
-    if (g.shape[1], g.shape[0]) != (camera.width, camera.height):
-        raise InputError(f"{source}: image is {g.shape[1]}x{g.shape[0]} px but the camera is {camera.width}x{camera.height}.")
-    ids, corners = detect_markers(g, dictionary)
-    want = {m["id"]: np.asarray(m["corners_world"], float) for m in markers}
-    obj, img = [], []
-    for mid, c in zip(ids, corners):
-        if int(mid) in want:
-            obj.append(want[int(mid)])
-            img.append(c)
-    if not obj:
-        raise InputError(f"{source}: none of the configured ArUco markers ({', '.join(map(str, sorted(want)))}, {dictionary}) "
-                         f"was found in the image (found: {', '.join(map(str, sorted(ids.tolist()))) or 'none'}).")
-    O = np.vstack(obj)
-    P = np.vstack(img)
+
+    rvec: np.ndarray
+    tvec: np.ndarray
+    covariance: np.ndarray
+    reprojection_rms_px: float
+    corner_sigma_px: float
+    object_points: np.ndarray
+    image_points: np.ndarray
+    ids: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """JSON-ready form (the ``pose_from_markers`` entry of an extraction's sidecar)."""
+        return {"rvec": self.rvec.tolist(), "tvec": self.tvec.tolist(), "covariance": self.covariance.tolist(),
+                "reprojection_rms_px": self.reprojection_rms_px, "corner_sigma_px": self.corner_sigma_px,
+                "object_points": self.object_points.tolist(), "image_points": self.image_points.tolist(),
+                "ids": [int(i) for i in self.ids]}
+
+
+def solve_pnp(object_points: np.ndarray, image_points: np.ndarray, camera: Camera,
+              source: str = "<image>") -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """World -> camera pose from corners (IPPE for coplanar ones, then LM), its covariance, the
+    RMS reprojection error and the corner scatter (see :class:`MarkerPose`)."""
+    O = np.ascontiguousarray(object_points, np.float64).reshape(-1, 3)
+    P = np.ascontiguousarray(image_points, np.float64).reshape(-1, 2)
     # coplanar markers: IPPE gives the global solution; then refine all corners jointly
     centered = O - O.mean(axis=0)
     planar = np.linalg.svd(centered, compute_uv=False)[-1] < 1e-9 * max(1.0, np.abs(O).max())
@@ -134,7 +256,64 @@ def pose_from_markers(image: np.ndarray, camera: Camera, markers: list[dict], di
     ok, rvec, tvec = cv2.solvePnP(O, P, camera.K, camera.dist, flags=method)
     if not ok:
         raise InputError(f"{source}: solvePnP found no pose for the detected markers.")
-    rvec, tvec = cv2.solvePnPRefineLM(O, P, camera.K, camera.dist, rvec, tvec)
-    proj, _ = cv2.projectPoints(O, rvec, tvec, camera.K, camera.dist)
-    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - P) ** 2, axis=1))))
-    return rvec.ravel(), tvec.ravel(), rms
+    rvec, tvec = cv2.solvePnPRefineLM(O, P, camera.K, camera.dist, rvec, tvec,
+                                      (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12))
+    proj, J = cv2.projectPoints(O, rvec, tvec, camera.K, camera.dist)
+    r = proj.reshape(-1, 2) - P
+    rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
+    dof = max(1, r.size - 6)
+    sigma = max(MIN_CORNER_SIGMA_PX, float(np.sqrt(np.sum(r ** 2) / dof)))
+    Jp = J[:, :6]
+    cov = sigma ** 2 * np.linalg.pinv(Jp.T @ Jp)
+    return rvec.ravel(), tvec.ravel(), cov, rms, sigma
+
+
+def solve_marker_pose(image: np.ndarray | str | os.PathLike, camera: Camera, markers: list[dict],
+                      dictionary: str = "DICT_4X4_50", source: str = "<image>", refine: bool = True) -> MarkerPose:
+    """Camera pose from ArUco markers at known world positions, with its covariance.
+
+    Parameters
+    ----------
+    image : ndarray or path
+        The photo (8-bit sRGB or linear float, grey or RGB).
+    camera : Camera
+        Intrinsics and distortion (its pose is ignored).
+    markers : list of dict
+        ``{"id": int, "corners_world": (4, 3)}`` in ArUco corner order (TL, TR, BR, BL), m.
+    dictionary : str
+        ArUco dictionary name.
+    refine : bool
+        Locate the corners from the fitted edge lines (:func:`refine_marker_corners`).
+
+    Raises
+    ------
+    InputError
+        None of the configured markers is found in the image.
+    """
+    if isinstance(image, (str, os.PathLike)):
+        image = read_image(image)[0]
+    g = gray8(image, source)
+    if (g.shape[1], g.shape[0]) != (camera.width, camera.height):
+        raise InputError(f"{source}: image is {g.shape[1]}x{g.shape[0]} px but the camera is {camera.width}x{camera.height}.")
+    ids, corners = detect_markers(g, dictionary)
+    want = {m["id"]: np.asarray(m["corners_world"], float) for m in markers}
+    lin = linear_gray(image) if refine else None
+    obj, img, found = [], [], []
+    for mid, c in zip(ids, corners):
+        if int(mid) in want:
+            obj.append(want[int(mid)])
+            img.append(refine_marker_corners(lin, c, camera) if refine else c)
+            found.append(int(mid))
+    if not obj:
+        raise InputError(f"{source}: none of the configured ArUco markers ({', '.join(map(str, sorted(want)))}, {dictionary}) "
+                         f"was found in the image (found: {', '.join(map(str, sorted(ids.tolist()))) or 'none'}).")
+    O, P = np.vstack(obj), np.vstack(img)
+    rvec, tvec, cov, rms, sigma = solve_pnp(O, P, camera, source)
+    return MarkerPose(rvec, tvec, cov, rms, sigma, O, P, found)
+
+
+def pose_from_markers(image: np.ndarray, camera: Camera, markers: list[dict], dictionary: str = "DICT_4X4_50",
+                      source: str = "<image>") -> tuple[np.ndarray, np.ndarray, float]:
+    """(rvec, tvec, RMS reprojection error in px) of :func:`solve_marker_pose`."""
+    mp = solve_marker_pose(image, camera, markers, dictionary, source)
+    return mp.rvec, mp.tvec, mp.reprojection_rms_px

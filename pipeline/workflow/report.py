@@ -784,7 +784,7 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     from tqdm import tqdm
 
     from .. import imageio
-    from ..infer.fit import load_inference_config
+    from ..infer.fit import attach_camera_poses, load_inference_config
     from ..infer.forward import PHYSICAL, build_forward_model, derived_quantities
     from ..infer.priors import ParameterSet
     from ..optics.camera import camera_from_config
@@ -807,6 +807,7 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     fitd = load_fit(fit, names)
     coords = fs["likelihood"]["coordinates"]
     cls = [read_centerline(p, coords) for p in centerlines]
+    attach_camera_poses(cfg, centerlines)
     fm = build_forward_model(cfg)
     if len(fm.times) < len(cls):
         raise InputError(f"{config}: fit.times lists {len(fm.times)} time(s) for {len(cls)} photos.")
@@ -1045,14 +1046,7 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
 
         scale = min(1.0, math.sqrt(render_max_pixels / float(cam_cfg.width * cam_cfg.height)))
         for k, ph in enumerate(photos):
-            cam = cam_cfg
-            sc = cls[k].sidecar or {}
-            if cfg["camera"].get("pose") == "markers":
-                pose = (sc.get("camera") or {})
-                if not pose.get("rvec"):
-                    warnings.append(f"photo {k}: camera pose from markers is not in the sidecar; reproduction skipped.")
-                    continue
-                cam = type(cam_cfg)(cam_cfg.K, cam_cfg.dist, pose["rvec"], pose["tvec"], cam_cfg.width, cam_cfg.height)
+            cam = fm.cams[k if len(fm.cams) > 1 else 0]  # the pose the fit used (markers: per photo or shared)
             rc = render_config(cfg, theta_map, k, fm.times[k], cam, scale=scale, sub_rays=render_sub_rays)
             t0 = time.perf_counter()
             try:

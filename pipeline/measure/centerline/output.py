@@ -171,11 +171,11 @@ def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.
             raise InputError(f"{image_path}: image is {img.shape[1]}x{img.shape[0]} px but camera.width x "
                              f"camera.height is {cam.width}x{cam.height}.")
         if cam_sec.get("pose") == "markers":
-            from ..markers import markers_from_config, pose_from_markers
-            mk = markers_from_config(markers_cfg)
-            rvec, tvec, rms = pose_from_markers(img, cam, mk, dictionary=dictionary, source=str(image_path))
-            cam = cam.with_pose(rvec, tvec)
-            pose_info = {"rvec": rvec.tolist(), "tvec": tvec.tolist(), "reprojection_rms_px": rms}
+            from ..markers import markers_from_config, solve_marker_pose
+            mp = solve_marker_pose(img, cam, markers_from_config(markers_cfg), dictionary=dictionary,
+                                   source=str(image_path))
+            cam = cam.with_pose(mp.rvec, mp.tvec)
+            pose_info = mp.to_dict()  # the fit reads the pose, its covariance and the corners from here
     entry, region = None, None
     if cam is not None:
         geo = predict_beam_geometry(config, cam)

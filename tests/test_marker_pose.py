@@ -1,0 +1,133 @@
+"""The camera pose from ArUco markers: unbiased corners, a covariance that matches the scatter, and
+the fit reading each photo's pose (or one shared pose) from the extraction's sidecars."""
+
+import json
+
+import numpy as np
+import pytest
+from conftest import CONFIGS
+
+from pipeline import config
+from pipeline.errors import InputError
+from pipeline.infer.fit import attach_camera_poses
+from pipeline.infer.forward import ForwardModel
+from pipeline.measure import markers
+from pipeline.optics.camera import look_at
+
+TW = 0.005
+SPOTS = [(0.03, 0.125), (0.37, 0.125), (0.03, 0.015), (0.37, 0.015)]
+
+
+def _markers(size=0.02):
+    return {"dictionary": "DICT_4X4_50", "size": size,
+            "items": [{"id": k, "center": [x, -TW, z]} for k, (x, z) in enumerate(SPOTS)]}
+
+
+def _centre(rvec, tvec):
+    return look_at([0, -1, 0], [0, 0, 0]).with_pose(rvec, tvec).center
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """Four 20 mm markers on the front glass, rendered by rrte from 1 m (fx 2000 px: 40 px markers)."""
+    from pipeline.render import photo, render
+    cfg = config.load(CONFIGS / "bouncing_330.yaml")
+    cfg["camera"].update(width=820, height=320, fx=2000.0, position=[0.205, -1.0, 0.072], target=[0.2, 0.05, 0.07],
+                         up=[0.02, 0.0, 1.0])
+    cfg["render"].update(laser=False, supersample=2)
+    cfg["markers"] = _markers()
+    res = render.render(cfg, progress=False)
+    return cfg, res["camera"], photo.to_srgb8(res["rgb"], exposure=10)
+
+
+def test_refined_marker_corners_put_the_camera_within_0_3_mm(rendered):
+    cfg, cam, img8 = rendered
+    mk = markers.markers_from_config(cfg["markers"])
+    refined = markers.solve_marker_pose(img8, cam, mk)
+    aruco = markers.solve_marker_pose(img8, cam, mk, refine=False)
+    assert sorted(refined.ids) == [0, 1, 2, 3]
+    err = np.linalg.norm(_centre(refined.rvec, refined.tvec) - cam.center)
+    assert err < 3e-4, err
+    # the corners the pose came from are on the true projections to ~0.1 px
+    world = {m["id"]: m["corners_world"] for m in mk}
+    truth = np.vstack([cam.project(world[i]) for i in refined.ids])
+    assert np.abs(refined.image_points - truth).max() < 0.2
+    # ArUco's own corners lie inside the squares: the test can tell the difference
+    assert np.abs(aruco.image_points - truth).max() > 0.3
+    assert refined.reprojection_rms_px < 0.5 * aruco.reprojection_rms_px
+
+
+def test_pose_covariance_is_the_scatter_of_repeated_solutions():
+    cam = look_at([0.21, -1.0, 0.075], [0.2, 0.05, 0.07], up=[0.03, 0, 1], fx=2400.0, width=880, height=320,
+                  dist=[-0.08, 0.02, 0, 0, 0])
+    O = np.vstack([m["corners_world"] for m in markers.markers_from_config(_markers())])
+    P0 = cam.project(O)
+    rng = np.random.default_rng(3)
+    sigma = 0.1
+    sols, covs = [], []
+    for _ in range(300):
+        rvec, tvec, cov, _, s = markers.solve_pnp(O, P0 + rng.normal(0, sigma, P0.shape), cam)
+        sols.append(np.r_[rvec, tvec])
+        covs.append(cov)
+    emp = np.cov(np.array(sols).T)
+    rep = np.mean(covs, axis=0)
+    # each component's standard deviation within 15 % (300 draws: ~4 % sampling error), and the
+    # strong correlations (translation against rotation: the pose's weak direction) reproduced
+    np.testing.assert_allclose(np.sqrt(np.diag(rep)), np.sqrt(np.diag(emp)), rtol=0.15)
+    corr = lambda c: c / np.sqrt(np.outer(np.diag(c), np.diag(c)))  # noqa: E731
+    strong = np.abs(corr(emp)) > 0.5
+    assert strong.sum() > 6  # more than the diagonal
+    assert np.abs(corr(rep) - corr(emp))[strong].max() < 0.05
+
+
+def _sidecar(tmp_path, name, pose):
+    csv = tmp_path / f"{name}.csv"
+    csv.write_text("")
+    (tmp_path / f"{name}.json").write_text(json.dumps({"pose_from_markers": pose.to_dict()}))
+    return csv
+
+
+def test_the_fit_reads_each_photos_pose_or_one_shared_pose(tmp_path):
+    cfg = config.load(CONFIGS / "bouncing_330.yaml")
+    cfg["camera"].update(pose="markers", width=1280, height=800, fx=2400.0)
+    base = look_at([0.2, -1.0, 0.05], [0.2, 0.05, 0.05], fx=2400.0, width=1280, height=800)
+    moved = look_at([0.203, -1.0, 0.052], [0.2, 0.05, 0.05], fx=2400.0, width=1280, height=800)
+    O = np.vstack([m["corners_world"] for m in markers.markers_from_config(_markers())])
+    rng = np.random.default_rng(0)
+    poses = []
+    for cam in (base, moved):
+        P = cam.project(O) + rng.normal(0, 0.05, (len(O), 2))
+        r, t, cov, rms, s = markers.solve_pnp(O, P, cam)
+        poses.append(markers.MarkerPose(r, t, cov, rms, s, O, P, [0, 1, 2, 3]))
+    csvs = [_sidecar(tmp_path, f"p{i}", p) for i, p in enumerate(poses)]
+    cfg["fit"] = {"times": [86400.0, 172800.0]}
+    attach_camera_poses(cfg, csvs)
+    fm = ForwardModel(cfg)
+    assert len(fm.cams) == 2
+    for cam, truth in zip(fm.cams, (base, moved)):
+        assert np.linalg.norm(cam.center - truth.center) < 2e-3
+    assert np.linalg.norm(fm.cams[1].center - fm.cams[0].center) > 2e-3  # the photos' own poses
+    # a camera that did not move: one pose from the corners of both photos
+    cfg["camera"]["marker_pose"] = "shared"
+    attach_camera_poses(cfg, csvs[:1] * 2)
+    shared = ForwardModel(cfg)
+    assert len(shared.cams) == 1
+    one = np.asarray(cfg["fit"]["camera_poses"][0]["covariance"])
+    assert np.all(np.diag(one) < np.diag(poses[0].covariance))  # twice the corners: a tighter pose
+    assert np.linalg.norm(shared.cams[0].center - base.center) < 2e-3
+    # the two photos' beams are predicted through their own poses
+    assert np.abs(fm({}, 1)[:5] - fm({}, 0)[:5]).max() > 1.0
+
+
+def test_a_missing_marker_pose_is_a_clear_error(tmp_path):
+    cfg = config.load(CONFIGS / "bouncing_330.yaml")
+    cfg["camera"]["pose"] = "markers"
+    csv = tmp_path / "c.csv"
+    csv.write_text("")
+    with pytest.raises(InputError, match="has no JSON sidecar"):
+        attach_camera_poses(cfg, [csv])
+    (tmp_path / "c.json").write_text(json.dumps({"pose_from_markers": None}))
+    with pytest.raises(InputError, match="has no marker pose"):
+        attach_camera_poses(cfg, [csv])
+    with pytest.raises(InputError, match="extract the photos with this config"):
+        ForwardModel(cfg)
