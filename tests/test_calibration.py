@@ -49,7 +49,7 @@ def test_auto_distortion_model_adds_k3_only_where_held_out_views_support_it(view
     # a lens with a strong k3: predicted better with it, so auto estimates it
     dist = np.array([-0.12, 0.05, 0.0, 0.0, -0.6])
     strong, _ = charuco_views(make_board(BOARD_DEFAULTS), K_TRUE, dist, SIZE, n_views=8, seed=2)
-    cam3, _, _ = calibrate(strong, BOARD_DEFAULTS)
+    calibrate(strong, BOARD_DEFAULTS)
     held = calibrate.last_info["held_out_rms_px"]
     assert calibrate.last_info["distortion_model"] == "k1k2p1p2k3", held
     assert held["k1k2p1p2k3"] < 0.9 * held["k1k2p1p2"]

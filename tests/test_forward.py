@@ -331,3 +331,45 @@ def test_projection_meets_its_tolerance(cfg):
             x, z = forward._ray_to_plane(q[i, 0], q[i, 1], fm._R, C, tw, ng, liquid.params, liquid.table,
                                          X[i, 1], fm.RAY_STEPS)
             assert math.hypot(x - X[i, 0], z - X[i, 2]) < fm.NEWTON_TOL
+
+
+def _marker_cfg(cfg, cov, sd):
+    """The default scene's camera as a marker pose with covariance ``cov`` and intrinsics errors ``sd``."""
+    import copy
+    c = copy.deepcopy(cfg)
+    cam = cammod.camera_from_config(cfg["camera"])
+    c["camera"]["pose"] = "markers"
+    c["fit"] = {"camera_poses": [{"rvec": cam.rvec.tolist(), "tvec": cam.tvec.tolist(), "covariance": cov.tolist()}],
+                "camera_intrinsics_sd": sd}
+    return c, cam
+
+
+def test_camera_nuisance_parameters_move_the_camera_by_their_standard_errors(cfg):
+    rng = np.random.default_rng(1)
+    B = rng.normal(size=(6, 6)) * np.r_[[1e-4] * 3, [3e-4] * 3]
+    cov = B @ B.T
+    sd = {"fx": 4.0, "cx": 1.5, "cy": 1.2, "k1": 0.01}
+    c, cam = _marker_cfg(cfg, cov, sd)
+    fm = forward.ForwardModel(c)
+    # intrinsics: one standard error each equals the camera with that intrinsic moved (fy with fx)
+    for name, edit in (("fx", lambda s: s.update(fx=cam.K[0, 0] + 4.0, fy=cam.K[1, 1] * (1 + 4.0 / cam.K[0, 0]))),
+                       ("cx", lambda s: s.update(cx=cam.K[0, 2] + 1.5)), ("cy", lambda s: s.update(cy=cam.K[1, 2] + 1.2)),
+                       ("k1", lambda s: s.update(dist=[0.01, 0, 0, 0, 0]))):
+        ref_cfg, _ = _marker_cfg(cfg, cov, sd)
+        edit(ref_cfg["camera"])
+        ref = forward.ForwardModel(ref_cfg)({})
+        got = fm({f"camera_{name}": 1.0})
+        assert got.shape == ref.shape
+        assert np.abs(got - ref).max() < 1e-6, name
+        assert np.abs(got - fm({})).max() > 0.1  # one standard error visibly moves the beam
+    # pose: camera_pose_i moves (rvec, tvec) along the covariance's i-th principal axis by its sd
+    lam, V = np.linalg.eigh(cov)
+    i = np.argmax(lam)
+    for sign in (1.0, -1.0):
+        moved = np.r_[cam.rvec, cam.tvec] + sign * V[:, i] * math.sqrt(lam[i])
+        ref_cfg, _ = _marker_cfg(cfg, cov, sd)
+        ref_cfg["fit"]["camera_poses"][0].update(rvec=moved[:3].tolist(), tvec=moved[3:].tolist())
+        np.testing.assert_allclose(fm({"camera_pose_0": sign}), forward.ForwardModel(ref_cfg)({}), atol=1e-6)
+    # the principal axes come largest first
+    shifts = [np.sqrt(np.mean(np.sum((fm({f"camera_pose_{j}": 1.0}) - fm({})) ** 2, axis=1))) for j in range(6)]
+    assert shifts[0] > shifts[5]

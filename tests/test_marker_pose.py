@@ -131,3 +131,61 @@ def test_a_missing_marker_pose_is_a_clear_error(tmp_path):
         attach_camera_poses(cfg, [csv])
     with pytest.raises(InputError, match="extract the photos with this config"):
         ForwardModel(cfg)
+
+
+def test_intrinsics_errors_move_the_pose_so_the_markers_stay_put(tmp_path):
+    """A changed focal length re-solves the pose from the same corners (the coupling): the markers
+    then reproject where the photo shows them, and the camera moves along its axis."""
+    from pipeline.infer.forward import CAMERA_INTRINSICS
+    cfg, cam, O, P, csv = _calibrated_marker_photo(tmp_path)
+    fs = {"parameters": {}, "camera_uncertainty": False}
+    cfg["fit"] = fs
+    from pipeline.infer.fit import camera_setup
+    camera_setup(cfg, fs, [csv])
+    assert fs["camera_intrinsics_sd"] == {"fx": 6.0, "cx": 2.0, "cy": 2.0, "k1": 0.01}
+    fm = ForwardModel(cfg)
+    j = CAMERA_INTRINSICS.index("fx")
+    values = list(fm._values({}, 0))
+    values[8 + j] = 1.0
+    R, C, K, lens = fm._camera(0, tuple(values))
+    from pipeline.optics.camera import Camera
+    import cv2
+    moved = Camera(np.array([[K[0], 0, K[2]], [0, K[1], K[3]], [0, 0, 1]]), lens[0][:5], cv2.Rodrigues(R)[0], -R @ C,
+                   1280, 800)
+    assert np.abs(moved.project(O) - P).max() < 0.05  # the markers stay put
+    assert abs(np.linalg.norm(C - cam.center) - 6.0 / 2400.0 * 1.0) < 2e-4  # ~1 m * dfx / fx along the axis
+
+
+def test_camera_uncertainty_adds_the_camera_errors_the_beam_can_see(tmp_path):
+    from pipeline.infer.fit import camera_setup
+    cfg, cam, O, P, csv = _calibrated_marker_photo(tmp_path)
+    added = {}
+    for threshold in (0.0, 1e6):
+        fs = {"parameters": {"D": {"prior": "uniform", "lower": 1e-10, "upper": 1e-9}}, "camera_uncertainty": True,
+              "camera_min_shift_px": threshold}
+        cfg["fit"] = fs
+        camera_setup(cfg, fs, [csv])
+        added[threshold] = sorted(set(fs["parameters"]) - {"D"})
+    assert added[0.0] == sorted(["camera_fx", "camera_cx", "camera_cy", "camera_k1"] + [f"camera_pose_{i}" for i in range(6)])
+    assert added[1e6] == []
+    cfg["fit"] = fs = {"parameters": {}, "camera_uncertainty": True}
+    cfg["camera"]["pose"] = "look_at"
+    cfg["camera"]["calibration_file"] = None
+    with pytest.raises(InputError, match="no known uncertainty"):
+        camera_setup(cfg, fs, [csv])
+
+
+def _calibrated_marker_photo(tmp_path):
+    """A config with a calibration file (with standard errors) and pose: markers, and one
+    centerline whose sidecar holds the pose solved from exactly projected marker corners."""
+    from pipeline.optics.camera import write_camera_yaml
+    cfg = config.load(CONFIGS / "bouncing_330.yaml")
+    cam = look_at([0.2, -1.0, 0.05], [0.2, 0.05, 0.05], fx=2400.0, width=1280, height=800)
+    cal = tmp_path / "camera.yaml"
+    write_camera_yaml(cal, cam, extra={"std_intrinsics": np.array([6.0, 6.0, 2.0, 2.0, 0.01, 0.02, 0, 0, 0])})
+    cfg["camera"].update(pose="markers", width=1280, height=800, calibration_file=str(cal))
+    O = np.vstack([m["corners_world"] for m in markers.markers_from_config(_markers())])
+    P = cam.project(O)
+    r, t, cov, rms, s = markers.solve_pnp(O, P, cam)
+    csv = _sidecar(tmp_path, "p0", markers.MarkerPose(r, t, cov, rms, s, O, P, [0, 1, 2, 3]))
+    return cfg, cam, O, P, csv

@@ -60,6 +60,6 @@ def test_every_stage_reads_the_calibration_next_to_the_config(experiment, monkey
                         "-c", rel_config, "-o", "cl.csv"], capture_output=True, text=True, env=env, cwd=elsewhere)
     assert r.returncode == 0, r.stderr
     # the fit stage's inputs from the centerline just written: its forward model has the file's camera
-    _, fs, params, like = build_problem(["cl.csv"], rel_config)
+    _, fs, _, like = build_problem(["cl.csv"], rel_config)
     assert like.forward.cam.K[0, 0] == FX_FILE
     assert np.isfinite(fs["times"][0])

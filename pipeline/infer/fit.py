@@ -770,20 +770,98 @@ def attach_camera_poses(cfg: dict, csv_paths: Sequence[str | Path]) -> None:
             raise InputError(f"{side}: has no marker pose (pose_from_markers); extract {p.name} again with "
                              "camera.pose: markers and this rrte version.")
         found.append(info)
+    from .forward import CAMERA_INTRINSICS
+
+    cam = camera_from_config(cam_sec)
+    points = [(np.asarray(f["object_points"], float), np.asarray(f["image_points"], float)) for f in found]
     if cam_sec.get("marker_pose") == "shared" and found:
-        cam = camera_from_config(cam_sec)
-        O = np.vstack([np.asarray(f["object_points"], float) for f in found])
-        P = np.vstack([np.asarray(f["image_points"], float) for f in found])
-        rvec, tvec, cov, _, _ = solve_pnp(O, P, cam, "camera.marker_pose: shared")
-        found = [{"rvec": rvec.tolist(), "tvec": tvec.tolist(), "covariance": cov.tolist()}]
-    cfg.setdefault("fit", {})["camera_poses"] = [{k: f[k] for k in ("rvec", "tvec", "covariance")} for f in found]
+        points = [(np.vstack([o for o, _ in points]), np.vstack([i for _, i in points]))]
+    sd = (cfg.get("fit") or {}).get("camera_intrinsics_sd") or {}
+    poses = []
+    for O, P in points:
+        rvec, tvec, cov, _, _ = solve_pnp(O, P, cam, "camera.pose: markers")
+        # how the pose re-solved from the same corners moves per standard error of each intrinsic
+        coupling = np.zeros((6, len(CAMERA_INTRINSICS)))
+        for j, name in enumerate(CAMERA_INTRINSICS):
+            if sd.get(name):
+                moved = _moved_intrinsics(cam, name, float(sd[name]))
+                r2, t2, _, _, _ = solve_pnp(O, P, moved, "camera.pose: markers")
+                coupling[:, j] = np.r_[r2 - rvec, t2 - tvec]
+        poses.append({"rvec": rvec.tolist(), "tvec": tvec.tolist(), "covariance": cov.tolist(),
+                      "coupling": coupling.tolist()})
+    cfg.setdefault("fit", {})["camera_poses"] = poses
+
+
+def _moved_intrinsics(cam, name: str, delta: float):
+    """A copy of ``cam`` with one of :data:`CAMERA_INTRINSICS` moved by ``delta`` (fy moves with fx),
+    as the forward model moves it."""
+    from ..optics.camera import Camera
+
+    K, dist = cam.K.copy(), cam.dist.copy() if cam.dist.size else np.zeros(5)
+    if name == "fx":
+        K[1, 1] *= 1.0 + delta / K[0, 0]
+        K[0, 0] += delta
+    elif name == "cx":
+        K[0, 2] += delta
+    elif name == "cy":
+        K[1, 2] += delta
+    else:
+        dist[0] += delta
+    return Camera(K, dist, cam.rvec, cam.tvec, cam.width, cam.height)
+
+
+def camera_setup(cfg: dict, fs: dict, csv_paths: Sequence[str | Path]) -> None:
+    """Everything the fit needs to know about the camera, before its parameters are built.
+
+    * the calibration's standard errors (``fit.camera_intrinsics_sd``, from the camera file);
+    * with ``camera.pose: markers``, each photo's pose (:func:`attach_camera_poses`);
+    * with ``fit.camera_uncertainty``, the camera nuisance parameters of
+      :mod:`pipeline.infer.forward` added to ``fit.parameters`` (N(0, 1) in standard errors,
+      bounds +-4): those whose one standard error moves the predicted beam of some photo by at
+      least ``fit.camera_min_shift_px`` (RMS over the beam, at the config's medium), unless
+      ``fit.parameters`` names them itself. Pose components are per photo (``_k``) when each
+      photo has its own pose.
+    """
+    from ..measure.calibration import read_standard_errors
+    from .forward import CAMERA_INTRINSICS, CAMERA_POSE
+
+    cal = (cfg.get("camera") or {}).get("calibration_file")
+    sd = read_standard_errors(cal) if cal else {}
+    fs["camera_intrinsics_sd"] = {n: sd[n] for n in CAMERA_INTRINSICS if n in sd}
+    cfg["fit"] = fs
+    attach_camera_poses(cfg, csv_paths)
+    if not fs.get("camera_uncertainty"):
+        return
+    fm = get_forward_model(cfg)
+    n_photos = len(fs.get("times") or [cfg["medium"]["time"]])
+    per_photo = len(fm.cams) > 1
+    names = [f"camera_{n}" for n in fs["camera_intrinsics_sd"]]
+    if cfg["camera"].get("pose") == "markers":
+        names += [f"{p}_{k}" for p in CAMERA_POSE for k in range(n_photos)] if per_photo else list(CAMERA_POSE)
+    if not names:
+        raise InputError("fit.camera_uncertainty: the camera has no known uncertainty (give camera.calibration_file "
+                         "from rrte calibrate, or camera.pose: markers).")
+    base = [np.asarray(fm({}, k)) for k in range(n_photos)]
+    threshold = float(fs.get("camera_min_shift_px", 0.01))
+    for name in names:
+        if name in fs["parameters"]:
+            continue
+        photos = [int(name.rsplit("_", 1)[1])] if per_photo and name.startswith("camera_pose_") else range(n_photos)
+        shift = 0.0
+        for k in photos:
+            moved = np.asarray(fm({name: 1.0}, k))
+            if len(moved) == len(base[k]) and len(moved):
+                shift = max(shift, float(np.sqrt(np.mean(np.sum((moved - base[k]) ** 2, axis=1)))))
+        if shift >= threshold:
+            fs["parameters"][name] = {"prior": "normal", "mu": 0.0, "sigma": 1.0, "lower": -4.0, "upper": 4.0,
+                                      "unit": "sd"}
 
 
 def build_problem(csv_paths: Sequence[str | Path], config_path: str | Path,
                   forward: Callable | None = None) -> tuple[dict, dict, ParameterSet, Likelihood]:
     """Read inputs and assemble ``(config, fit section, parameters, likelihood)`` for the CLI."""
     cfg, fs = load_inference_config(config_path)
-    params = ParameterSet.from_config(fs["parameters"])
+    ParameterSet.from_config(fs["parameters"])  # the user's parameters checked before any work
     lk = fs["likelihood"]
     check_same_experiment(csv_paths)
     datasets = [read_centerline_csv(p, lk["coordinates"]) for p in csv_paths]
@@ -793,7 +871,9 @@ def build_problem(csv_paths: Sequence[str | Path], config_path: str | Path,
     if fs.get("times") is not None and len(fs["times"]) != len(csv_paths):
         raise InputError(f"{config_path}: fit.times has {len(fs['times'])} entries but {len(csv_paths)} "
                          "centerline files were given (one elapsed time per photo, in the same order).")
-    attach_camera_poses(cfg, csv_paths)
+    if forward is None:
+        camera_setup(cfg, fs, csv_paths)
+    params = ParameterSet.from_config(fs["parameters"])
     if forward is None:
         forward = get_forward_model(cfg)
     like = Likelihood(datasets, forward, noise=lk["noise"], nu=lk["nu"], correlation=lk["correlation"],

@@ -784,7 +784,8 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     from tqdm import tqdm
 
     from .. import imageio
-    from ..infer.fit import attach_camera_poses, load_inference_config
+    from ..infer.camera_share import camera_share
+    from ..infer.fit import camera_setup, load_inference_config
     from ..infer.forward import PHYSICAL, build_forward_model, derived_quantities
     from ..infer.priors import ParameterSet
     from ..optics.camera import camera_from_config
@@ -802,12 +803,12 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     # --- read and check every input before any long computation
     config_sha = sha256_file(config)
     cfg, fs = load_inference_config(config)
+    camera_setup(cfg, fs, centerlines)  # the camera poses and nuisance parameters the fit had
     params = ParameterSet.from_config(fs["parameters"])
     names = params.names
     fitd = load_fit(fit, names)
     coords = fs["likelihood"]["coordinates"]
     cls = [read_centerline(p, coords) for p in centerlines]
-    attach_camera_poses(cfg, centerlines)
     fm = build_forward_model(cfg)
     if len(fm.times) < len(cls):
         raise InputError(f"{config}: fit.times lists {len(fm.times)} time(s) for {len(cls)} photos.")
@@ -1038,6 +1039,11 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                                                 f"min {_fmt(np.min(post.acceptance), 3)}"),
                         ("n_eff (min)", _fmt(sm.get("n_eff_min", min((r["ess"] or math.inf) for r in sampler_rows)))),
                         ("time", f"{_fmt(sm.get('time_s'), 3)} s")]
+        share = camera_share(post.flat, names, "D")
+        if share is not None:
+            sampler_info.append(("camera share of D", f"{100 * share['variance_share']:.0f} % of the variance, "
+                                                      f"{100 * share['width_share']:.0f} % of the interval width "
+                                                      f"({len(share['parameters'])} camera parameters)"))
 
     # --- reproduction
     reproductions = []
