@@ -252,9 +252,13 @@ def solve_pnp(object_points: np.ndarray, image_points: np.ndarray, camera: Camer
     # coplanar markers: IPPE gives the global solution; then refine all corners jointly
     centered = O - O.mean(axis=0)
     planar = np.linalg.svd(centered, compute_uv=False)[-1] < 1e-9 * max(1.0, np.abs(O).max())
-    method = cv2.SOLVEPNP_IPPE if planar else (cv2.SOLVEPNP_SQPNP if len(O) >= 4 else cv2.SOLVEPNP_ITERATIVE)
-    ok, rvec, tvec = cv2.solvePnP(O, P, camera.K, camera.dist, flags=method)
-    if not ok:
+    methods = ([cv2.SOLVEPNP_IPPE] if planar else []) + ([cv2.SOLVEPNP_SQPNP] if len(O) >= 4 else []) \
+        + [cv2.SOLVEPNP_ITERATIVE]
+    for method in methods:  # IPPE can return NaN on some exactly planar layouts: then the next
+        ok, rvec, tvec = cv2.solvePnP(O, P, camera.K, camera.dist, flags=method)
+        if ok and np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec)):
+            break
+    else:
         raise InputError(f"{source}: solvePnP found no pose for the detected markers.")
     rvec, tvec = cv2.solvePnPRefineLM(O, P, camera.K, camera.dist, rvec, tvec,
                                       (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12))
