@@ -824,7 +824,8 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     from tqdm import tqdm
 
     from .. import imageio
-    from ..infer.fit import load_inference_config
+    from ..infer.camera_share import camera_share
+    from ..infer.fit import camera_setup, load_inference_config
     from ..infer.forward import PHYSICAL, build_forward_model, derived_quantities
     from ..infer.identified import NAME as IDENT_NAME
     from ..infer.identified import UNIT as IDENT_UNIT
@@ -846,6 +847,7 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     # --- read and check every input before any long computation
     config_sha = sha256_file(config)
     cfg, fs = load_inference_config(config)
+    camera_setup(cfg, fs, centerlines)  # the camera poses and nuisance parameters the fit had
     params = ParameterSet.from_config(fs["parameters"])
     names = params.names
     fitd = load_fit(fit, names)
@@ -1101,6 +1103,11 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                                                 f"min {_fmt(np.min(post.acceptance), 3)}"),
                         ("n_eff (min)", _fmt(sm.get("n_eff_min", min((r["ess"] or math.inf) for r in sampler_rows)))),
                         ("time", f"{_fmt(sm.get('time_s'), 3)} s")]
+        share = camera_share(post.flat, names, "D")
+        if share is not None:
+            sampler_info.append(("camera share of D", f"{100 * share['variance_share']:.0f} % of the variance, "
+                                                      f"{100 * share['width_share']:.0f} % of the interval width "
+                                                      f"({len(share['parameters'])} camera parameters)"))
 
     # --- reproduction
     reproductions = []
@@ -1109,14 +1116,7 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
 
         scale = min(1.0, math.sqrt(render_max_pixels / float(cam_cfg.width * cam_cfg.height)))
         for k, ph in enumerate(photos):
-            cam = cam_cfg
-            sc = cls[k].sidecar or {}
-            if cfg["camera"].get("pose") == "markers":
-                pose = (sc.get("camera") or {})
-                if not pose.get("rvec"):
-                    warnings.append(f"photo {k}: camera pose from markers is not in the sidecar; reproduction skipped.")
-                    continue
-                cam = type(cam_cfg)(cam_cfg.K, cam_cfg.dist, pose["rvec"], pose["tvec"], cam_cfg.width, cam_cfg.height)
+            cam = fm.cams[k if len(fm.cams) > 1 else 0]  # the pose the fit used (markers: per photo or shared)
             rc = render_config(cfg, theta_map, k, fm.times[k], cam, scale=scale, sub_rays=render_sub_rays)
             t0 = time.perf_counter()
             try:
