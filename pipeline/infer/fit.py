@@ -797,7 +797,8 @@ def check_same_experiment(paths: Sequence[str | Path], config: dict | None = Non
         rec = (_sidecar(Path(p)) or {}).get("experiment")
         if not isinstance(rec, dict):
             continue  # no record (older sidecar, or a centerline from elsewhere)
-        again = f"extract it again with {config_path} or use the config it was extracted with"
+        # the config is named once, in the sentence's first half: the message stays one readable line
+        again = "extract it again with this config, or fit with the one it was extracted with"
         if rec.get("name") != want["name"]:
             raise InputError(f"{p}: was extracted for experiment '{rec.get('name')}' but {config_path} describes "
                              f"'{want['name']}'; {again}.")
