@@ -31,7 +31,7 @@ _WIN = 7  # cornerSubPix half-window, px (squares are ~26 px)
 
 
 def bos_config(water: bool = False, width: int = 1600, height: int = 1000, fx: float = 2200.0,
-               rays_per_px: int = 16) -> dict:
+               rays_per_px: int = 16, pixel_filter: str = "box") -> dict:
     """The BOS scene (module docstring); ``water``: a homogeneous n = 1.333 liquid instead."""
     cfg = config.load(config.DEFAULT_CONFIG.with_name("checkerboard.yaml"))
     t = cfg["tank"]
@@ -44,7 +44,7 @@ def bos_config(water: bool = False, width: int = 1600, height: int = 1000, fx: f
     # a smaller image is a crop of the same view (same fx), for quick checks
     cfg["camera"].update(width=width, height=height, fx=fx, cx=None, cy=None,
                          position=[0.25, -0.75, 0.06], target=[0.25, 0.05, 0.06])
-    cfg["render"].update(laser=False, supersample=k)
+    cfg["render"].update(laser=False, supersample=k, pixel_filter=pixel_filter)
     cfg["render"]["background"].update(type="checkerboard", plane_y=0.1 + t["wall_thickness"] + 0.002,
                                        origin=[-0.01, -0.01], square=0.01, squares=[52, 14], edge_softness=0.0)
     return cfg
