@@ -1,11 +1,20 @@
 """The Numba trace kernel of the stratified solver and the kernels that evaluate its result.
 
-:func:`_trace_kernel` follows one ray through the scene's boxes: straight segments in homogeneous
-boxes, legs (:mod:`.legs`) joined at turning points (:mod:`.turning`) in graded ones, and at every
-face where the index jumps Snell's law on the tangential momentum and the Fresnel weights
-(:func:`pipeline.physics.fresnel.reflectance`).  It returns packed tables (:mod:`.layout`);
-:func:`_eval_kernel` and :func:`_xy_at_z_kernel` evaluate them, :func:`_many_kernel` traces rays
-in parallel.
+:func:`_trace_kernel` follows one ray through the scene's boxes, a step per box, each step a
+function of its own that Numba inlines into the kernel:
+
+* :func:`_straight_step`: a straight segment through a homogeneous box (:func:`_box_exit`: the
+  face it leaves by, or a box of higher priority it enters);
+* :func:`_curved_step`: legs through a graded box at the invariant beta = |(p_x, p_y)|, each from
+  :func:`_next_leg` (the next turning point g = 0, :mod:`.turning`; the leg from the cache of
+  this trace or integrated, :mod:`.legs`) and ended by :func:`_leg_end` (its far end, a vertical
+  face, or ``max_length``); a level ray on an extremum of n is :func:`_level_step`;
+* at the face, :func:`_interface_event` (Snell's law on the tangential momentum, which is kept
+  exactly, and the Fresnel weights of :func:`pipeline.physics.fresnel.reflectance`; the branch
+  by ``policy``) or :func:`_exit_event`.
+
+It returns packed tables (:mod:`.layout`); :func:`_eval_kernel` and :func:`_xy_at_z_kernel`
+evaluate them, :func:`_many_kernel` traces rays in parallel.
 """
 
 from __future__ import annotations
@@ -27,20 +36,29 @@ from .quadrature import _g, _nz
 from .turning import _find_turn
 
 
+@njit(cache=True, inline="always")
+def _piece_row(pie, npie, curved, r, m, s0, s1, o0, o1, w, err):
+    """Row npie of the piece table (grown if need be) with the columns common to both kinds of
+    piece filled in; returns pie."""
+    pie = _grow(pie, npie + 1)
+    q = pie[npie]
+    q[Q_KIND] = curved
+    q[Q_REG] = r
+    q[Q_S0] = s0
+    q[Q_S1] = s1
+    q[Q_O0] = o0
+    q[Q_O1] = o1
+    q[Q_W] = w
+    q[Q_ERR] = err
+    q[Q_MED] = m
+    return pie
+
+
 @njit(cache=True)
 def _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, dx, dy, dz):
     """Record a straight piece of length L from P along (dx, dy, dz) as row npie; returns pie."""
-    pie = _grow(pie, npie + 1)
+    pie = _piece_row(pie, npie, 0.0, r, m, s, s + L, opl, opl + n * L, w, 0.0)
     q = pie[npie]
-    q[Q_KIND] = 0.0
-    q[Q_REG] = r
-    q[Q_S0] = s
-    q[Q_S1] = s + L
-    q[Q_O0] = opl
-    q[Q_O1] = opl + n * L
-    q[Q_W] = w
-    q[Q_ERR] = 0.0
-    q[Q_MED] = m
     q[Q_X], q[Q_Y], q[Q_Z] = P[0], P[1], P[2]
     q[Q_DX], q[Q_DY], q[Q_DZ] = dx, dy, dz
     q[Q_N] = n
@@ -87,11 +105,468 @@ def _n2_at(kinds, pars, tab, off, m, z):
 
 
 # --------------------------------------------------------------------------- Numba: the tracer
+#
+# The steps of _trace_kernel (module docstring) are inlined into it: one compiled function, as fast
+# as the kernel written out.  The growable tables (pieces, legs, panels, the leg cache) go into a
+# step and come back with their row counts, since growing one replaces the array.
+
+
+@njit(cache=True, inline="always")
+def _box_exit(boxes, r, P, dd):
+    """Where a straight segment from P along the unit direction ``dd`` leaves box r: through one of
+    its faces or into a box of higher priority (lower index) that it enters first.
+
+    Returns (distance, axis, side, face coordinate); axis -1 when no face lies ahead.
+    """
+    b = boxes[r]
+    ax = -1
+    side = 0
+    tmin = np.inf
+    face = 0.0
+    for i in range(3):
+        if dd[i] > 0.0:
+            t = (b[2 * i + 1] - P[i]) / dd[i]
+            fc = b[2 * i + 1]
+        elif dd[i] < 0.0:
+            t = (b[2 * i] - P[i]) / dd[i]
+            fc = b[2 * i]
+        else:
+            continue
+        if t < tmin:
+            tmin, ax, side, face = t, i, (1 if dd[i] > 0.0 else -1), fc
+    for j in range(r):
+        bj = boxes[j]
+        tn = -np.inf
+        tf = np.inf
+        axn = -1
+        fcn = 0.0
+        for i in range(3):
+            if dd[i] != 0.0:
+                t1 = (bj[2 * i] - P[i]) / dd[i]
+                t2 = (bj[2 * i + 1] - P[i]) / dd[i]
+                f1 = bj[2 * i]
+                if t1 > t2:
+                    t1, t2 = t2, t1
+                    f1 = bj[2 * i + 1]
+                if t1 > tn:
+                    tn, axn, fcn = t1, i, f1
+                if t2 < tf:
+                    tf = t2
+            elif P[i] < bj[2 * i] or P[i] > bj[2 * i + 1]:
+                tn = np.inf
+        if 1e-15 < tn <= tf and tn < tmin:
+            tmin, ax, face = tn, axn, fcn
+            side = 1 if dd[axn] > 0.0 else -1
+    return tmin, ax, side, face
+
+
+@njit(cache=True, inline="always")
+def _straight_step(boxes, r, m, kinds, pars, tab, off, P, p, pie, npie, s, opl, w, max_length):
+    """Straight segment through homogeneous box r from P along p, to the face it leaves by (P
+    ends on it) or to ``max_length``.
+
+    Returns (pie, npie, s, opl, status, axis, side): status -1 while the ray goes on.
+    """
+    pm = math.sqrt(p[0] ** 2 + p[1] ** 2 + p[2] ** 2)
+    d0, d1, d2 = p[0] / pm, p[1] / pm, p[2] / pm
+    tmin, ax, side, face = _box_exit(boxes, r, P, (d0, d1, d2))
+    if ax < 0:
+        return pie, npie, s, opl, ST_STUCK, ax, side
+    n = math.sqrt(_n2_at(kinds, pars, tab, off, m, P[2]))
+    L = tmin
+    trunc = s + L > max_length
+    if trunc:
+        L = max_length - s
+    pie = _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, d0, d1, d2)
+    npie += 1
+    P[0] += L * d0
+    P[1] += L * d1
+    P[2] += L * d2
+    s += L
+    opl += n * L
+    if trunc:
+        return pie, npie, s, opl, ST_MAX_LENGTH, ax, side
+    P[ax] = face
+    return pie, npie, s, opl, -1, ax, side
+
+
+@njit(cache=True, inline="always")
+def _horizontal_exit(b, P, beta, ex, ey):
+    """Horizontal distance from P along (ex, ey) to the vertical face of box b it meets first.
+
+    Returns (distance, axis, side); axis -1 (distance inf) for a vertical ray.
+    """
+    hexit = np.inf
+    hax = -1
+    hside = 0
+    for i in range(2):
+        e = ex if i == 0 else ey
+        if beta == 0.0 or e == 0.0:
+            continue
+        t = (b[2 * i + 1] - P[i]) / e if e > 0.0 else (b[2 * i] - P[i]) / e
+        if t < hexit:
+            hexit, hax, hside = t, i, (1 if e > 0.0 else -1)
+    return hexit, hax, hside
+
+
+@njit(cache=True, inline="always")
+def _level_step(b, r, m, P, p, pie, npie, s, opl, w, n, ex, ey, hexit, hax, hside, max_length):
+    """A horizontal ray on an extremum of n (or a flat stretch) is a straight line: to the
+    vertical face (P ends on it) or to ``max_length``.
+
+    Returns (pie, npie, s, opl, status): status -1 while the ray goes on.
+    """
+    L = hexit
+    trunc = s + L > max_length
+    if trunc:
+        L = max_length - s
+    pie = _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, ex, ey, 0.0)
+    npie += 1
+    P[0] += L * ex
+    P[1] += L * ey
+    s += L
+    opl += n * L
+    if trunc or hax < 0:
+        return pie, npie, s, opl, (ST_MAX_LENGTH if trunc else ST_STUCK)
+    P[hax] = b[2 * hax + 1] if hside > 0 else b[2 * hax]
+    p[2] = 0.0
+    return pie, npie, s, opl, -1
+
+
+@njit(cache=True, inline="always")
+def _cached_leg(cache, ncache, z, sigma, beta2, r, start_turn):
+    """The leg this ray has already started from z going ``sigma`` with this beta in box r:
+    (far end, whether it is a turning point, leg index), index -1 if none.
+
+    Cache rows: z_start, sigma, beta2, region, start_turn, z_end, and +-(leg + 1) (+ for a leg
+    that ends at a turning point).
+    """
+    for c in range(ncache):
+        cc = cache[c]
+        if (cc[0] == z and cc[1] == sigma and cc[2] == beta2 and cc[3] == r
+                and cc[4] == (1.0 if start_turn else 0.0)):
+            return cc[5], cc[6] >= 0.0, int(abs(cc[6])) - 1
+    return 0.0, False, -1
+
+
+@njit(cache=True, inline="always")
+def _snap_turn(cache, ncache, ze, beta2, r, b):
+    """A turning point met before with this beta (e.g. the laser's own horizontal start) instead
+    of the new root ``ze`` when they agree to rounding.
+
+    The root of g is fixed only to rounding; snapping onto the earlier one lets the legs repeat
+    bitwise (cache).
+    """
+    tol = 64.0 * 2.2e-16 * max(abs(ze), b[5] - b[4])
+    for c in range(ncache):
+        cc = cache[c]
+        if cc[2] == beta2 and cc[3] == r and cc[4] == 1.0 and abs(cc[0] - ze) <= tol:
+            return cc[0]
+    return ze
+
+
+@njit(cache=True, inline="always")
+def _find_leg(leg, nleg, zlo, zhi, beta2, r):
+    """Index of a leg already integrated over [zlo, zhi] with this beta in box r, else -1."""
+    for c in range(nleg):
+        lr = leg[c]
+        if lr[L_ZLO] == zlo and lr[L_ZHI] == zhi and lr[L_B2] == beta2 and lr[L_REG] == r:
+            return c
+    return -1
+
+
+@njit(cache=True, inline="always")
+def _new_leg(kind, par, tb, r, zlo, zhi, beta2, lo_t, hi_t, sigma, t_left, s_left, nodes, du, want_err,
+             merge_nodes, pan, npan, leg, nleg):
+    """Integrate the leg [zlo, zhi] (:func:`pipeline.optics.stratified.legs._build_leg`) and add
+    its row to the leg table.
+
+    Returns (pan, npan, leg, nleg, whether the leg was cut short: the ray ends inside it, a leg
+    of its own, never reused).
+    """
+    pan, p0, np1, T, S, O, eT, eS, eO, zcut = _build_leg(
+        kind, par, tb, zlo, zhi, beta2, lo_t, hi_t, nodes, du, want_err,
+        pan, npan, merge_nodes, sigma, t_left, s_left)
+    partial = not math.isnan(zcut)
+    if partial:
+        if sigma > 0:
+            zhi, hi_t = zcut, False
+        else:
+            zlo, lo_t = zcut, False
+    leg = _grow(leg, nleg + 1)
+    lr = leg[nleg]
+    lr[L_ZLO], lr[L_ZHI], lr[L_B2] = zlo, zhi, beta2
+    lr[L_REG] = -1.0 if partial else r
+    lr[L_P0], lr[L_P1] = p0, np1
+    lr[L_T], lr[L_S], lr[L_O] = T, S, O
+    lr[L_ET], lr[L_ES], lr[L_EO] = eT, eS, eO
+    gl, _, _ = _g(kind, par, tb, zlo, beta2)
+    gm, _, _ = _g(kind, par, tb, 0.5 * (zlo + zhi), beta2)
+    gh, _, _ = _g(kind, par, tb, zhi, beta2)
+    lr[L_NMAX] = math.sqrt(beta2 + max(gl, gm, gh, 0.0))
+    lr[L_LOT] = 1.0 if lo_t else 0.0
+    lr[L_HIT] = 1.0 if hi_t else 0.0
+    return pan, np1, leg, nleg + 1, partial
+
+
+@njit(cache=True, inline="always")
+def _remember_leg(cache, ncache, z, sigma, beta2, r, start_turn, ze, is_turn, lid):
+    """Add a cache row (:func:`_cached_leg`): this start leads to leg ``lid`` ending at ``ze``."""
+    cache = _grow(cache, ncache + 1)
+    cc = cache[ncache]
+    cc[0], cc[1], cc[2], cc[3] = z, sigma, beta2, r
+    cc[4] = 1.0 if start_turn else 0.0
+    cc[5] = ze
+    cc[6] = (lid + 1.0) if is_turn else -(lid + 1.0)
+    return cache, ncache + 1
+
+
+@njit(cache=True, inline="always")
+def _next_leg(kind, par, tb, b, r, z, sigma, zface, beta2, beta, start_turn, h, hexit, s, max_length,
+              nodes, du, want_err, merge_nodes, pan, npan, leg, nleg, cache, ncache):
+    """The leg from height z going ``sigma``: to the next turning point (:func:`_find_turn`) or
+    the horizontal face ``zface``, from the cache when this start was met before (legs of a
+    bouncing beam repeat exactly), else integrated.
+
+    Returns (far end, whether it is a turning point, leg index, whether the leg was cut short,
+    pan, npan, leg, nleg, cache, ncache).
+    """
+    ze, is_turn, lid = _cached_leg(cache, ncache, z, sigma, beta2, r, start_turn)
+    partial = False
+    if lid < 0:
+        ze, is_turn = _find_turn(kind, par, tb, beta2, z, sigma, zface, start_turn)
+        if is_turn:
+            ze = _snap_turn(cache, ncache, ze, beta2, r, b)
+        zlo, zhi = min(z, ze), max(z, ze)
+        lo_t = (start_turn if sigma > 0 else is_turn)
+        hi_t = (is_turn if sigma > 0 else start_turn)
+        lid = _find_leg(leg, nleg, zlo, zhi, beta2, r)
+        if lid < 0:
+            t_left = (hexit - h) / beta if beta > 0.0 else np.inf
+            pan, npan, leg, nleg, partial = _new_leg(kind, par, tb, r, zlo, zhi, beta2, lo_t, hi_t, sigma,
+                                                     t_left, max_length - s, nodes, du, want_err,
+                                                     merge_nodes, pan, npan, leg, nleg)
+            lid = nleg - 1
+        if not partial:
+            cache, ncache = _remember_leg(cache, ncache, z, sigma, beta2, r, start_turn, ze, is_turn, lid)
+    return ze, is_turn, lid, partial, pan, npan, leg, nleg, cache, ncache
+
+
+@njit(cache=True, inline="always")
+def _leg_end(kind, par, tb, pan, lr, sigma, beta, h, hexit, s, max_length, partial, ze):
+    """Where the ray leaves leg ``lr`` (entered at its z_lo end for ``sigma`` > 0, else at z_hi,
+    horizontal distance h travelled in the box): its far end, a vertical face or ``max_length``.
+
+    Returns (mode: 0 the whole leg, 1 a vertical face, 2 cut at max_length; z there; dT, dS, dO
+    travelled on the leg; the cumulative (T, S, O) from z_lo where the ray entered it).
+    """
+    T, S, O = lr[L_T], lr[L_S], lr[L_O]
+    if sigma > 0:
+        cT0, cS0, cO0 = 0.0, 0.0, 0.0
+    else:
+        cT0, cS0, cO0 = T, S, O
+    mode = 0
+    zend = ze
+    # cumulative integrals (from z_lo) at the leg's far end
+    if sigma > 0:
+        cT, cS, cO = T, S, O
+    else:
+        cT, cS, cO = 0.0, 0.0, 0.0
+    dT = abs(cT - cT0)
+    dS = abs(cS - cS0)
+    face = beta > 0.0 and h + beta * dT >= hexit
+    if partial and not face and not s + dS > max_length:
+        # the ray ends inside a cut leg by construction: only rounding at the
+        # budget's edge can hide which end it reaches first
+        rt = beta * dT / (hexit - h) if beta > 0.0 and hexit > h else 0.0
+        face = rt >= dS / (max_length - s)
+    if face:
+        mode = 1
+        dT = (hexit - h) / beta
+        zend, cT, cS, cO = _leg_invert(kind, par, tb, pan, lr, 0, cT0 + sigma * dT)
+        dS = abs(cS - cS0)
+    if s + dS > max_length or (partial and mode == 0):
+        mode = 2
+        dS = max_length - s
+        zend, cT, cS, cO = _leg_invert(kind, par, tb, pan, lr, 1, cS0 + sigma * dS)
+        dT = abs(cT - cT0)
+    dO = abs(cO - cO0)
+    if mode == 1:
+        dS = abs(cS - cS0)
+    return mode, zend, dT, dS, dO, cT0, cS0, cO0
+
+
+@njit(cache=True)
+def _curved_piece(pie, npie, r, m, s, dS, opl, dO, w, lr, hx, hy, z, ex, ey, beta, lid, sigma, zend, cT0, cS0,
+                  cO0):
+    """Record the stretch of leg ``lid`` travelled from height z (horizontal position (hx, hy))
+    to ``zend`` as row npie; returns pie."""
+    pie = _piece_row(pie, npie, 1.0, r, m, s, s + dS, opl, opl + dO, w, lr[L_NMAX] * lr[L_ET] + lr[L_ES])
+    q = pie[npie]
+    q[Q_HX] = hx
+    q[Q_HY] = hy
+    q[Q_ZS] = z
+    q[Q_EX], q[Q_EY], q[Q_BETA] = ex, ey, beta
+    q[Q_LEG] = lid
+    q[Q_SIG] = sigma
+    q[Q_ZE] = zend
+    q[Q_CT], q[Q_CS], q[Q_CO] = cT0, cS0, cO0
+    return pie
+
+
+@njit(cache=True, inline="always")
+def _curved_step(b, r, m, kind, par, tb, P, p, pie, npie, leg, nleg, pan, npan, cache, ncache, s, opl, w,
+                 max_length, nodes, du, want_err, max_legs, merge_nodes, nlegs_used):
+    """The ray through graded box r (bounds b) from P with momentum p: legs joined at turning
+    points, to a face of the box (P ends on it, p is the momentum there) or to ``max_length``.
+
+    beta = |(p_x, p_y)| and the horizontal direction are invariant; p_z = +-sqrt(g) follows.
+    Returns (pie, npie, leg, nleg, pan, npan, cache, ncache, s, opl, nlegs_used, status, axis,
+    side): status -1 while the ray goes on.
+    """
+    beta2 = p[0] * p[0] + p[1] * p[1]
+    beta = math.sqrt(beta2)
+    if beta > 0.0:
+        ex, ey = p[0] / beta, p[1] / beta
+    else:
+        ex, ey = 1.0, 0.0
+    hexit, hax, hside = _horizontal_exit(b, P, beta, ex, ey)
+    hx0, hy0 = P[0], P[1]
+    z = P[2]
+    h = 0.0
+    g0, _, dg0 = _g(kind, par, tb, z, beta2)
+    sigma = 1.0 if p[2] > 0.0 else (-1.0 if p[2] < 0.0 else 0.0)
+    start_turn = False
+    if g0 <= 0.0 or sigma == 0.0:
+        start_turn = True
+        sigma = 1.0 if dg0 > 0.0 else (-1.0 if dg0 < 0.0 else 0.0)
+    if sigma == 0.0:
+        pie, npie, s, opl, status = _level_step(b, r, m, P, p, pie, npie, s, opl, w, math.sqrt(g0 + beta2), ex,
+                                                ey, hexit, hax, hside, max_length)
+        return pie, npie, leg, nleg, pan, npan, cache, ncache, s, opl, nlegs_used, status, hax, hside
+    zero_legs = 0
+    while True:
+        nlegs_used += 1
+        if nlegs_used > max_legs:
+            return pie, npie, leg, nleg, pan, npan, cache, ncache, s, opl, nlegs_used, ST_MAX_LEGS, -1, 0
+        if zero_legs > 2:
+            # turning back and forth on the spot: no direction lets the ray move
+            return pie, npie, leg, nleg, pan, npan, cache, ncache, s, opl, nlegs_used, ST_STUCK, -1, 0
+        zface = b[5] if sigma > 0 else b[4]
+        ze, is_turn, lid, partial, pan, npan, leg, nleg, cache, ncache = _next_leg(
+            kind, par, tb, b, r, z, sigma, zface, beta2, beta, start_turn, h, hexit, s, max_length, nodes, du,
+            want_err, merge_nodes, pan, npan, leg, nleg, cache, ncache)
+        lr = leg[lid]
+        mode, zend, dT, dS, dO, cT0, cS0, cO0 = _leg_end(kind, par, tb, pan, lr, sigma, beta, h, hexit, s,
+                                                         max_length, partial, ze)
+        if dS > 0.0 or mode != 0:
+            pie = _curved_piece(pie, npie, r, m, s, dS, opl, dO, w, lr, hx0 + ex * h, hy0 + ey * h, z, ex, ey,
+                                beta, lid, sigma, zend, cT0, cS0, cO0)
+            npie += 1
+        s += dS
+        opl += dO
+        h = hexit if mode == 1 else h + beta * dT
+        if mode == 2:
+            P[0], P[1], P[2] = hx0 + ex * h, hy0 + ey * h, zend
+            return pie, npie, leg, nleg, pan, npan, cache, ncache, s, opl, nlegs_used, ST_MAX_LENGTH, -1, 0
+        if mode == 1:
+            P[0], P[1], P[2] = hx0 + ex * h, hy0 + ey * h, zend
+            P[hax] = b[2 * hax + 1] if hside > 0 else b[2 * hax]
+            ge, _, _ = _g(kind, par, tb, zend, beta2)
+            p[0], p[1] = beta * ex, beta * ey
+            p[2] = sigma * math.sqrt(max(ge, 0.0))
+            return pie, npie, leg, nleg, pan, npan, cache, ncache, s, opl, nlegs_used, -1, hax, hside
+        zero_legs = zero_legs + 1 if dS == 0.0 else 0
+        z = ze
+        if is_turn:
+            sigma = -sigma
+            start_turn = True
+            continue
+        P[0], P[1], P[2] = hx0 + ex * h, hy0 + ey * h, zface
+        ge, _, _ = _g(kind, par, tb, zface, beta2)
+        # keep the horizontal momentum bitwise: beta is invariant across z faces
+        p[2] = sigma * math.sqrt(max(ge, 0.0))
+        return pie, npie, leg, nleg, pan, npan, cache, ncache, s, opl, nlegs_used, -1, 2, (1 if sigma > 0 else -1)
+
+
+@njit(cache=True, inline="always")
+def _exit_event(e, P, r, n1, w, s, opl, ax, side):
+    """Fill event row e: the ray leaves the world from box r at P."""
+    e[E_X], e[E_Y], e[E_Z] = P[0], P[1], P[2]
+    e[E_KIND] = EXIT
+    e[E_RF], e[E_RT] = r, -1
+    e[E_N1], e[E_N2] = n1, n1
+    e[E_R], e[E_T] = 0.0, 1.0
+    e[E_WIN], e[E_W] = w, w
+    e[E_S], e[E_OPL] = s, opl
+    e[E_AX], e[E_AY], e[E_AZ], e[E_AW] = 0.0, 0.0, 0.0, 0.0
+    e[E_AXIS], e[E_SIDE] = ax, side
+
+
+@njit(cache=True, inline="always")
+def _interface_event(e, P, p, ax, side, r, rt, n1sq, n2sq, w, s, opl, frac_s, policy):
+    """Snell and Fresnel at the face (normal ``ax``) from box r into box rt at P: fill event row e
+    and turn p into the momentum of the branch followed (``policy``; TIR reflects).
+
+    The tangential momentum is kept exactly, the normal one is sqrt(n2^2 - p_t^2) on
+    transmission.  Returns (the box the ray goes on in, its weight).
+    """
+    n1, n2 = math.sqrt(n1sq), math.sqrt(n2sq)
+    pa = p[ax]
+    pt2 = 0.0
+    for i in range(3):
+        if i != ax:
+            pt2 += p[i] * p[i]
+    pm = math.sqrt(pt2 + pa * pa)
+    cos_i = abs(pa) / pm
+    R, cos_t = reflectance(n1, n2, cos_i, frac_s)
+    _, _, Ts, Tp, _ = fresnel(n1, n2, cos_i)
+    e[E_X], e[E_Y], e[E_Z] = P[0], P[1], P[2]
+    e[E_RF], e[E_RT] = r, rt
+    e[E_N1], e[E_N2] = n1, n2
+    e[E_WIN] = w
+    e[E_S], e[E_OPL] = s, opl
+    e[E_AXIS], e[E_SIDE] = ax, side
+    if cos_t < 0.0:
+        e[E_KIND] = TIR
+        e[E_R], e[E_T] = 1.0, 0.0
+        e[E_AX], e[E_AY], e[E_AZ], e[E_AW] = 0.0, 0.0, 0.0, 0.0
+        p[ax] = -pa
+    else:
+        T = frac_s * Ts + (1.0 - frac_s) * Tp
+        pat = math.copysign(math.sqrt(max(n2sq - pt2, 0.0)), pa)
+        take_reflect = policy == 2 or (policy == 0 and R > T)
+        e[E_R], e[E_T] = R, T
+        if take_reflect:
+            e[E_KIND] = REFLECT
+            alt_w = w * T
+            w = w * R
+            alt_pm = math.sqrt(pt2 + pat * pat)
+            for i in range(3):
+                e[E_AX + i] = (pat if i == ax else p[i]) / alt_pm
+            p[ax] = -pa
+        else:
+            e[E_KIND] = REFRACT
+            alt_w = w * R
+            w = w * T
+            for i in range(3):
+                e[E_AX + i] = (-pa if i == ax else p[i]) / pm
+            p[ax] = pat
+            r = rt
+        e[E_AW] = alt_w
+    e[E_W] = w
+    return r, w
 
 
 @njit(cache=True)
 def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r0, w0, s0, opl0,
                   frac_s, policy, max_events, max_length, nodes, du, want_err, max_legs, merge_nodes):
+    """Trace one ray: box by box, a straight or a curved step to the box's face, then the face's
+    event, until the ray leaves the world or a limit is met.
+
+    Returns (status, pieces, events, legs, panels, s, opl, weight, legs used), the tables packed
+    as :mod:`.layout` describes.
+    """
     pie = np.empty((32, NPIEC))
     npie = np.int64(0)
     ev = np.empty((min(max_events, 64) + 1, NEVC))
@@ -120,360 +595,34 @@ def _trace_kernel(boxes, box_medium, kinds, pars, tab, off, origin, direction, r
     while status < 0:
         m = box_medium[r]
         kind = kinds[m]
-        par = pars[m]
-        tb = tab[off[m]:off[m + 1]]
-        b = boxes[r]
-        ax = -1
-        side = 0
         if kind == _HOM:
-            # ---------------------------------------------------------- straight segment
-            pm = math.sqrt(p[0] ** 2 + p[1] ** 2 + p[2] ** 2)
-            d0, d1, d2 = p[0] / pm, p[1] / pm, p[2] / pm
-            dd = (d0, d1, d2)
-            tmin = np.inf
-            face = 0.0
-            for i in range(3):
-                if dd[i] > 0.0:
-                    t = (b[2 * i + 1] - P[i]) / dd[i]
-                    fc = b[2 * i + 1]
-                elif dd[i] < 0.0:
-                    t = (b[2 * i] - P[i]) / dd[i]
-                    fc = b[2 * i]
-                else:
-                    continue
-                if t < tmin:
-                    tmin, ax, side, face = t, i, (1 if dd[i] > 0.0 else -1), fc
-            for j in range(r):
-                bj = boxes[j]
-                tn = -np.inf
-                tf = np.inf
-                axn = -1
-                fcn = 0.0
-                for i in range(3):
-                    if dd[i] != 0.0:
-                        t1 = (bj[2 * i] - P[i]) / dd[i]
-                        t2 = (bj[2 * i + 1] - P[i]) / dd[i]
-                        f1 = bj[2 * i]
-                        if t1 > t2:
-                            t1, t2 = t2, t1
-                            f1 = bj[2 * i + 1]
-                        if t1 > tn:
-                            tn, axn, fcn = t1, i, f1
-                        if t2 < tf:
-                            tf = t2
-                    elif P[i] < bj[2 * i] or P[i] > bj[2 * i + 1]:
-                        tn = np.inf
-                if 1e-15 < tn <= tf and tn < tmin:
-                    tmin, ax, face = tn, axn, fcn
-                    side = 1 if dd[axn] > 0.0 else -1
-            if ax < 0:
-                status = ST_STUCK
-                break
-            n = math.sqrt(_n2_at(kinds, pars, tab, off, m, P[2]))
-            L = tmin
-            trunc = s + L > max_length
-            if trunc:
-                L = max_length - s
-            pie = _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, d0, d1, d2)
-            npie += 1
-            P[0] += L * d0
-            P[1] += L * d1
-            P[2] += L * d2
-            s += L
-            opl += n * L
-            if trunc:
-                status = ST_MAX_LENGTH
-                break
-            P[ax] = face
+            pie, npie, s, opl, status, ax, side = _straight_step(boxes, r, m, kinds, pars, tab, off, P, p, pie,
+                                                                 npie, s, opl, w, max_length)
         else:
-            # ---------------------------------------------------------- curved segment
-            beta2 = p[0] * p[0] + p[1] * p[1]
-            beta = math.sqrt(beta2)
-            if beta > 0.0:
-                ex, ey = p[0] / beta, p[1] / beta
-            else:
-                ex, ey = 1.0, 0.0
-            hexit = np.inf
-            hax = -1
-            hside = 0
-            for i in range(2):
-                e = ex if i == 0 else ey
-                if beta == 0.0 or e == 0.0:
-                    continue
-                t = (b[2 * i + 1] - P[i]) / e if e > 0.0 else (b[2 * i] - P[i]) / e
-                if t < hexit:
-                    hexit, hax, hside = t, i, (1 if e > 0.0 else -1)
-            hx0, hy0 = P[0], P[1]
-            z = P[2]
-            h = 0.0
-            g0, _, dg0 = _g(kind, par, tb, z, beta2)
-            sigma = 1.0 if p[2] > 0.0 else (-1.0 if p[2] < 0.0 else 0.0)
-            start_turn = False
-            if g0 <= 0.0 or sigma == 0.0:
-                start_turn = True
-                sigma = 1.0 if dg0 > 0.0 else (-1.0 if dg0 < 0.0 else 0.0)
-            if sigma == 0.0:
-                # horizontal ray on an extremum of n (or a flat stretch): a straight line
-                n = math.sqrt(g0 + beta2)
-                L = hexit
-                trunc = s + L > max_length
-                if trunc:
-                    L = max_length - s
-                pie = _straight_piece(pie, npie, r, m, s, L, opl, n, w, P, ex, ey, 0.0)
-                npie += 1
-                P[0] += L * ex
-                P[1] += L * ey
-                s += L
-                opl += n * L
-                if trunc or hax < 0:
-                    status = ST_MAX_LENGTH if trunc else ST_STUCK
-                    break
-                P[hax] = b[2 * hax + 1] if hside > 0 else b[2 * hax]
-                ax, side = hax, hside
-                p[2] = 0.0
-            else:
-                zero_legs = 0
-                while True:
-                    nlegs_used += 1
-                    if nlegs_used > max_legs:
-                        status = ST_MAX_LEGS
-                        break
-                    if zero_legs > 2:
-                        # turning back and forth on the spot: no direction lets the ray move
-                        status = ST_STUCK
-                        break
-                    zface = b[5] if sigma > 0 else b[4]
-                    # -- turning point (cached: legs of a bouncing beam repeat exactly)
-                    ze = 0.0
-                    is_turn = False
-                    lid = -1
-                    partial = False
-                    for c in range(ncache):
-                        cc = cache[c]
-                        if (cc[0] == z and cc[1] == sigma and cc[2] == beta2 and cc[3] == r
-                                and cc[4] == (1.0 if start_turn else 0.0)):
-                            ze = cc[5]
-                            is_turn = cc[6] >= 0.0
-                            lid = int(abs(cc[6])) - 1
-                            break
-                    if lid < 0:
-                        ze, is_turn = _find_turn(kind, par, tb, beta2, z, sigma, zface, start_turn)
-                        if is_turn:
-                            # The root of g is fixed only to rounding; a turning point met before
-                            # with this beta (e.g. the laser's own horizontal start) is the same
-                            # point, and snapping onto it lets the legs repeat bitwise (cache).
-                            tol = 64.0 * 2.2e-16 * max(abs(ze), b[5] - b[4])
-                            for c in range(ncache):
-                                cc = cache[c]
-                                if cc[2] == beta2 and cc[3] == r and cc[4] == 1.0 and abs(cc[0] - ze) <= tol:
-                                    ze = cc[0]
-                                    break
-                        zlo, zhi = min(z, ze), max(z, ze)
-                        lo_t = (start_turn if sigma > 0 else is_turn)
-                        hi_t = (is_turn if sigma > 0 else start_turn)
-                        for c in range(nleg):
-                            lr = leg[c]
-                            if (lr[L_ZLO] == zlo and lr[L_ZHI] == zhi and lr[L_B2] == beta2
-                                    and lr[L_REG] == r):
-                                lid = c
-                                break
-                        partial = False
-                        if lid < 0:
-                            t_left = (hexit - h) / beta if beta > 0.0 else np.inf
-                            pan, p0, np1, T, S, O, eT, eS, eO, zcut = _build_leg(
-                                kind, par, tb, zlo, zhi, beta2, lo_t, hi_t, nodes, du, want_err,
-                                pan, npan, merge_nodes, sigma, t_left, max_length - s)
-                            partial = not math.isnan(zcut)
-                            if partial:
-                                # the ray ends inside: a leg of its own, never reused
-                                if sigma > 0:
-                                    zhi, hi_t = zcut, False
-                                else:
-                                    zlo, lo_t = zcut, False
-                            leg = _grow(leg, nleg + 1)
-                            lr = leg[nleg]
-                            lr[L_ZLO], lr[L_ZHI], lr[L_B2] = zlo, zhi, beta2
-                            lr[L_REG] = -1.0 if partial else r
-                            lr[L_P0], lr[L_P1] = p0, np1
-                            lr[L_T], lr[L_S], lr[L_O] = T, S, O
-                            lr[L_ET], lr[L_ES], lr[L_EO] = eT, eS, eO
-                            gl, _, _ = _g(kind, par, tb, zlo, beta2)
-                            gm, _, _ = _g(kind, par, tb, 0.5 * (zlo + zhi), beta2)
-                            gh, _, _ = _g(kind, par, tb, zhi, beta2)
-                            lr[L_NMAX] = math.sqrt(beta2 + max(gl, gm, gh, 0.0))
-                            lr[L_LOT] = 1.0 if lo_t else 0.0
-                            lr[L_HIT] = 1.0 if hi_t else 0.0
-                            lid = nleg
-                            nleg += 1
-                            npan = np1
-                        if not partial:
-                            cache = _grow(cache, ncache + 1)
-                            cc = cache[ncache]
-                            cc[0], cc[1], cc[2], cc[3] = z, sigma, beta2, r
-                            cc[4] = 1.0 if start_turn else 0.0
-                            cc[5] = ze
-                            cc[6] = (lid + 1.0) if is_turn else -(lid + 1.0)
-                            ncache += 1
-                    lr = leg[lid]
-                    T, S, O = lr[L_T], lr[L_S], lr[L_O]
-                    if sigma > 0:
-                        cT0, cS0, cO0 = 0.0, 0.0, 0.0
-                    else:
-                        cT0, cS0, cO0 = T, S, O
-                    legerr = lr[L_NMAX] * lr[L_ET] + lr[L_ES]
-                    # -- where does this leg end: vertical face, max length, or its end
-                    mode = 0  # 0 full leg, 1 vertical face, 2 truncated
-                    zend = ze
-                    # cumulative integrals (from z_lo) at the leg's far end
-                    if sigma > 0:
-                        cT, cS, cO = T, S, O
-                    else:
-                        cT, cS, cO = 0.0, 0.0, 0.0
-                    dT = abs(cT - cT0)
-                    dS = abs(cS - cS0)
-                    face = beta > 0.0 and h + beta * dT >= hexit
-                    if partial and not face and not s + dS > max_length:
-                        # the ray ends inside a cut leg by construction: only rounding at the
-                        # budget's edge can hide which end it reaches first
-                        rt = beta * dT / (hexit - h) if beta > 0.0 and hexit > h else 0.0
-                        face = rt >= dS / (max_length - s)
-                    if face:
-                        mode = 1
-                        dT = (hexit - h) / beta
-                        zend, cT, cS, cO = _leg_invert(kind, par, tb, pan, lr, 0,
-                                                       cT0 + sigma * dT)
-                        dS = abs(cS - cS0)
-                    if s + dS > max_length or (partial and mode == 0):
-                        mode = 2
-                        dS = max_length - s
-                        zend, cT, cS, cO = _leg_invert(kind, par, tb, pan, lr, 1,
-                                                       cS0 + sigma * dS)
-                        dT = abs(cT - cT0)
-                    dO = abs(cO - cO0)
-                    if mode == 1:
-                        dS = abs(cS - cS0)
-                    if dS > 0.0 or mode != 0:
-                        pie = _grow(pie, npie + 1)
-                        q = pie[npie]
-                        q[Q_KIND] = 1.0
-                        q[Q_REG] = r
-                        q[Q_S0] = s
-                        q[Q_S1] = s + dS
-                        q[Q_O0] = opl
-                        q[Q_O1] = opl + dO
-                        q[Q_W] = w
-                        q[Q_ERR] = legerr
-                        q[Q_MED] = m
-                        q[Q_HX] = hx0 + ex * h
-                        q[Q_HY] = hy0 + ey * h
-                        q[Q_ZS] = z
-                        q[Q_EX], q[Q_EY], q[Q_BETA] = ex, ey, beta
-                        q[Q_LEG] = lid
-                        q[Q_SIG] = sigma
-                        q[Q_ZE] = zend
-                        q[Q_CT], q[Q_CS], q[Q_CO] = cT0, cS0, cO0
-                        npie += 1
-                    s += dS
-                    opl += dO
-                    h = hexit if mode == 1 else h + beta * dT
-                    if mode == 2:
-                        P[0], P[1], P[2] = hx0 + ex * h, hy0 + ey * h, zend
-                        status = ST_MAX_LENGTH
-                        break
-                    if mode == 1:
-                        P[0], P[1], P[2] = hx0 + ex * h, hy0 + ey * h, zend
-                        P[hax] = b[2 * hax + 1] if hside > 0 else b[2 * hax]
-                        ge, _, _ = _g(kind, par, tb, zend, beta2)
-                        p[0], p[1] = beta * ex, beta * ey
-                        p[2] = sigma * math.sqrt(max(ge, 0.0))
-                        ax, side = hax, hside
-                        break
-                    zero_legs = zero_legs + 1 if dS == 0.0 else 0
-                    z = ze
-                    if is_turn:
-                        sigma = -sigma
-                        start_turn = True
-                        continue
-                    P[0], P[1], P[2] = hx0 + ex * h, hy0 + ey * h, zface
-                    ge, _, _ = _g(kind, par, tb, zface, beta2)
-                    # keep the horizontal momentum bitwise: beta is invariant across z faces
-                    p[2] = sigma * math.sqrt(max(ge, 0.0))
-                    ax, side = 2, (1 if sigma > 0 else -1)
-                    break
-                if status >= 0:
-                    break
+            (pie, npie, leg, nleg, pan, npan, cache, ncache, s, opl, nlegs_used, status, ax,
+             side) = _curved_step(boxes[r], r, m, kind, pars[m], tab[off[m]:off[m + 1]], P, p, pie, npie, leg,
+                                  nleg, pan, npan, cache, ncache, s, opl, w, max_length, nodes, du, want_err,
+                                  max_legs, merge_nodes, nlegs_used)
+        if status >= 0:
+            break
         # ---------------------------------------------------------- the face
         rt = _region_after(boxes, P, ax, side)
         ev = _grow(ev, nev + 1)
         if rt < 0:
-            e = ev[nev]
-            e[E_X], e[E_Y], e[E_Z] = P[0], P[1], P[2]
-            e[E_KIND] = EXIT
-            e[E_RF], e[E_RT] = r, -1
             n1 = math.sqrt(_n2_at(kinds, pars, tab, off, box_medium[r], P[2]))
-            e[E_N1], e[E_N2] = n1, n1
-            e[E_R], e[E_T] = 0.0, 1.0
-            e[E_WIN], e[E_W] = w, w
-            e[E_S], e[E_OPL] = s, opl
-            e[E_AX], e[E_AY], e[E_AZ], e[E_AW] = 0.0, 0.0, 0.0, 0.0
-            e[E_AXIS], e[E_SIDE] = ax, side
+            _exit_event(ev[nev], P, r, n1, w, s, opl, ax, side)
             nev += 1
             status = ST_EXIT
             break
-        m1, m2 = box_medium[r], box_medium[rt]
-        n1sq = _n2_at(kinds, pars, tab, off, m1, P[2])
-        n2sq = _n2_at(kinds, pars, tab, off, m2, P[2])
+        n1sq = _n2_at(kinds, pars, tab, off, box_medium[r], P[2])
+        n2sq = _n2_at(kinds, pars, tab, off, box_medium[rt], P[2])
         if n1sq == n2sq:
             r = rt   # no optical interface (air to air)
             continue
         if nev >= max_events:
             status = ST_MAX_EVENTS
             break
-        n1, n2 = math.sqrt(n1sq), math.sqrt(n2sq)
-        pa = p[ax]
-        pt2 = 0.0
-        for i in range(3):
-            if i != ax:
-                pt2 += p[i] * p[i]
-        pm = math.sqrt(pt2 + pa * pa)
-        cos_i = abs(pa) / pm
-        R, cos_t = reflectance(n1, n2, cos_i, frac_s)
-        _, _, Ts, Tp, _ = fresnel(n1, n2, cos_i)
-        e = ev[nev]
-        e[E_X], e[E_Y], e[E_Z] = P[0], P[1], P[2]
-        e[E_RF], e[E_RT] = r, rt
-        e[E_N1], e[E_N2] = n1, n2
-        e[E_WIN] = w
-        e[E_S], e[E_OPL] = s, opl
-        e[E_AXIS], e[E_SIDE] = ax, side
-        if cos_t < 0.0:
-            e[E_KIND] = TIR
-            e[E_R], e[E_T] = 1.0, 0.0
-            e[E_AX], e[E_AY], e[E_AZ], e[E_AW] = 0.0, 0.0, 0.0, 0.0
-            p[ax] = -pa
-        else:
-            T = frac_s * Ts + (1.0 - frac_s) * Tp
-            pat = math.copysign(math.sqrt(max(n2sq - pt2, 0.0)), pa)
-            take_reflect = policy == 2 or (policy == 0 and R > T)
-            e[E_R], e[E_T] = R, T
-            if take_reflect:
-                e[E_KIND] = REFLECT
-                alt_w = w * T
-                w = w * R
-                alt_pm = math.sqrt(pt2 + pat * pat)
-                for i in range(3):
-                    e[E_AX + i] = (pat if i == ax else p[i]) / alt_pm
-                p[ax] = -pa
-            else:
-                e[E_KIND] = REFRACT
-                alt_w = w * R
-                w = w * T
-                for i in range(3):
-                    e[E_AX + i] = (-pa if i == ax else p[i]) / pm
-                p[ax] = pat
-                r = rt
-            e[E_AW] = alt_w
-        e[E_W] = w
+        r, w = _interface_event(ev[nev], P, p, ax, side, r, rt, n1sq, n2sq, w, s, opl, frac_s, policy)
         nev += 1
     return status, pie[:npie], ev[:nev], leg[:nleg], pan[:npan], s, opl, w, nlegs_used
 
