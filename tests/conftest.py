@@ -6,8 +6,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
 
-# Numba compiles each kernel once per machine (cache=True); tests must not pay it per test.
-os.environ.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba_cache"))
+# Numba compiles each kernel once per machine (cache=True) into the folder pipeline/__init__.py
+# names from the source's hash; tests must not pay it per test.
 
 
 @pytest.fixture

@@ -45,7 +45,7 @@ def snakemake(workdir: Path, *args: str, config: dict, timeout: float = HANG_GUA
               background: bool = False):
     cfg = [f"{k}={json.dumps(v)}" for k, v in config.items()]
     cmd = [sys.executable, "-m", "snakemake", "-s", str(SNAKEFILE), "--directory", str(workdir), *args, "--config", *cfg]
-    env = {**os.environ, "NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR", str(ROOT / ".numba_cache"))}
+    env = {**os.environ}
     if background:
         return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
                                 start_new_session=True)
@@ -217,7 +217,7 @@ def test_interrupted_chain_is_continued(tmp_path):
     summ = json.loads((res / "posterior.json").read_text())
     assert summ["resumed"] is True and summ["n_steps"] == 40, (summ, r.stdout[-2000:])
     assert not chain.exists()  # moved onto the declared output ...
-    assert Path(summ["backend"]) == res / "posterior.h5"  # ... and the summary names where it is now
+    assert (tmp_path / summ["backend"]).resolve() == (res / "posterior.h5").resolve()  # ... and the summary says so
     with h5py.File(res / "posterior.h5", "r") as f:
         assert np.array_equal(np.array(f["mcmc"]["chain"][:20]), first)
     rows = rows_of(tmp_path / "res" / "sweeps" / "t1" / "summary.csv")
