@@ -40,9 +40,10 @@ def rendered():
     return cfg, res["camera"], photo.to_srgb8(res["rgb"], exposure=10)
 
 
-@pytest.mark.xfail(strict=True, reason="with issue 14's camera stage (jittered k x k samples, lens in Numba) the "
-                                       "camera centre comes out 1.35 mm off (1.63 mm at supersample 4), 0.077 mm "
-                                       "with the renderer before it; not yet explained")
+@pytest.mark.xfail(strict=True, reason="with issue 14's camera stage (jittered k x k samples) the refined corners "
+                                       "scatter by up to 0.21 px about their true projections (mean 0.001 px) and "
+                                       "the camera centre comes out 1.35 mm off (1.63 mm at supersample 4; 0.077 mm "
+                                       "with the renderer before it)")
 def test_refined_marker_corners_put_the_camera_within_0_3_mm(rendered):
     cfg, cam, img8 = rendered
     mk = markers.markers_from_config(cfg["markers"])
