@@ -21,13 +21,17 @@ def numba_cache_dir() -> str:
     Numba's on-disk cache checks only the file that defines a kernel, but rrte's kernels inline
     functions of other modules (the stratified solver's steps, the camera stage's lens model), so
     after an edit or an upgrade a kernel could be loaded stale, silently. Keyed by a hash of every
-    source file, the cache is never stale; ``$XDG_CACHE_HOME`` (default ``~/.cache``) holds it.
+    source file that uses Numba (a kernel can only call, inline or freeze the globals of those),
+    the cache is never stale, and an edit elsewhere (a report, the CLI) compiles nothing;
+    ``$XDG_CACHE_HOME`` (default ``~/.cache``) holds it.
     """
     pkg = Path(__file__).resolve().parent
     h = hashlib.sha256()
     for p in sorted(pkg.rglob("*.py")):
-        h.update(p.relative_to(pkg).as_posix().encode())
-        h.update(p.read_bytes())
+        data = p.read_bytes()
+        if b"numba" in data:
+            h.update(p.relative_to(pkg).as_posix().encode())
+            h.update(data)
     base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     return str(base / "rrte" / "numba" / h.hexdigest()[:16])
 

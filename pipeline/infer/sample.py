@@ -306,7 +306,8 @@ def _summarise(sampler: emcee.EnsembleSampler, params: ParameterSet, converged: 
     flat = chain[burn::thin].reshape(-1, ndim)
     phys = params.physical(flat)
     n_after = n_steps - burn
-    ess = n_after * nwalkers / tau
+    # no effective sample size where tau could not be estimated (0 on a chain of a few steps)
+    ess = np.where(tau > 0, n_after * nwalkers / np.where(tau > 0, tau, 1.0), np.nan)
     cap_hit = (not converged) and n_steps >= max_steps
     if converged:
         reason = (f"chain of {n_steps} steps ({n_steps - burn} after burn-in) is {(n_steps - burn) / tau_max:.0f} x tau_max = {tau_max:.1f} long "
