@@ -28,15 +28,7 @@ def case(tmp_path_factory):
     return C.bench_render_case(CONFIG, tmp_path_factory.mktemp("render"))
 
 
-# The clean render's completeness is 0.9789 since the tracer records the refracted direction at
-# every face (issue 14): the true curve now reaches ~7 px further into the bounce tip (pixels
-# x 334-340, y 342-344 of the 800x500 render), where the extraction has no point within 1 px (7.7 px
-# away). The truth is right (tests/test_projection.py); the extraction of the tip is what falls short.
-CLEAN_TIP = pytest.mark.xfail(strict=True, reason="clean render: completeness 0.979 < 0.98, the bounce tip's last "
-                                                  "7 px are not measured (see the comment above)")
-
-
-@pytest.mark.parametrize("kind, rms_max", [pytest.param("clean", 0.1, marks=CLEAN_TIP), ("photo", 0.3)])
+@pytest.mark.parametrize("kind, rms_max", [("clean", 0.1), ("photo", 0.3)])
 def test_accuracy_completeness_no_false_segment(case, kind, rms_max):
     r = case[kind]
     assert r["rms_px"] < rms_max

@@ -24,7 +24,10 @@ The method, in order:
 5. *Path*: the longest segment is extended greedily at both ends by continuations or bounce
    corners (the ends' tangent lines meet ahead of both) within ``max_gap_px``, giving one ordered
    curve, oriented from ``entry_pixel`` / ``entry_side``.  With a guide the segments are chained
-   in their order along the predicted curve instead, across occluders and the bottom glass.
+   in their order along the predicted curve instead, across occluders and the bottom glass.  The
+   open ends and both ends of a jump through the bottom glass are continued along their tangents
+   (the ridge stops short of a bounce tip, where the beam meets its mirror image in the bottom);
+   where the beam really ends there is measured in step 6.
 6. *Sub-pixel centre* at full resolution: per point, a Gaussian-plus-linear-background fit of the
    pixels in a small window across the curve (saturated pixels left out: a flank fit), two passes;
    standard error from the fit's sandwich covariance with a measured noise model (variance vs

@@ -62,6 +62,13 @@ class Guide:
         idx = np.clip(np.searchsorted(arc, s), 0, len(arc) - 1)
         return d, s, idx
 
+    def piece_at(self, s: float) -> int:
+        """Which visible piece of the curve (0 first, split as :meth:`locate` splits it) holds the
+        foot at arc length ``s``: segments on two pieces lie either side of the bottom glass."""
+        arc = _arc(self.curve)
+        starts = np.cumsum([0] + [len(pc) for pc in _pieces(self.curve)])[:-1]
+        return int(np.searchsorted(arc[starts], s, side="right")) - 1
+
 
 def _pieces(curve: np.ndarray) -> list[np.ndarray]:
     """Split a predicted curve where it leaves the view: a step over four times the median (the

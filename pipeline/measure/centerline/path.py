@@ -141,7 +141,8 @@ def _beam_path(candidates: list[Candidate], live: list[int], cfg: dict, masks, f
     (:func:`_link_along`); without one they are found from the image alone (:func:`_link`).
 
     Returns the polyline, its bridged points, a piece number per point (a jump through the
-    bottom glass starts a new piece) and the lengths (px) added at the open ends.  Raises
+    bottom glass starts a new piece) and the lengths (px) added at the piece ends that were
+    extended (:func:`_extend_open_ends`).  Raises
     NoBeamError (with the candidates and masks, for an overlay) when the chain is shorter than
     ``extract.min_length_px``; the other live candidates get the reason "not on the beam path".
     """
@@ -159,15 +160,21 @@ def _beam_path(candidates: list[Candidate], live: list[int], cfg: dict, masks, f
     for i in live:
         if i not in chain:
             candidates[i].reason = "not on the beam path"
-    poly, bridge, piece = _chain_polyline(candidates, chain, links)
-    poly, bridge, piece = _orient(poly, bridge, piece, cfg, W, H)
+    poly, bridge, piece, glass = _chain_polyline(candidates, chain, links)
+    poly, bridge, piece, glass = _orient(poly, bridge, piece, glass, cfg, W, H)
     if masks.spot_halo.any():
         poly, bridge, piece = _extend_into_spots(poly, bridge, piece, masks.spot_halo > 0, masks.spot_core > 0,
                                                  reach=3.0 * float(cfg["beam_sigma_px"]) + 3.0 * f + 2.0)
-    # the ridge detector stops a smoothing scale or so short of where a beam ends: continue the
-    # open ends so that the fits reach the end, which _beam_end then measures
+    # the ridge detector stops a smoothing scale or so short of where a beam ends, and short of a
+    # junction such as the bounce tip, where the beam meets its mirror image in the bottom glass:
+    # continue the open ends and both ends of a jump through the bottom glass, so that the fits
+    # reach the end, which _beam_end then measures (an occluder's edges are left alone: the beam
+    # under it is not measured)
+    ends = [(int(piece[0]), False), (int(piece[-1]), True)]
+    for k in glass:
+        ends += [(k, True), (k + 1, False)]
     poly, bridge, piece, ext = _extend_open_ends(poly, bridge, piece, masks.search > 0,
-                                                 reach=6.0 * float(cfg["beam_sigma_px"]) + 2.0 * f)
+                                                 reach=6.0 * float(cfg["beam_sigma_px"]) + 2.0 * f, ends=ends)
     return poly, bridge, piece, ext
 
 
@@ -179,7 +186,8 @@ def _link_along(cands: list[Candidate], live: list[int], cfg: dict, guide) -> tu
     on the chain is a branch or a ghost beside the beam ("not on the beam path").  Consecutive
     segments that continue each other across at most ``max_gap_px`` are bridged; any other gap
     (an occluder, the bottom glass's jump, a bounce corner) starts a new piece, so no point is
-    fitted where the image does not show the beam.  Same return as :func:`_link`.
+    fitted where the image does not show the beam; a jump between two visible pieces of the
+    predicted curve is marked ``glass``.  Same return as :func:`_link`.
     """
     if not live:
         return [], []
@@ -204,7 +212,9 @@ def _link_along(cands: list[Candidate], live: list[int], cfg: dict, guide) -> tu
         g = float(np.hypot(*(q - p)))
         cont = g < 2.0 or (g <= max_gap and float(t @ (q - p)) / g > math.cos(math.radians(20))
                            and float(t @ -tq) > math.cos(math.radians(20)))
-        links.append({"ends": (e_from, e_to), "corner": None, "jump": not cont})
+        # a jump between two visible pieces of the predicted curve is the bottom glass's
+        links.append({"ends": (e_from, e_to), "corner": None, "jump": not cont,
+                      "glass": not cont and guide.piece_at(ext[i][1]) != guide.piece_at(ext[j][0])})
     return chain, links
 
 
@@ -216,7 +226,8 @@ def _link(cands: list[Candidate], live: list[int], cfg: dict,
     :func:`predict_beam_geometry`'s ``bottom_jump_px`` with a margin), at least 2.5 ``max_gap_px``.
 
     Returns the chain of candidate indices (from one end) and, for each consecutive pair, the
-    link (which ends, corner point or None).
+    link (which ends, corner point or None, whether it jumps through the bottom glass: ``jump``
+    and ``glass``).
     """
     if not live:
         return [], []
@@ -305,10 +316,10 @@ def _link(cands: list[Candidate], live: list[int], cfg: dict,
             _, j, side, corner, jump = best
             if at_front:
                 chain.insert(0, j)
-                links.insert(0, {"ends": ((j, side), e_from), "corner": corner, "jump": jump})
+                links.insert(0, {"ends": ((j, side), e_from), "corner": corner, "jump": jump, "glass": jump})
             else:
                 chain.append(j)
-                links.append({"ends": (e_from, (j, side)), "corner": corner, "jump": jump})
+                links.append({"ends": (e_from, (j, side)), "corner": corner, "jump": jump, "glass": jump})
 
     # the beam is the brightest long ridge: a ghost can be as long, never as bright
     start = max(live, key=lambda i: cands[i].length * max(cands[i].intensity, 1e-12))
@@ -321,10 +332,11 @@ def _link(cands: list[Candidate], live: list[int], cfg: dict,
 def _chain_polyline(cands, chain, links):
     """Concatenate the chained segments (oriented) and the bridges between them.
 
-    Returns the polyline, its bridged points and a piece number per point: a jump through the
-    bottom glass is not bridged (nothing is visible there); the piece number changes instead.
+    Returns the polyline, its bridged points, a piece number per point (a jump is not bridged:
+    nothing is visible there; the piece number changes instead) and the pieces ``k`` whose jump
+    to piece ``k + 1`` goes through the bottom glass.
     """
-    pieces, bridge, piece = [], [], []
+    pieces, bridge, piece, glass = [], [], [], []
     pid = 0
     for k, i in enumerate(chain):
         p = cands[i].points
@@ -341,6 +353,8 @@ def _chain_polyline(cands, chain, links):
             prev_end = pieces[-1][-1]
             corner = links[k - 1]["corner"]
             if links[k - 1].get("jump"):
+                if links[k - 1].get("glass"):
+                    glass.append(pid)
                 pid += 1
             else:
                 br = [prev_end] + ([corner] if corner is not None else []) + [p[0]]
@@ -353,7 +367,7 @@ def _chain_polyline(cands, chain, links):
         pieces.append(p)
         bridge.append(np.zeros(len(p), bool))
         piece.append(np.full(len(p), pid))
-    return np.vstack(pieces), np.concatenate(bridge), np.concatenate(piece)
+    return np.vstack(pieces), np.concatenate(bridge), np.concatenate(piece), glass
 
 
 def _densify(poly: np.ndarray, ds: float) -> np.ndarray:
@@ -364,8 +378,8 @@ def _densify(poly: np.ndarray, ds: float) -> np.ndarray:
     return np.column_stack([np.interp(t, s, poly[:, 0]), np.interp(t, s, poly[:, 1])])
 
 
-def _orient(poly, bridge, piece, cfg, W, H):
-    """Put the end nearer the entry first."""
+def _orient(poly, bridge, piece, glass, cfg, W, H):
+    """Put the end nearer the entry first (the glass jumps' pieces renumbered with the pieces)."""
     if cfg["entry_pixel"] is not None:
         e = np.asarray(cfg["entry_pixel"], float)
         first_is_entry = np.hypot(*(poly[0] - e)) <= np.hypot(*(poly[-1] - e))
@@ -375,8 +389,10 @@ def _orient(poly, bridge, piece, cfg, W, H):
                "bottom": lambda p: H - p[1]}[side]
         first_is_entry = key(poly[0]) <= key(poly[-1])
     if not first_is_entry:
-        poly, bridge, piece = poly[::-1].copy(), bridge[::-1].copy(), piece.max() - piece[::-1]
-    return poly, bridge, piece
+        top = int(piece.max())
+        poly, bridge, piece = poly[::-1].copy(), bridge[::-1].copy(), top - piece[::-1]
+        glass = sorted(top - 1 - k for k in glass)
+    return poly, bridge, piece, glass
 
 
 def _extend_into_spots(poly: np.ndarray, bridge: np.ndarray, piece: np.ndarray, halo: np.ndarray,
@@ -423,18 +439,21 @@ def _walk_ends(poly: np.ndarray, bridge: np.ndarray, piece: np.ndarray, walk, sp
 
 
 def _extend_open_ends(poly: np.ndarray, bridge: np.ndarray, piece: np.ndarray, blocked: np.ndarray,
-                      reach: float, span: float = 15.0):
-    """Continue both open ends of the chain straight along their outward tangents by ``reach`` px.
+                      reach: float, ends: list[tuple[int, bool]] | None = None, span: float = 15.0):
+    """Continue piece ends straight along their outward tangents by ``reach`` px.
 
-    The walk (0.5 px steps) stops at the image border and in ``blocked`` pixels (masks, a
-    saturated spot's halo: an end already run into a spot is not extended again).  The new points
-    are initial positions only (flagged like a bridge); :func:`_beam_end` measures where the
-    beam really ends and the points beyond are dropped.
+    ``ends`` lists ``(piece, at_end)``: the piece's last point (``at_end``) or its first; by
+    default the chain's two open ends.  The walk (0.5 px steps) stops at the image border and in
+    ``blocked`` pixels (masks, a saturated spot's halo: an end already run into a spot is not
+    extended again).  The new points are initial positions only (flagged like a bridge);
+    :func:`_beam_end` measures where the beam really ends and the points beyond are dropped.
 
-    Returns the new polyline, bridge and piece arrays and the lengths (px) added at the head and
-    at the tail.
+    Returns the new polyline, bridge and piece arrays and, per end in ``ends``, ``(piece,
+    at_end, length added in px)``.
     """
     H, W = blocked.shape
+    if ends is None:
+        ends = [(int(piece[0]), False), (int(piece[-1]), True)]
 
     def walk(p, t):
         out = []
@@ -446,8 +465,18 @@ def _extend_open_ends(poly: np.ndarray, bridge: np.ndarray, piece: np.ndarray, b
             out.append(q)
         return np.array(out).reshape(-1, 2)
 
-    poly, bridge, piece, head, tail = _walk_ends(poly, bridge, piece, walk, span)
-    return poly, bridge, piece, (0.5 * len(head), 0.5 * len(tail))
+    want = set(ends)
+    P, B, K, ext = [], [], [], {}
+    for k in np.unique(piece):
+        m = piece == k
+        pp, bb = poly[m], bridge[m]
+        head = walk(pp[0], _end_dir(pp, False, span)) if (k, False) in want and len(pp) >= 2 else np.zeros((0, 2))
+        tail = walk(pp[-1], _end_dir(pp, True, span)) if (k, True) in want and len(pp) >= 2 else np.zeros((0, 2))
+        P += [head[::-1], pp, tail]
+        B += [np.ones(len(head), bool), bb, np.ones(len(tail), bool)]
+        K.append(np.full(len(head) + len(pp) + len(tail), k))
+        ext[(int(k), False)], ext[(int(k), True)] = 0.5 * len(head), 0.5 * len(tail)
+    return np.vstack(P), np.concatenate(B), np.concatenate(K), [(k, e, ext[(k, e)]) for k, e in ends]
 
 
 def _resample_chain(poly, bridge, piece, step):

@@ -36,7 +36,7 @@ from .ridges import _arc
 
 
 def _measure(loc: np.ndarray, sat_loc: np.ndarray, masks, poly: np.ndarray, bridge: np.ndarray,
-             piece: np.ndarray, ext: tuple[float, float], cfg: dict, candidates: list) -> Centerline:
+             piece: np.ndarray, ext: list[tuple[int, bool, float]], cfg: dict, candidates: list) -> Centerline:
     """The sub-pixel centres along the linked curve at full resolution (:func:`_refine`), after the
     glow of the saturated spots the beam runs into is subtracted; the rejected candidates other
     than short pieces and straight lines are the distractors whose nearness is flagged."""
@@ -52,7 +52,7 @@ def _measure(loc: np.ndarray, sat_loc: np.ndarray, masks, poly: np.ndarray, brid
 
 
 def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=(), glow=None,
-            ext=(0.0, 0.0)) -> Centerline:
+            ext=()) -> Centerline:
     """Profile fits along the linked curve in two passes (the second re-centred, with the widths of
     the first), the beam's ends, flags, standard errors and the gaps filled: the Centerline."""
     dtree, dpts, dnrm = _distractor_tree(distractors, poly, cfg)
@@ -220,24 +220,25 @@ def _flag_fits(params: np.ndarray, stats: np.ndarray, flags: np.ndarray, has_o: 
 
 
 def _beyond_ends(loc64, usable_c, pts0, piece, ext, new, ok, params, sat_half, sig0) -> np.ndarray:
-    """The points past where the beam ends, on the stretches the open ends were extended by
-    (``ext``: px at the head and the tail).  No slack: on the photo-like images the measured end
-    lies 0.4-0.7 px beyond the true one (JPEG blurs the step in sRGB, which moves the linear half
-    level outward), so the last point kept is within 0.7 px of the end.  An end that cannot be
-    measured keeps only the detected ridge."""
+    """The points past where the beam ends, on the stretches the piece ends were extended by
+    (``ext``: ``(piece, at_end, px added)`` per extended end, :func:`.path._extend_open_ends`).
+    No slack: on the photo-like images the measured end lies 0.4-0.7 px beyond the true one (JPEG
+    blurs the step in sRGB, which moves the linear half level outward), so the last point kept is
+    within 0.7 px of the end.  An end that cannot be measured keeps only the detected ridge."""
     beyond = np.zeros(len(pts0), bool)
-    s_p = np.concatenate([_arc(pts0[piece == k]) for k in np.unique(piece)])  # arc within each piece
-    for at_end, length in ((False, ext[0]), (True, ext[1])):
+    s_p = np.zeros(len(pts0))
+    for k in np.unique(piece):  # arc within each piece
+        s_p[piece == k] = _arc(pts0[piece == k])
+    med_sig = float(np.median(params[ok, 3])) if ok.any() else sig0
+    for k, at_end, length in ext:
         if length <= 0:
             continue
-        pc = piece == (piece[-1] if at_end else piece[0])
-        idx = np.nonzero(pc)[0]
+        idx = np.nonzero(piece == k)[0]
         sp = s_p[idx]
         e = (sp > sp[-1] - length + 1e-9) if at_end else (sp < length - 1e-9)
         order = idx if at_end else idx[::-1]
         e_ord = e if at_end else e[::-1]
         interior = order[~e_ord]
-        med_sig = float(np.median(params[ok, 3])) if ok.any() else sig0
         be = None if len(interior) < 6 else _beam_end(loc64, usable_c, new[interior], ok[interior],
                                                       sat_half[interior], med_sig, reach=length)
         if be is None:
