@@ -89,9 +89,19 @@ def bending(tmp_path_factory):
     return C.bench_render_case(CONFIG.with_name("bending.yaml"), tmp_path_factory.mktemp("bending"))
 
 
-@pytest.mark.xfail(strict=True, reason="configs/bending.yaml is now the paper's bending scene (issue 15: the beam "
-                                       "turns over in the gradient, never reaching the bottom); its clean render "
-                                       "extracts at 0.1048 px rms against the 0.1 px bar")
+# configs/bending.yaml at 800 x 500 px: the beam widens from sigma 0.75 px to 3.4 px along the image
+# (the gradient bends its lower part more); the fits are judged against the beam's own width trend
+# along it (it was the whole beam's median: completeness 0.833, the far third flagged as too wide).
+# Measured (clean / photo): completeness 0.909 / 0.914, rms 0.073 / 0.116 px. Two causes:
+# * 48 laser sub-rays do not sample a beam that widens 4x: past x ~ 700 px the render is separate
+#   streaks, one per sub-ray, not a beam (with 384 sub-rays completeness is 0.9986 / 0.9973);
+# * the Gaussian profile's peak leaves the central ray as the beam widens and skews: 0.26 px above
+#   it at x = 700 px, 0.43 px at 4.2 px width (384 sub-rays: rms 0.140 / 0.154 px), where the
+#   intensity centroid across the beam stays within 0.03 px of the central ray that the truth
+#   (and the forward model) projects.
+@pytest.mark.xfail(strict=True, reason="bending scene: 48 sub-rays render streaks past x ~ 700 px (completeness "
+                                       "0.909 clean) and the Gaussian peak of the widening, skewed beam lies up to "
+                                       "0.43 px off the central ray (rms 0.140 px with 384 sub-rays); see above")
 def test_bending_scene_defaults(bending):
     for kind, rms_max in (("clean", 0.1), ("photo", 0.3)):
         r = bending[kind]

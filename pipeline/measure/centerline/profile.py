@@ -315,6 +315,26 @@ def _runs(mask: np.ndarray, piece: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
+def _width_trend(width: np.ndarray, ok: np.ndarray, degree: int = 2) -> np.ndarray:
+    """The beam's width along the curve as a smooth trend: a robust polynomial of ``degree`` in
+    the point index through ``log(width[ok])`` (points farther than 3 robust sd from it left out,
+    twice).  A beam that widens along its length (a strong gradient: configs/bending.yaml widens
+    from 0.75 to 4 px) is judged by its own width there, while a local bump (a glow around the
+    entry spot) does not move the trend.  The valid widths' median where fewer than 20 are valid."""
+    idx = np.nonzero(ok & np.isfinite(width) & (width > 0))[0]
+    if len(idx) < 20:
+        return np.full(len(width), float(np.median(width[idx])) if len(idx) else np.nan)
+    u = idx / max(len(width) - 1, 1)
+    y = np.log(width[idx])
+    use = np.ones(len(idx), bool)
+    for _ in range(3):
+        c = np.polyfit(u[use], y[use], degree)
+        r = y - np.polyval(c, u)
+        sd = 1.4826 * float(np.median(np.abs(r[use]))) + 1e-6
+        use = np.abs(r) <= 3.0 * sd
+    return np.exp(np.polyval(c, np.arange(len(width)) / max(len(width) - 1, 1)))
+
+
 def _smooth_pieces(pts: np.ndarray, piece: np.ndarray, sigma: float) -> np.ndarray:
     out = pts.copy()
     for k in np.unique(piece):

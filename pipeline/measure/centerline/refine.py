@@ -17,6 +17,7 @@ from .profile import (
     _normals_pieces,
     _saturated_halfwidth,
     _smooth_pieces,
+    _width_trend,
     fit_profiles,
     sandwich_variance,
 )
@@ -97,7 +98,8 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
             upd[ok] = new[ok]
             pts = _smooth_pieces(upd, piece, max(1.0, 1.5 / step))
             if ok.any():
-                sigma_est = np.where(ok, np.clip(sg, 0.5 * sig0, 3 * sig0), float(np.median(sg[ok])))
+                # a failed fit takes the width of the valid ones around it (the beam may widen)
+                sigma_est = np.where(ok, np.clip(sg, 0.5 * sig0, 3 * sig0), _width_trend(sg, ok))
                 sigma_est = np.clip(gaussian_filter1d(sigma_est, 5.0, mode="nearest"), 0.5, None)
     pts0, nrm, params, stats, acf, acfn, vm, vr, fl, args, max_pix, new, ok, sat_half = result
     # the open ends were extended past the detected ridge: drop the points beyond the beam's end
@@ -206,7 +208,9 @@ def _flag_fits(params: np.ndarray, stats: np.ndarray, flags: np.ndarray, has_o: 
     fl[fail] |= FLAG_FIT_FAILED
     A, mu0, sg = params[:, 0], params[:, 1], params[:, 3]
     good = ~fail
-    med_sig = float(np.median(sg[good])) if good.any() else sig0
+    # plausible against the beam's own width here: a beam in a strong gradient widens several
+    # times along its length (configs/bending.yaml: 0.75 to 3.4 px)
+    med_sig = _width_trend(sg, good) if good.any() else np.full(len(sg), sig0)
     bad = good & ((np.abs(mu0) > np.maximum(1.5, 0.75 * med_sig)) | (sg < 0.4 * med_sig) | (sg > 2.5 * med_sig)
                   | (A < 5.0 * np.sqrt(np.maximum(stats[:, 1] / np.maximum(stats[:, 2] - 6, 1), 0))))
     fl[bad] |= FLAG_OUTLIER
