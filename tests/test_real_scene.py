@@ -196,3 +196,60 @@ def test_keep_in_schema(tmp_path):
     p.write_text(yaml.safe_dump(raw))
     with pytest.raises(InputError, match="extract.drop"):
         config.load(p)
+
+
+def test_guide_photo_by_capture_time(tmp_path):
+    """A series fit's MAP curve is evaluated at the photo's own time: its capture time less
+    fit.start_time picks the same curve as naming its index in fit.times, and another time's
+    curve differs (the layer has diffused on)."""
+    from pipeline import config
+    from pipeline.measure.centerline.guide import guide_from_fit
+    raw = yaml.safe_load((SCENE / "scene.yaml").read_text())
+    raw["fit"]["times"] = [21600.0, 86400.0, 259200.0]  # 6 h, 24 h, 72 h
+    raw["fit"]["start_time"] = "2024-03-01T09:00:00"  # the photo was taken 2024-03-02T09:00:00: 24 h
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(raw))
+    cfg = config.load(tmp_path / "s.yaml")
+    fit = _fit_json(tmp_path / "fit.json", TRUE)
+    import datetime as dt
+    by_time = guide_from_fit(cfg, fit, capture_time=dt.datetime(2024, 3, 2, 9, 0, 0))
+    by_index = guide_from_fit(cfg, fit, photo=1)
+    other = guide_from_fit(cfg, fit, photo=2)
+    assert by_time.photo.startswith("t = 86400 s")
+    assert np.array_equal(by_time.curve, by_index.curve)
+    assert np.max(distance_to_polyline(other.curve, by_time.curve)[0]) > 5.0
+    # end to end: rrte extract reads the photo's capture time (EXIF) and says which time it used
+    d = _scene_dir(tmp_path)
+    (d / "scene.yaml").write_text(yaml.safe_dump(raw))
+    r = C.real_scene_case(tmp_path, d, guide=fit)
+    _bars(r)
+    assert r["centerline"].info["guide_photo"].startswith("t = 86400 s")
+    with pytest.raises(InputError, match="not after fit.start_time"):
+        guide_from_fit(cfg, fit, capture_time=dt.datetime(2024, 2, 1))
+
+
+def test_guide_with_the_marker_pose(tmp_path):
+    """With camera.pose: markers the guide's prediction is seen through the pose solved from the
+    photo's own markers, and its spread carries that pose's uncertainty (two 12 mm markers fix the
+    tilt to ~0.05 rad only: the solved pose here is 0.1 rad off, which a guide without the pose's
+    spread turned into "no beam found")."""
+    from pipeline import config
+    from pipeline.measure.centerline.guide import guide_from_fit
+    raw = yaml.safe_load((SCENE / "scene.yaml").read_text())
+    raw["camera"] = {k: v for k, v in raw["camera"].items() if k not in ("rvec", "tvec")}
+    raw["camera"]["pose"] = "markers"
+    d = _scene_dir(tmp_path)
+    (d / "scene.yaml").write_text(yaml.safe_dump(raw))
+    fit = _fit_json(tmp_path / "fit.json", TRUE)
+    r = C.real_scene_case(tmp_path, d, guide=fit)
+    _bars(r)
+    pose = json.loads((tmp_path / "real_scene.json").read_text())["pose_from_markers"]
+    cfg = config.load(d / "scene.yaml")
+    g = guide_from_fit(cfg, fit, pose=pose)
+    # the same curve as a config whose camera is that pose
+    raw2 = dict(raw, camera={**raw["camera"], "pose": "rvec_tvec", "rvec": pose["rvec"], "tvec": pose["tvec"]})
+    (tmp_path / "fixed.yaml").write_text(yaml.safe_dump(raw2))
+    fixed = guide_from_fit(config.load(tmp_path / "fixed.yaml"), fit)
+    assert np.allclose(g.curve, fixed.curve, atol=1e-6)
+    # and a wider spread than the fit's alone, by the pose's uncertainty
+    no_cov = guide_from_fit(cfg, fit, pose={"rvec": pose["rvec"], "tvec": pose["tvec"]})
+    assert np.median(g.sd) > 2.0 * np.median(no_cov.sd)

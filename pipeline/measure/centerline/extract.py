@@ -93,12 +93,14 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     if guide is not None:
         live, overruled = apply_guide(candidates, live, guide, cfg, min_len=max(8.0, 4.0 * s_r) * f)
         guide_note = guide.source + (" (overruled by extract.keep)" if overruled else "")
+        info_photo = guide.photo
         guide = None if overruled else guide
     # 5. path
     info: dict[str, Any] = {"colour_ratio": colour_ratio, "work_downscale": f, "ridge_scale_px": s_r * f, "noise_detection": noise_pix,
                             "n_candidates": len(candidates)}
     if guide_note is not None:
         info["guide"] = guide_note
+        info["guide_photo"] = info_photo  # which photo's time the prediction is for
     poly, bridge, piece, ext = _beam_path(candidates, live, cfg, masks, f, (H, W), source, info, guide, max_jump_px)
     # 6. sub-pixel centres at full resolution
     cl = _measure(loc, sat_loc, masks, poly, bridge, piece, ext, cfg, candidates)

@@ -30,11 +30,13 @@ from .ridges import _arc
 @dataclass
 class Guide:
     """A predicted beam: ``curve`` (M, 2) px in beam order, the RMS spread ``sd`` (M,) px of the
-    drawn curves about it, and ``source`` (for messages: "fit MAP", "prior")."""
+    drawn curves about it, ``source`` (for messages: "fit MAP", "prior") and ``photo`` (which
+    photo's time the prediction is for, :func:`photo_setup`)."""
 
     curve: np.ndarray
     sd: np.ndarray
     source: str
+    photo: str = ""
 
     def tolerance(self, cfg: dict) -> np.ndarray:
         """Allowed distance (px) from the curve at each of its points."""
@@ -95,6 +97,60 @@ def _spread(ref: np.ndarray, draws: list[np.ndarray]) -> np.ndarray:
     return np.sqrt(d2 / len(draws))
 
 
+def photo_setup(config: dict, photo: int | None = None, capture_time=None,
+                pose: dict | None = None) -> tuple[dict, int, str]:
+    """The config the guide's forward model is built from for this photo, the photo's index in it
+    and a note saying which time was used.
+
+    The photo's elapsed time is ``fit.times[photo]`` when ``photo`` is given; otherwise, when the
+    photo has a ``capture_time`` and the config a ``fit.start_time``, the capture time less the
+    start time (a series fit's MAP curve is then evaluated at each photo's own time, as ``rrte
+    fit`` reads the photos' times); otherwise the first of ``fit.times``.  ``pose`` (``rvec``,
+    ``tvec``: the pose ``rrte extract`` solved from this photo's markers, ``camera.pose:
+    markers``) is the camera of the prediction; with its ``covariance`` the curves drawn for the
+    spread draw the pose too (:func:`_with_pose_draws`).
+    """
+    import datetime as _dt
+    fs = dict(config.get("fit") or {})
+    cfg = {**config, "fit": fs}
+    if pose is not None:
+        entry = {"rvec": list(map(float, pose["rvec"])), "tvec": list(map(float, pose["tvec"]))}
+        if pose.get("covariance") is not None:  # the drawn curves then carry the pose's uncertainty
+            entry["covariance"] = np.asarray(pose["covariance"], float).tolist()
+        fs["camera_poses"] = [entry]
+    if photo is not None:
+        return cfg, int(photo), f"photo {int(photo)} of fit.times"
+    start = fs.get("start_time")
+    if capture_time is not None and start:
+        try:
+            t0 = _dt.datetime.fromisoformat(str(start))
+        except ValueError:
+            raise InputError(f"fit.start_time = {start!r} is not an ISO 8601 date-time (e.g. 2024-03-01T09:00:00).") from None
+        tc = capture_time if isinstance(capture_time, _dt.datetime) else _dt.datetime.fromisoformat(str(capture_time))
+        if (tc.tzinfo is None) != (t0.tzinfo is None):  # one of them local time: compare the wall clocks
+            tc, t0 = tc.replace(tzinfo=None), t0.replace(tzinfo=None)
+        t = (tc - t0).total_seconds()
+        if t <= 0:
+            raise InputError(f"the photo was captured at {tc.isoformat()}, not after fit.start_time = {start}.")
+        fs["times"] = [t]
+        return cfg, 0, f"t = {t:.0f} s (capture time - fit.start_time)"
+    return cfg, 0, "photo 0 of fit.times"
+
+
+def _with_pose_draws(cfg: dict, thetas: list[dict], seed: int) -> list[dict]:
+    """The drawn parameter sets (all but the first, the reference) with the marker pose drawn
+    from its covariance: the forward model's ``camera_pose_0..5``, N(0, 1) along its principal
+    axes, when the photo's pose carries a covariance (two small markers fix the pose's tilt to a
+    few hundredths of a radian only: tens of pixels on the far side of the tank)."""
+    poses = (cfg.get("fit") or {}).get("camera_poses") or []
+    if (cfg.get("camera") or {}).get("pose") != "markers" or not poses or poses[0].get("covariance") is None:
+        return thetas
+    from ...infer.forward import CAMERA_POSE
+    rng = np.random.default_rng(seed + 1)
+    return thetas[:1] + [{**th, **dict(zip(CAMERA_POSE, map(float, rng.standard_normal(len(CAMERA_POSE)))))}
+                         for th in thetas[1:]]
+
+
 def _curves(config: dict, thetas: list[dict], photo: int) -> list[np.ndarray]:
     from ...infer.forward import build_forward_model
     fm = build_forward_model(config)
@@ -109,11 +165,12 @@ def _curves(config: dict, thetas: list[dict], photo: int) -> list[np.ndarray]:
     return out
 
 
-def guide_from_fit(config: dict, fit_path: str | os.PathLike, photo: int = 0, n_draws: int = 24,
-                   seed: int = 0) -> Guide:
-    """The MAP curve of ``rrte fit``'s result ``fit_path`` for photo ``photo`` (its index in
-    ``fit.times``) and the spread of curves drawn from the fit's Laplace covariance (none when the
-    fit has no covariance: the tube is ``guide_min_px`` wide)."""
+def guide_from_fit(config: dict, fit_path: str | os.PathLike, photo: int | None = None, n_draws: int = 24,
+                   seed: int = 0, capture_time=None, pose: dict | None = None) -> Guide:
+    """The MAP curve of ``rrte fit``'s result ``fit_path`` for this photo (its index ``photo`` in
+    ``fit.times``, or its capture time and pose: :func:`photo_setup`) and the spread of curves
+    drawn from the fit's Laplace covariance (none when the fit has no covariance: the tube is
+    ``guide_min_px`` wide)."""
     from ...infer.priors import ParameterSet
     path = Path(fit_path)
     try:
@@ -140,31 +197,35 @@ def guide_from_fit(config: dict, fit_path: str | os.PathLike, photo: int = 0, n_
             for z in rng.standard_normal((n_draws, params.ndim)):
                 x = np.clip(x0 + L @ z, params.lower, params.upper)
                 thetas.append({**fixed, **params.to_dict(x)})
-    curves = _curves(config, thetas, photo)
+    cfg, k, note = photo_setup(config, photo, capture_time, pose)
+    curves = _curves(cfg, _with_pose_draws(cfg, thetas, seed), k)
     if not curves or len(curves[0]) < 2:
         raise InputError(f"{path}: the fit's MAP curve does not reach the image.")
-    return Guide(curves[0], _spread(curves[0], curves[1:]), "fit MAP")
+    return Guide(curves[0], _spread(curves[0], curves[1:]), "fit MAP", note)
 
 
-def guide_from_prior(config: dict, photo: int = 0, n_draws: int = 24, seed: int = 0) -> Guide | None:
+def guide_from_prior(config: dict, photo: int | None = None, n_draws: int = 24, seed: int = 0,
+                     capture_time=None, pose: dict | None = None) -> Guide | None:
     """The curve at the config's values and the spread of curves drawn from ``fit.parameters``'
-    priors for photo ``photo``; None when the config has no ``fit.parameters`` or the forward model
-    cannot be built for it (no camera in front of the tank, a medium model it cannot fit)."""
+    priors for this photo (:func:`photo_setup`); None when the config has no ``fit.parameters``
+    or the forward model cannot be built for it (no camera in front of the tank, a medium model
+    it cannot fit)."""
     from ...infer.priors import ParameterSet
     fs = config.get("fit") or {}
     if not fs.get("parameters"):
         return None
+    cfg, k, note = photo_setup(config, photo, capture_time, pose)
     try:
         params = ParameterSet.from_config(fs["parameters"])
         fixed = {p.name: float(p.fixed) for p in params.parameters if p.fixed is not None}
         thetas = [dict(fixed)] + [{**fixed, **params.to_dict(x)}
                                   for x in params.sample_prior(n_draws, np.random.default_rng(seed))]
-        curves = _curves(config, thetas, photo)
+        curves = _curves(cfg, _with_pose_draws(cfg, thetas, seed), k)
     except (InputError, KeyError, TypeError, ValueError):
         return None
     if not curves or len(curves[0]) < 2:
         return None
-    return Guide(curves[0], _spread(curves[0], curves[1:]), "prior")
+    return Guide(curves[0], _spread(curves[0], curves[1:]), "prior", note)
 
 
 def _longest_run(ok: np.ndarray) -> tuple[int, int]:

@@ -166,7 +166,7 @@ def write_overlay(path: str | os.PathLike, image: np.ndarray, cl: Centerline | N
 
 def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.PathLike,
                  overlay: str | os.PathLike | None = None, config_source: str | None = None,
-                 guide: str | os.PathLike | None = None, guide_photo: int = 0) -> Centerline:
+                 guide: str | os.PathLike | None = None, guide_photo: int | None = None) -> Centerline:
     """Read an image, extract its centerline, write CSV + ``<csv>.json`` sidecar (+ overlay PNG).
 
     ``config`` is the full (validated) config dict; the ``extract``, ``camera`` and ``markers``
@@ -204,13 +204,16 @@ def extract_file(image_path: str | os.PathLike, config: dict, out_csv: str | os.
             max_jump = None if geo["bottom_jump_px"] is None else 1.25 * geo["bottom_jump_px"]
     gd = None
     if guide is not None:
+        # the prediction for this photo: its own time (capture time, or --guide-photo) and, with
+        # camera.pose: markers, the pose just solved from its markers
+        when = {"photo": guide_photo, "capture_time": meta.get("capture_time"), "pose": pose_info}
         if str(guide) == "prior":
-            gd = guide_from_prior(config, photo=guide_photo)
+            gd = guide_from_prior(config, **when)
             if gd is None:
                 raise InputError(f"{config_source or 'config'}: --guide prior needs fit.parameters and a camera "
                                  "in front of the tank (the forward model predicts the beam from them).")
         else:
-            gd = guide_from_fit(config, guide, photo=guide_photo)
+            gd = guide_from_fit(config, guide, **when)
     try:
         cl = extract(img, meta, cfg, cam, marker_dictionary=dictionary, source=str(image_path), entry=entry,
                      region=region, guide=gd, max_jump_px=max_jump)
@@ -257,8 +260,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overlay", help="PNG showing the image, the centerline and the rejected candidates")
     parser.add_argument("--guide", help="decide which segments are the beam by the physics: a fit result JSON of "
                         "'rrte fit' (its MAP curve), or 'prior' (the envelope of the config's fit.parameters priors)")
-    parser.add_argument("--guide-photo", type=int, default=0,
-                        help="index of this photo in the config's fit.times, for --guide (default 0)")
+    parser.add_argument("--guide-photo", type=int, default=None,
+                        help="index of this photo in the config's fit.times, for --guide (default: the photo's "
+                        "capture time less fit.start_time when both are known, else 0)")
 
 
 def command(args: argparse.Namespace) -> int:
