@@ -538,9 +538,17 @@ def render_plane(cam: Camera, tex: PlaneTexture, background: float = 0.35, super
 
 
 def charuco_texture(board: "cv2.aruco.CharucoBoard", ppm: float, margin_squares: float = 0.5) -> PlaneTexture:
-    """A ChArUco board image in board coordinates (x right, y down, metres) with a white margin."""
+    """A ChArUco board image in board coordinates (x right, y down, metres) with a white margin.
+
+    ``ppm`` is rounded so that a square is a whole number of texels: ``generateImage`` rounds each
+    square's edges to whole texels, which with fractional squares put the corners up to half a
+    texel off the board's geometry (0.12 px rms, -0.06 px mean in the views of
+    :func:`charuco_views`) and biased a calibration from them (cx by +4.5 px, 2.8 of its standard
+    errors, and p2 by 6).
+    """
     sx, sy = board.getChessboardSize()
     L = board.getSquareLength()
+    ppm = max(round(ppm * L), 1) / L
     w, h = int(round(sx * L * ppm)), int(round(sy * L * ppm))
     core = board.generateImage((w, h), marginSize=0, borderBits=1)
     m = int(round(margin_squares * L * ppm))
