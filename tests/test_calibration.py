@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy.stats import chi2
 from synth_images import charuco_views, marker_corners_world, marker_plane_scene
 
 from pipeline.errors import InputError
@@ -10,6 +11,7 @@ from pipeline.measure.calibration import (
     calibrate,
     calibrate_files,
     make_board,
+    read_covariance,
     read_standard_errors,
 )
 from pipeline.measure.markers import markers_from_config, pose_from_markers
@@ -88,6 +90,17 @@ def test_calibrate_files_writes_yaml_or_nothing(views, tmp_path):
     for name, true, got in (("fx", K_TRUE[0, 0], cam.K[0, 0]), ("cx", K_TRUE[0, 2], cam.K[0, 2]),
                             ("cy", K_TRUE[1, 2], cam.K[1, 2]), ("k1", DIST_TRUE[0], cam.dist[0])):
         assert abs(got - true) < 4 * se[name], (name, got, true, se[name])
+    # the full covariance (poses marginalised) has OpenCV's standard errors on its diagonal, and
+    # the truth is inside its 99.9 % ellipsoid (chi^2 on the estimated intrinsics)
+    names, cov = read_covariance(out)
+    assert names == [n for n in se]
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)), [se[n] for n in names], rtol=1e-3)
+    truth = dict(zip(("fx", "fy", "cx", "cy"), (K_TRUE[0, 0], K_TRUE[1, 1], K_TRUE[0, 2], K_TRUE[1, 2])))
+    truth.update(zip(("k1", "k2", "p1", "p2", "k3"), list(DIST_TRUE) + [0.0] * (5 - len(DIST_TRUE))))
+    got = dict(zip(("fx", "fy", "cx", "cy"), (cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2])))
+    got.update(zip(("k1", "k2", "p1", "p2", "k3"), cam.dist))
+    e = np.array([got[n] - truth[n] for n in names])
+    assert float(e @ np.linalg.solve(cov, e)) < chi2.ppf(0.999, len(names))
     bad_out = tmp_path / "bad.yaml"
     with pytest.raises(InputError):
         calibrate_files(paths[:2], {"board": BOARD_DEFAULTS}, bad_out)

@@ -6,7 +6,11 @@
   reprojection error above ``calibration.max_rms_px``. Its standard errors (OpenCV's
   ``stdDeviationsIntrinsics``, the corner scatter times the Jacobian's inverse) go into the camera
   file (``std_intrinsics``: fx, fy, cx, cy, k1, k2, p1, p2, k3, ...), where the fit reads them
-  (:func:`read_standard_errors`).
+  (:func:`read_standard_errors`). The full covariance of the estimated intrinsics
+  (``covariance_intrinsics``, names in ``covariance_names``; :func:`intrinsic_covariance`, the same
+  Jacobian with every view's pose marginalised) goes there too: fx, cx and the distortion
+  coefficients are strongly correlated (cx with p2, k1 with k2 and fx), so the fit's camera
+  nuisance parameters follow its principal axes (:func:`read_covariance`).
 * ``distortion_model: auto``: k2 and k3 trade off on a dozen views (k3 soaks up noise and moves k2
   far from its true value), so k3 is estimated only where it predicts views left out of the
   calibration better: each view is held out in turn, the others calibrate, and the held-out view's
@@ -153,10 +157,53 @@ def calibrate(images: Sequence[np.ndarray | str | os.PathLike], board: dict | "c
         raise InputError(f"{used[0]}: calibration RMS reprojection error {rms:.3f} px exceeds calibration.max_rms_px = "
                          f"{c['max_rms_px']} px; check the board description and remove blurred photos.")
     cam = Camera(K, dist.ravel(), np.zeros(3), np.zeros(3), size[0], size[1])
+    names, cov = intrinsic_covariance(objs, imgs, cam, out[3], out[4], model)
     cam_info = {"views_used": used, "distortion_model": model, "std_intrinsics": std[:4 + max(dist.size, 5)],
-                "held_out_rms_px": held_out}
+                "held_out_rms_px": held_out, "covariance_names": names, "covariance_intrinsics": cov}
     calibrate.last_info = cam_info  # type: ignore[attr-defined]
     return cam, rms, per_view
+
+
+def intrinsic_covariance(objs: list, imgs: list, cam: Camera, rvecs: Sequence, tvecs: Sequence,
+                         model: str) -> tuple[list[str], np.ndarray]:
+    """Covariance of the intrinsics a calibration estimated, every view's pose marginalised.
+
+    The Gauss-Newton covariance ``s^2 (J^T J)^-1`` of all parameters (the intrinsics of ``model``
+    and each view's rvec, tvec; J from ``cv2.projectPoints``, ``s^2`` the residual variance per
+    coordinate with the parameters' degrees of freedom removed), restricted to the intrinsics; its
+    diagonal is OpenCV's ``stdDeviationsIntrinsics`` squared.
+
+    Returns
+    -------
+    names : list of str
+        The estimated intrinsics, in :data:`STD_NAMES` order (fx, fy, cx, cy, k1, ...).
+    cov : ndarray (n, n)
+    """
+    flags = _MODEL_FLAGS[model]
+    nd = max(cam.dist.size, 5)
+    fixed = {"k1": flags & cv2.CALIB_FIX_K1, "k2": flags & cv2.CALIB_FIX_K2, "k3": flags & cv2.CALIB_FIX_K3,
+             "p1": flags & cv2.CALIB_ZERO_TANGENT_DIST, "p2": flags & cv2.CALIB_ZERO_TANGENT_DIST}
+    if not flags & cv2.CALIB_RATIONAL_MODEL:
+        fixed.update({"k4": 1, "k5": 1, "k6": 1})
+    names = [n for n in STD_NAMES[:4 + nd] if not fixed.get(n)]
+    cols = [STD_NAMES.index(n) for n in names]
+    n_in, n_v = len(cols), len(objs)
+    blocks, res = [], []
+    for i, (o, p) in enumerate(zip(objs, imgs)):
+        proj, jac = cv2.projectPoints(o, rvecs[i], tvecs[i], cam.K, cam.dist)
+        res.append(proj.reshape(-1) - np.asarray(p, float).reshape(-1))
+        blocks.append((jac[:, 6:6 + 4 + nd][:, cols], jac[:, :6]))
+    m = sum(len(r) for r in res)
+    J = np.zeros((m, n_in + 6 * n_v))
+    row = 0
+    for i, (ji, jp) in enumerate(blocks):
+        J[row:row + len(ji), :n_in] = ji
+        J[row:row + len(ji), n_in + 6 * i:n_in + 6 * i + 6] = jp
+        row += len(ji)
+    r = np.concatenate(res)
+    s2 = float(r @ r) / max(m - J.shape[1], 1)
+    cov = s2 * np.linalg.pinv(J.T @ J)[:n_in, :n_in]
+    return names, 0.5 * (cov + cov.T)
 
 
 def _calibrate_points(objs: list, imgs: list, size: tuple[int, int], model: str) -> tuple:
@@ -199,6 +246,23 @@ def read_standard_errors(path: str | os.PathLike) -> dict[str, float]:
     return {name: float(v) for name, v in zip(STD_NAMES, vals) if v > 0}
 
 
+def read_covariance(path: str | os.PathLike) -> tuple[list[str], np.ndarray] | None:
+    """The full covariance of the intrinsics ``rrte calibrate`` wrote into a camera file
+    (``covariance_names``, ``covariance_intrinsics``), or None for a file without it."""
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        names = fs.getNode("covariance_names")
+        cov = fs.getNode("covariance_intrinsics")
+        if names.empty() or cov.empty():
+            return None
+        out = [n for n in names.string().split(";") if n], np.asarray(cov.mat(), float)
+    finally:
+        fs.release()
+    if out[1].shape != (len(out[0]), len(out[0])):
+        raise InputError(f"{path}: covariance_intrinsics is {out[1].shape[0]}x{out[1].shape[1]} but covariance_names names {len(out[0])}.")
+    return out
+
+
 # -- CLI ------------------------------------------------------------------------------------------
 def calibrate_files(paths: Sequence[str | os.PathLike], section: dict | None, out: str | os.PathLike) -> tuple[Camera, float, list[float]]:
     """Calibrate from photo files and write the camera YAML (atomically); nothing is written on failure."""
@@ -212,7 +276,9 @@ def calibrate_files(paths: Sequence[str | os.PathLike], section: dict | None, ou
     info = getattr(calibrate, "last_info", {})
     extra = {"per_view_errors": np.asarray(per_view), "n_views": float(len(per_view)),
              "distortion_model": info.get("distortion_model", cfg["distortion_model"]),
-             "std_intrinsics": np.asarray(info["std_intrinsics"]), "views": ";".join(info.get("views_used", []))}
+             "std_intrinsics": np.asarray(info["std_intrinsics"]), "views": ";".join(info.get("views_used", [])),
+             "covariance_names": ";".join(info["covariance_names"]),
+             "covariance_intrinsics": np.asarray(info["covariance_intrinsics"])}
     for m, v in (info.get("held_out_rms_px") or {}).items():
         extra[f"held_out_rms_px_{m}"] = v
     write_camera_yaml(out, cam, rms=rms, extra=extra)
