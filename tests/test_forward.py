@@ -373,3 +373,28 @@ def test_camera_nuisance_parameters_move_the_camera_by_their_standard_errors(cfg
     # the principal axes come largest first
     shifts = [np.sqrt(np.mean(np.sum((fm({f"camera_pose_{j}": 1.0}) - fm({})) ** 2, axis=1))) for j in range(6)]
     assert shifts[0] > shifts[5]
+
+
+def test_lens_axes_move_the_intrinsics_together_along_the_calibration_covariance(cfg):
+    """camera_lens_i moves (fx, fy, cx, cy, k1, k2, p1, p2) by the i-th scaled principal axis of
+    the calibration's covariance: the beam equals that of a camera with those intrinsics."""
+    import copy
+    names = list(forward.LENS_ORDER[:8])
+    rng = np.random.default_rng(3)
+    B = rng.normal(size=(8, 8)) * np.r_[0.4, 0.4, 0.6, 0.4, 1e-3, 1e-2, 7e-5, 1e-4]
+    cov = B.T @ B
+    lam, V = np.linalg.eigh(cov)
+    axes = V[:, ::-1] * np.sqrt(lam[::-1])
+    c, cam = _marker_cfg(cfg, np.zeros((6, 6)), {})
+    c["fit"]["camera_lens"] = {"names": names, "axes": axes.tolist()}
+    fm = forward.ForwardModel(c)
+    for i in (0, 3):
+        e = dict(zip(names, 3.0 * axes[:, i]))
+        ref_cfg = copy.deepcopy(c)
+        ref_cfg["camera"].update(fx=cam.K[0, 0] + e["fx"], fy=cam.K[1, 1] + e["fy"], cx=cam.K[0, 2] + e["cx"],
+                                 cy=cam.K[1, 2] + e["cy"], dist=[e["k1"], e["k2"], e["p1"], e["p2"], 0.0])
+        ref = forward.ForwardModel(ref_cfg)({})
+        got = fm({f"camera_lens_{i}": 3.0})
+        assert got.shape == ref.shape
+        assert np.abs(got - ref).max() < 1e-6, i
+        assert np.abs(got - fm({})).max() > 0.05

@@ -912,21 +912,24 @@ def attach_camera_poses(cfg: dict, csv_paths: Sequence[str | Path]) -> None:
             raise InputError(f"{side}: has no marker pose (pose_from_markers); extract {p.name} again with "
                              "camera.pose: markers and this rrte version.")
         found.append(info)
-    from .forward import CAMERA_INTRINSICS
+    from .forward import CAMERA_INTRINSICS, lens_axes
 
     cam = camera_from_config(cam_sec)
     points = [(np.asarray(f["object_points"], float), np.asarray(f["image_points"], float)) for f in found]
     if cam_sec.get("marker_pose") == "shared" and found:
         points = [(np.vstack([o for o, _ in points]), np.vstack([i for _, i in points]))]
     sd = (cfg.get("fit") or {}).get("camera_intrinsics_sd") or {}
+    axes = lens_axes((cfg.get("fit") or {}).get("camera_lens"))
     poses = []
     for O, P in points:
         rvec, tvec, cov, _, _ = solve_pnp(O, P, cam, "camera.pose: markers")
         # how the pose re-solved from the same corners moves per standard error of each intrinsic
-        coupling = np.zeros((6, len(CAMERA_INTRINSICS)))
-        for j, name in enumerate(CAMERA_INTRINSICS):
-            if sd.get(name):
-                moved = _moved_intrinsics(cam, name, float(sd[name]))
+        # (columns: CAMERA_INTRINSICS, then the calibration covariance's axes, forward.CAMERA_LENS)
+        moves = [_moved_intrinsics(cam, name, float(sd[name])) if sd.get(name) else None for name in CAMERA_INTRINSICS]
+        moves += [_moved_lens(cam, axes[:, j]) if axes[:, j].any() else None for j in range(axes.shape[1])]
+        coupling = np.zeros((6, len(moves)))
+        for j, moved in enumerate(moves):
+            if moved is not None:
                 r2, t2, _, _, _ = solve_pnp(O, P, moved, "camera.pose: markers")
                 coupling[:, j] = np.r_[r2 - rvec, t2 - tvec]
         poses.append({"rvec": rvec.tolist(), "tvec": tvec.tolist(), "covariance": cov.tolist(),
@@ -952,10 +955,27 @@ def _moved_intrinsics(cam, name: str, delta: float):
     return Camera(K, dist, cam.rvec, cam.tvec, cam.width, cam.height)
 
 
+def _moved_lens(cam, e: np.ndarray):
+    """A copy of ``cam`` with (fx, fy, cx, cy, k1, k2, p1, p2, k3) moved by ``e``, as the forward
+    model moves it for ``camera_lens_*``."""
+    from ..optics.camera import Camera
+
+    K, dist = cam.K.copy(), np.zeros(max(cam.dist.size, 5))
+    dist[:cam.dist.size] = cam.dist
+    K[0, 0] += e[0]
+    K[1, 1] += e[1]
+    K[0, 2] += e[2]
+    K[1, 2] += e[3]
+    dist[:5] += e[4:9]
+    return Camera(K, dist, cam.rvec, cam.tvec, cam.width, cam.height)
+
+
 def camera_setup(cfg: dict, fs: dict, csv_paths: Sequence[str | Path]) -> None:
     """Everything the fit needs to know about the camera, before its parameters are built.
 
-    * the calibration's standard errors (``fit.camera_intrinsics_sd``, from the camera file);
+    * the calibration's uncertainty: the principal axes of its full covariance
+      (``fit.camera_lens``) where the camera file has one, else its standard errors
+      (``fit.camera_intrinsics_sd``);
     * with ``camera.pose: markers``, each photo's pose (:func:`attach_camera_poses`);
     * with ``fit.camera_uncertainty``, the camera nuisance parameters of
       :mod:`pipeline.infer.forward` added to ``fit.parameters`` (N(0, 1) in standard errors,
@@ -964,11 +984,18 @@ def camera_setup(cfg: dict, fs: dict, csv_paths: Sequence[str | Path]) -> None:
       ``fit.parameters`` names them itself. Pose components are per photo (``_k``) when each
       photo has its own pose.
     """
-    from ..measure.calibration import read_standard_errors
-    from .forward import CAMERA_INTRINSICS, CAMERA_POSE
+    from ..measure.calibration import read_covariance, read_standard_errors
+    from .forward import CAMERA_INTRINSICS, CAMERA_LENS, CAMERA_POSE
 
     cal = (cfg.get("camera") or {}).get("calibration_file")
     sd = read_standard_errors(cal) if cal else {}
+    full = read_covariance(cal) if cal else None
+    fs.pop("camera_lens", None)
+    if full is not None:
+        lam, V = np.linalg.eigh(full[1])
+        order = [i for i in np.argsort(lam)[::-1] if lam[i] > 0]
+        fs["camera_lens"] = {"names": full[0], "axes": (V[:, order] * np.sqrt(lam[order])).tolist()}
+        sd = {}  # the full covariance replaces the separate standard errors
     fs["camera_intrinsics_sd"] = {n: sd[n] for n in CAMERA_INTRINSICS if n in sd}
     cfg["fit"] = fs
     attach_camera_poses(cfg, csv_paths)
@@ -978,6 +1005,7 @@ def camera_setup(cfg: dict, fs: dict, csv_paths: Sequence[str | Path]) -> None:
     n_photos = len(fs.get("times") or [cfg["medium"]["time"]])
     per_photo = len(fm.cams) > 1
     names = [f"camera_{n}" for n in fs["camera_intrinsics_sd"]]
+    names += list(CAMERA_LENS[:len((fs.get("camera_lens") or {}).get("axes", [[]])[0])])
     if cfg["camera"].get("pose") == "markers":
         names += [f"{p}_{k}" for p in CAMERA_POSE for k in range(n_photos)] if per_photo else list(CAMERA_POSE)
     if not names:

@@ -31,7 +31,11 @@ wins for photo k): ``D`` (m^2/s), ``sigma0`` (m), ``h0`` (m), ``w_bottom``, ``la
 offsets), and the camera's uncertainty in units of its standard errors (each N(0, 1) a priori):
 ``camera_fx``, ``camera_cx``, ``camera_cy``, ``camera_k1`` (the calibration's standard errors,
 ``fit.camera_intrinsics_sd``; fy moves with fx) and ``camera_pose_0`` ... ``camera_pose_5`` (the
-principal components of the marker pose's covariance, largest first, ``fit.camera_poses``). A
+principal components of the marker pose's covariance, largest first, ``fit.camera_poses``). Where
+the calibration gave the full covariance of its intrinsics (``fit.camera_lens``: ``names`` of
+:data:`LENS_ORDER` and ``axes``, its principal axes scaled by their standard deviations, largest
+first), ``camera_lens_0`` ... move fx, fy, cx, cy and the distortion coefficients together along
+those axes instead (their errors are strongly correlated: cx with p2, k1 with k2). A
 change of the intrinsics also moves the marker pose the way re-solving it from the same marker
 corners would (the ``coupling`` of :func:`pipeline.infer.fit.attach_camera_poses`), so that the
 markers stay where the photo shows them. Anything not in ``theta`` takes the config's value.
@@ -57,8 +61,11 @@ PHYSICAL = ("D", "sigma0", "h0", "w_bottom")
 #: intrinsics moved by ``camera_<name>`` (in standard errors of the calibration)
 CAMERA_INTRINSICS = ("fx", "cx", "cy", "k1")
 CAMERA_POSE = tuple(f"camera_pose_{i}" for i in range(6))
+#: what ``camera_lens_<i>`` move, in this order: the intrinsics a calibration estimates
+LENS_ORDER = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+CAMERA_LENS = tuple(f"camera_lens_{i}" for i in range(len(LENS_ORDER)))
 NUISANCE = ("laser_dz", "laser_tilt", "camera_dx", "camera_dz") + tuple(f"camera_{n}" for n in CAMERA_INTRINSICS) \
-    + CAMERA_POSE
+    + CAMERA_POSE + CAMERA_LENS
 _CAM0 = 4 + 4  # index of camera_fx in the values tuple
 
 
@@ -525,6 +532,8 @@ class ForwardModel:
         fit = self.cfg.get("fit") or {}
         sd = fit.get("camera_intrinsics_sd") or {}
         self._intr_sd = np.array([float(sd.get(n, 0.0)) for n in CAMERA_INTRINSICS])
+        self._lens_axes = lens_axes(fit.get("camera_lens"))
+        n_intr = len(CAMERA_INTRINSICS) + len(CAMERA_LENS)
         self._pose_axes, self._coupling = [], []
         poses = fit.get("camera_poses") if self.cfg["camera"].get("pose") == "markers" else None
         for p in poses or [None] * len(self.cams):
@@ -532,27 +541,34 @@ class ForwardModel:
             lam, V = np.linalg.eigh(0.5 * (cov + cov.T))
             order = np.argsort(lam)[::-1]
             self._pose_axes.append(V[:, order] * np.sqrt(np.clip(lam[order], 0.0, None)))
-            A = p.get("coupling") if p else None
-            self._coupling.append(np.zeros((6, len(CAMERA_INTRINSICS))) if A is None else np.asarray(A, float))
+            A = np.zeros((6, n_intr))
+            if p and p.get("coupling") is not None:  # columns: CAMERA_INTRINSICS, then CAMERA_LENS
+                given = np.asarray(p["coupling"], float)
+                A[:, :given.shape[1]] = given
+            self._coupling.append(A)
 
     def _camera(self, k: int, values: tuple) -> tuple:
         """(R, C, (fx, fy, cx, cy), lens) of photo k's camera moved by the camera nuisance values."""
         j = self._pose(k)
-        v = np.asarray(values[_CAM0:_CAM0 + len(CAMERA_INTRINSICS)], float)
-        u = np.asarray(values[_CAM0 + len(CAMERA_INTRINSICS):], float)
+        n_i, n_p = len(CAMERA_INTRINSICS), len(CAMERA_POSE)
+        v = np.asarray(values[_CAM0:_CAM0 + n_i], float)
+        u = np.asarray(values[_CAM0 + n_i:_CAM0 + n_i + n_p], float)
+        w = np.asarray(values[_CAM0 + n_i + n_p:], float)
         C0 = self._Cs[j]
-        if not (v.any() or u.any()):
+        if not (v.any() or u.any() or w.any()):
             return self._Rs[j], C0.copy(), self._K, self._lens
         cam = self.cams[j]
         d = v * self._intr_sd
+        e = self._lens_axes @ w  # moves of LENS_ORDER
         fx, fy, cx, cy = self._K
-        K = (fx + d[0], fy * (1.0 + d[0] / fx), cx + d[1], cy + d[2])
+        K = (fx + d[0] + e[0], fy * (1.0 + d[0] / fx) + e[1], cx + d[1] + e[2], cy + d[2] + e[3])
         lens = self._lens
-        if d[3]:
+        if d[3] or e[4:].any():
             kk = lens[0].copy()
             kk[0] += d[3]
+            kk[[0, 1, 2, 3, 4]] += e[4:]
             lens = (kk, lens[1])
-        pose = np.r_[cam.rvec, cam.tvec] + self._coupling[j] @ v + self._pose_axes[j] @ u
+        pose = np.r_[cam.rvec, cam.tvec] + self._coupling[j] @ np.r_[v, w] + self._pose_axes[j] @ u
         R = cv2.Rodrigues(pose[:3])[0]
         return np.ascontiguousarray(R), -R.T @ pose[3:], K, lens
 
@@ -723,6 +739,18 @@ class ForwardModel:
         R, C, K, lens = self._camera(k, values)
         C = self._camera_center(values[6], values[7], k, C)
         return _visible_densified(self._pixels(X, first, par[0], tab, C, k, (R, K, lens)), first, self.densify)
+
+
+def lens_axes(section: Mapping | None) -> np.ndarray:
+    """``fit.camera_lens`` as a (len(LENS_ORDER), len(CAMERA_LENS)) matrix: column i is what
+    ``camera_lens_i = 1`` adds to (fx, fy, cx, cy, k1, k2, p1, p2, k3); zeros without it."""
+    A = np.zeros((len(LENS_ORDER), len(CAMERA_LENS)))
+    if not section:
+        return A
+    axes = np.asarray(section["axes"], float)
+    rows = [LENS_ORDER.index(n) for n in section["names"]]
+    A[np.ix_(rows, range(axes.shape[1]))] = axes
+    return A
 
 
 def camera_poses(cfg: dict) -> list[cammod.Camera]:
