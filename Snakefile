@@ -3,7 +3,7 @@
 #   snakemake --cores 2                       the default: the paper's scenes rendered, the photo
 #                                             series of data_synthetic/ extracted, fitted, sampled
 #                                             and reported into results/
-#   snakemake --cores 2 synthetic             regenerate data_synthetic/ (pipeline/workflow/synthetic.py)
+#   snakemake --cores 2 synthetic             regenerate data_synthetic/<series>/ (pipeline/workflow/synthetic.py)
 #   snakemake --cores 2 --keep-going --config sweeps='[d_three]'
 #                                             a parameter sweep (configs/sweeps/d_three.yaml)
 #   snakemake --profile profiles/slurm ...    scale out (profiles/*/config.v9+.yaml)
@@ -21,6 +21,7 @@ from snakemake.utils import validate
 from pipeline.config import SCHEMA_PATH, load as load_config
 from pipeline.errors import InputError
 from pipeline.workflow import sweep as sweepmod
+from pipeline.workflow import synthetic as synthetic_mod
 
 REPO = Path(workflow.basedir)
 
@@ -43,8 +44,12 @@ def _check(path):
 
 RESULTS = config["results"]
 SYN = _repo_path(config["synthetic_dir"])
+SYN_SERIES = list(config["synthetic"])
 N_SYN_PHOTOS = 3
-N_SYN_VIEWS = 6
+N_SYN_VIEWS = synthetic_mod.N_VIEWS
+_unknown = sorted(set(SYN_SERIES) - set(synthetic_mod.EXPERIMENTS))
+if _unknown:
+    raise WorkflowError(f"configs/workflow.yaml: synthetic: {_unknown[0]!r} is not a series of pipeline/workflow/synthetic.py ({', '.join(synthetic_mod.EXPERIMENTS)}).")
 SCENES = list(config["scenes"])
 EXPERIMENTS = {e["name"]: e for e in config["experiments"]}
 SAMPLE = config["sample"]
@@ -80,6 +85,7 @@ wildcard_constraints:
     scene="|".join(SCENES) or "NO_SCENE",
     exp="|".join(EXPERIMENTS) or "NO_EXPERIMENT",
     sweep="|".join(SWEEPS) or "NO_SWEEP",
+    series="|".join(SYN_SERIES) or "NO_SERIES",
     point=r"p\d+",
     k=r"\d+",
 
@@ -394,37 +400,44 @@ onerror:
 
 # ------------------------------------------------------------------ data_synthetic (regenerate)
 # These rules have no file inputs on purpose: on a fresh clone the committed files must not look
-# out of date (checkout mtimes are arbitrary), so the default run never re-renders them.
+# out of date (checkout mtimes are arbitrary), so the default run never re-renders them. The
+# renders (EXR, the truth's source) go to results/, only the JPEG photos are committed.
+SYN_RES = f"{RESULTS}/synthetic/{{series}}"
+
+
+def _synthetic_files(n):
+    d = SYN / n
+    out = [d / f"photo_{k}.jpg" for k in range(N_SYN_PHOTOS)] + [d / "truth.json", d / "experiment.yaml"]
+    out += [d / "calibration" / f"view_{i}.jpg" for i in range(N_SYN_VIEWS)] + [d / "calibration" / "camera.yaml"]
+    return [str(p) for p in out]
+
+
 rule synthetic:
     input:
-        expand(f"{SYN}/photo_{{k}}.jpg", k=range(N_SYN_PHOTOS)),
-        expand(f"{SYN}/render_{{k}}.exr", k=range(N_SYN_PHOTOS)),
-        expand(f"{SYN}/calibration/view_{{i}}.png", i=range(N_SYN_VIEWS)),
-        f"{SYN}/truth.json",
-        f"{SYN}/experiment.yaml",
+        [f for n in SYN_SERIES for f in _synthetic_files(n)],
 
 
 rule synthetic_setup:
     output:
-        experiment=f"{SYN}/experiment.yaml",
-        truth=f"{SYN}/truth.json",
-        photos=expand(f"{SYN}/photo_{{k}}.yaml", k=range(N_SYN_PHOTOS)),
+        experiment=f"{SYN}/{{series}}/experiment.yaml",
+        truth=f"{SYN}/{{series}}/truth.json",
+        photos=expand(f"{SYN}/{{{{series}}}}/photo_{{k}}.yaml", k=range(N_SYN_PHOTOS)),
     log:
-        f"{RESULTS}/synthetic/logs/setup.log",
+        f"{SYN_RES}/logs/setup.log",
     shell:
-        f"python -m pipeline.workflow.synthetic setup {SYN} > {{log}} 2>&1"
+        f"python -m pipeline.workflow.synthetic setup {SYN}/{{wildcards.series}} > {{log}} 2>&1"
 
 
 rule synthetic_photo:
     input:
-        ancient(f"{SYN}/photo_{{k}}.yaml"),
+        ancient(f"{SYN}/{{series}}/photo_{{k}}.yaml"),
     output:
-        photo=f"{SYN}/photo_{{k}}.jpg",
-        exr=f"{SYN}/render_{{k}}.exr",
+        photo=f"{SYN}/{{series}}/photo_{{k}}.jpg",
+        exr=f"{SYN_RES}/render_{{k}}.exr",
     log:
-        f"{RESULTS}/synthetic/logs/photo_{{k}}.log",
+        f"{SYN_RES}/logs/photo_{{k}}.log",
     benchmark:
-        f"{RESULTS}/synthetic/benchmarks/photo_{{k}}.tsv"
+        f"{SYN_RES}/benchmarks/photo_{{k}}.tsv"
     threads: 2
     shell:
         "NUMBA_NUM_THREADS={threads} rrte simulate {input} -o {output.exr} --photo {output.photo} --quiet > {log} 2>&1"
@@ -432,8 +445,22 @@ rule synthetic_photo:
 
 rule synthetic_charuco:
     output:
-        expand(f"{SYN}/calibration/view_{{i}}.png", i=range(N_SYN_VIEWS)),
+        expand(f"{SYN}/{{{{series}}}}/calibration/view_{{i}}.jpg", i=range(N_SYN_VIEWS)),
     log:
-        f"{RESULTS}/synthetic/logs/charuco.log",
+        f"{SYN_RES}/logs/charuco.log",
     shell:
-        f"python -m pipeline.workflow.synthetic charuco {SYN} --views {N_SYN_VIEWS} > {{log}} 2>&1"
+        f"python -m pipeline.workflow.synthetic charuco {SYN}/{{wildcards.series}} > {{log}} 2>&1"
+
+
+# what an experimenter does with the views: rrte calibrate (the board and distortion model from
+# the experiment's calibration section)
+rule synthetic_calibrate:
+    input:
+        views=ancient(expand(f"{SYN}/{{{{series}}}}/calibration/view_{{i}}.jpg", i=range(N_SYN_VIEWS))),
+        config=ancient(f"{SYN}/{{series}}/experiment.yaml"),
+    output:
+        f"{SYN}/{{series}}/calibration/camera.yaml",
+    log:
+        f"{SYN_RES}/logs/calibrate.log",
+    shell:
+        "rrte calibrate {input.views} -c {input.config} -o {output} > {log} 2>&1"

@@ -9,9 +9,13 @@ scenes:
 
 # Photo series: <dir>/experiment.yaml (scene as measured + fit section), the photos in the order
 # of fit.times, and the truth where known. Each: extract every photo -> fit -> sample -> report.
+# lab_series: the camera is unknown to the fit (calibrated from ChArUco views, posed by markers,
+# its uncertainty in the posterior; docs/data.md). data_synthetic/bouncing_series (the exact
+# camera, a self-consistency check) runs with
+#   snakemake --cores 2 --config 'experiments=[{"name": "bouncing_series", "dir": "data_synthetic/bouncing_series", "photos": ["photo_0.jpg", "photo_1.jpg", "photo_2.jpg"], "truth": "truth.json"}]'
 experiments:
-  - name: bouncing_series
-    dir: data_synthetic/bouncing_series
+  - name: lab_series
+    dir: data_synthetic/lab_series
     photos: [photo_0.jpg, photo_1.jpg, photo_2.jpg]
     truth: truth.json
 
@@ -24,6 +28,11 @@ sample:
 # HTML beam-fit report per experiment (rrte report). false: stop after sampling.
 report: true
 report_options: "--quiet"
+
+# `snakemake --cores 2 synthetic` regenerates these series of pipeline/workflow/synthetic.py in
+# <synthetic_dir>/<series>/ (photos, ChArUco views, rrte calibrate's camera file, configs, truth).
+synthetic_dir: data_synthetic
+synthetic: [lab_series, bouncing_series]
 
 # Parameter sweeps to run: names of configs/sweeps/<name>.yaml (e.g. `--config sweeps='[d_three]'`).
 sweeps: []

@@ -1,16 +1,28 @@
-"""Generate the committed synthetic experiment in ``data_synthetic/`` (the default workflow's data).
+"""Generate the committed synthetic experiments in ``data_synthetic/`` (the default workflow's data).
 
-A photo-like time series of the paper's bouncing scene (laser 3.30 cm; Ament et al. 2014) at
+Photo-like time series of the paper's bouncing scene (laser 3.30 cm; Ament et al. 2014) at
 three elapsed times, with a true initial mixing width sigma0 the fit does not know, so that D and
 sigma0 are separable only through the time series (D t + sigma0^2/2 is all one photo sees;
 DESIGN.md "Physics"). Each photo is rendered by ``rrte simulate --photo`` from a per-photo config
 this module writes; the truth, the experiment config (with honest priors) and synthetic ChArUco
-calibration views come from here too.
+calibration views come from here too. Two series (:data:`EXPERIMENTS`, picked by the output
+folder's name):
+
+- ``lab_series`` (the workflow's default): what an experimenter has. The render's camera is turned
+  a few degrees off the look-at pose (yaw, pitch, roll), off-centre, with a distorting lens (k1
+  -0.08, k2 0.02) and an off-centre principal point; four ArUco markers are rendered on the front
+  glass and ChArUco views through the same lens. The experiment config holds none of that camera:
+  its intrinsics come from ``rrte calibrate`` of the views (``calibration/camera.yaml``), its pose
+  from the markers (``camera.pose: markers``), its uncertainty into the posterior
+  (``fit.camera_uncertainty``).
+- ``bouncing_series``: the same physics seen by the exact, known camera (a self-consistency check
+  of the forward model; not in the default workflow).
 
 Subcommands (``python -m pipeline.workflow.synthetic SUB ...``), each one Snakemake job:
 
 - ``setup OUTDIR``: ``experiment.yaml``, ``truth.json``, ``photo_<k>.yaml`` for every photo;
-- ``charuco OUTDIR``: ``calibration/view_<i>.png`` ChArUco views through the experiment's lens.
+- ``charuco OUTDIR``: ``calibration/view_<i>.jpg`` ChArUco views through the render's lens (then
+  ``rrte calibrate`` writes ``calibration/camera.yaml``, the Snakefile's ``synthetic_calibrate``).
 """
 
 from __future__ import annotations
@@ -19,6 +31,7 @@ import argparse
 import copy
 import datetime as dt
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -48,6 +61,63 @@ SERIES: dict[str, Any] = {
     "render": {"sub_rays": 96},
 }
 
+#: ChArUco calibration views of every series: how many, and JPEG quality (a noisy 1280 x 800 grey
+#: view is 570 kB as PNG, 125 kB as JPEG 85; the corners move by < 0.01 px)
+N_VIEWS = 12
+VIEW_QUALITY = 85
+
+#: The experiment as a lab would have it: the camera is not known to the fit (see the module doc).
+#: The render's camera: the look-at pose from 0.6 m, moved 8 mm right and 6 mm up, then turned
+#: about its own centre by yaw 2.5, pitch -1.8, roll 1.2 degrees; a lens with k1 -0.08, k2 0.02
+#: and the principal point 6 px right and 4 px up of the image centre.
+LAB: dict[str, Any] = {
+    **SERIES,
+    "name": "lab_series",
+    "times_s": [0.5 * DAY, 1.0 * DAY, 2.0 * DAY],
+    "camera": {"width": 1280, "height": 800, "fx": 1600.0, "cx": 645.5, "cy": 395.5, "dist": [-0.08, 0.02, 0.0, 0.0, 0.0],
+               "look_from": [0.208, -0.6, 0.046], "look_at": [0.208, 0.05, 0.046], "turn_deg": [2.5, -1.8, 1.2]},
+    # four 20 mm markers on the outer face of the front glass, above the liquid (clear of the beam)
+    "markers": {"dictionary": "DICT_4X4_50", "size": 0.02, "items": [
+        {"id": 1, "center": [0.03, -0.005, 0.125]}, {"id": 2, "center": [0.37, -0.005, 0.125]},
+        {"id": 3, "center": [0.03, -0.005, 0.097]}, {"id": 4, "center": [0.37, -0.005, 0.097]}]},
+}
+
+#: The series this module generates, by the name of their folder in data_synthetic/.
+EXPERIMENTS: dict[str, dict] = {"lab_series": LAB, "bouncing_series": SERIES}
+
+
+def render_camera(spec: dict) -> dict:
+    """The render's ``camera`` section: the spec's intrinsics and, for a turned camera, the pose
+    as ``rvec_tvec`` (the look-at pose turned about the camera centre by yaw about image y, pitch
+    about image x, roll about the optical axis)."""
+    cam = {k: v for k, v in spec["camera"].items() if k not in ("look_from", "look_at", "turn_deg")}
+    if "turn_deg" not in spec["camera"]:
+        return cam
+    import cv2
+    import numpy as np
+
+    from ..optics.camera import look_at
+
+    c = spec["camera"]
+    R0 = look_at(c["look_from"], c["look_at"], fx=c["fx"], width=c["width"], height=c["height"]).R
+    y, p, r = (math.radians(a) for a in c["turn_deg"])
+    Ry = np.array([[math.cos(y), 0, math.sin(y)], [0, 1, 0], [-math.sin(y), 0, math.cos(y)]])
+    Rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
+    Rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
+    R = Rz @ Rx @ Ry @ R0
+    rvec = cv2.Rodrigues(R)[0].ravel()
+    tvec = -R @ np.asarray(c["look_from"], float)
+    return {**cam, "pose": "rvec_tvec", "rvec": [float(v) for v in rvec], "tvec": [float(v) for v in tvec]}
+
+
+def known_camera(spec: dict) -> dict:
+    """The experiment config's ``camera`` section: what the experimenter knows. With markers,
+    only the image size, the calibration file and ``pose: markers``; else the exact camera."""
+    if not spec.get("markers"):
+        return render_camera(spec)
+    return {"width": spec["camera"]["width"], "height": spec["camera"]["height"],
+            "calibration_file": "calibration/camera.yaml", "pose": "markers", "marker_pose": "shared"}
+
 
 def _iso(t: dt.datetime) -> str:
     return t.strftime("%Y-%m-%dT%H:%M:%S")
@@ -70,7 +140,9 @@ def photo_configs(base: dict, spec: dict = SERIES) -> list[dict]:
         c["name"] = spec["name"]
         c["description"] = f"{spec['name']}: photo {k}, {t / 3600:g} h after the layers were poured (true profile)"
         c["medium"].update({**spec["truth"], "time": float(t)})
-        c["camera"] = {**c.get("camera", {}), **spec["camera"]}
+        c["camera"] = {**c.get("camera", {}), **render_camera(spec)}
+        if spec.get("markers"):
+            c["markers"] = copy.deepcopy(spec["markers"])
         c["render"] = {**c.get("render", {}), **spec["render"], "seed": 11 + k}
         c["photo"] = {**c.get("photo", {}), **spec["photo"], "capture_time": when, "seed": 101 + k}
         out.append(c)
@@ -108,13 +180,14 @@ def fit_section(spec: dict = SERIES) -> dict:
     }
 
 
-def extract_section() -> dict:
-    """The ``extract`` settings that work on these photos (no glass edges or markers are drawn).
+def extract_section(spec: dict = SERIES) -> dict:
+    """The ``extract`` settings that work on these photos (no glass edges are drawn).
 
     The straight-line rejector would take the nearly straight descending leg for a glass edge,
     and the displaced re-entry leg for a ghost of the faint direct reflection 15-20 px away.
+    Markers, where rendered, are masked.
     """
-    return {"straight_line_min_length_px": 1.0e5, "ghost_max_distance_px": 8.0, "mask_markers": False}
+    return {"straight_line_min_length_px": 1.0e5, "ghost_max_distance_px": 8.0, "mask_markers": bool(spec.get("markers"))}
 
 
 def experiment_config(base: dict, spec: dict = SERIES) -> dict:
@@ -127,9 +200,17 @@ def experiment_config(base: dict, spec: dict = SERIES) -> dict:
     p = fs["parameters"]
     c["medium"].update({"D": 4.6e-10, "sigma0": 0.002, "h0": p["h0"]["mu"], "w_bottom": p["w_bottom"]["mu"],
                         "time": float(spec["times_s"][0])})
-    c["camera"] = {**c.get("camera", {}), **spec["camera"]}
+    c["camera"] = known_camera(spec)
     c["photo"] = {**c.get("photo", {}), "capture_time": capture_times(spec["start_time"], spec["times_s"][:1])[0]}
-    c["extract"] = extract_section()
+    c["extract"] = extract_section(spec)
+    if spec.get("markers"):
+        c["description"] += " Camera: calibrated from ChArUco views, pose from the markers, its uncertainty in the posterior."
+        c["markers"] = copy.deepcopy(spec["markers"])
+        c["calibration"] = {"distortion_model": "auto"}
+        fs["camera_uncertainty"] = True
+        # the camera's nuisance parameters add ~10 dimensions: the local polish needs more steps
+        # (1500 stopped it short, MAXEVAL_REACHED, and rrte sample refuses an unconverged fit)
+        fs["optimizer"]["maxeval"] = 4000
     c["fit"] = fs
     return c
 
@@ -159,9 +240,19 @@ def _dump_yaml(path: Path, data: dict, header: str) -> None:
         validate(parsed, str(path), root)
 
 
-def setup(outdir: str | Path, spec: dict = SERIES, base_config: str | Path = BASE_CONFIG) -> list[Path]:
+def series_of(outdir: str | Path) -> dict:
+    """The series of :data:`EXPERIMENTS` that ``outdir`` (named like it) holds."""
+    name = Path(outdir).resolve().name
+    if name not in EXPERIMENTS:
+        from ..errors import InputError
+        raise InputError(f"{outdir}: the folder's name must be one of the synthetic series {', '.join(EXPERIMENTS)}.")
+    return EXPERIMENTS[name]
+
+
+def setup(outdir: str | Path, spec: dict | None = None, base_config: str | Path = BASE_CONFIG) -> list[Path]:
     """Write ``experiment.yaml``, ``truth.json`` and ``photo_<k>.yaml`` into ``outdir``; return the paths."""
     outdir = Path(outdir)
+    spec = spec or series_of(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     base, _ = read_yaml(base_config)
     written = []
@@ -179,33 +270,33 @@ def setup(outdir: str | Path, spec: dict = SERIES, base_config: str | Path = BAS
     return written
 
 
-def charuco(outdir: str | Path, n_views: int = 6, spec: dict = SERIES, seed: int = 5) -> list[Path]:
-    """Synthetic ChArUco views (8-bit PNG) through the experiment's pinhole lens (no distortion)."""
+def charuco(outdir: str | Path, spec: dict | None = None, seed: int = 5) -> list[Path]:
+    """:data:`N_VIEWS` synthetic ChArUco views (8-bit JPEG) through the render's lens (the
+    intrinsics and distortion of :func:`render_camera`), ``calibration/view_<i>.jpg``."""
     import cv2
-    import numpy as np
 
     from ..measure.calibration import calibration_config, make_board
+    from ..optics.camera import camera_from_config
     from .synthetic_beam import charuco_views
 
+    spec = spec or series_of(outdir)
     outdir = Path(outdir) / "calibration"
     outdir.mkdir(parents=True, exist_ok=True)
-    cam = spec["camera"]
-    W, H, f = int(cam["width"]), int(cam["height"]), float(cam["fx"])
-    K = np.array([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
+    cam = camera_from_config(render_camera(spec))
     board = make_board(calibration_config(None)["board"])
-    images, _ = charuco_views(board, K, np.zeros(5), (W, H), n_views=n_views, seed=seed)
+    images, _ = charuco_views(board, cam.K, cam.dist, (cam.width, cam.height), n_views=N_VIEWS, seed=seed)
     paths = []
     for i, img in enumerate(images):
-        p = outdir / f"view_{i}.png"
-        with atomic_path(p) as tmp:  # the temporary name ends in .png, so cv2 picks the format
-            if not cv2.imwrite(str(tmp), img):
-                raise OSError(f"{p}: cannot write PNG")
+        p = outdir / f"view_{i}.jpg"
+        with atomic_path(p) as tmp:  # the temporary name keeps the suffix, so cv2 picks the format
+            if not cv2.imwrite(str(tmp), img, [int(cv2.IMWRITE_JPEG_QUALITY), VIEW_QUALITY]):
+                raise OSError(f"{p}: cannot write JPEG")
         paths.append(p)
     return paths
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m pipeline.workflow.synthetic {setup,charuco} OUTDIR``."""
+    """``python -m pipeline.workflow.synthetic {setup,charuco} OUTDIR`` (OUTDIR named as a series)."""
     from ..errors import RrteError
 
     ap = argparse.ArgumentParser(prog="python -m pipeline.workflow.synthetic", description=__doc__.splitlines()[0])
@@ -214,10 +305,9 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("outdir")
     c = sub.add_parser("charuco", help="synthetic ChArUco calibration views")
     c.add_argument("outdir")
-    c.add_argument("--views", type=int, default=6)
     args = ap.parse_args(argv)
     try:
-        paths = setup(args.outdir) if args.cmd == "setup" else charuco(args.outdir, args.views)
+        paths = setup(args.outdir) if args.cmd == "setup" else charuco(args.outdir)
     except RrteError as exc:
         print(f"pipeline.workflow.synthetic {args.cmd}: {exc}", file=sys.stderr)
         return exc.exit_code
