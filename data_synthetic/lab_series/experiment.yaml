@@ -35,7 +35,6 @@ fit:
     h0: {prior: normal, mu: 0.031, sigma: 0.002, lower: 0.022, upper: 0.04, unit: m}
     w_bottom: {prior: normal, mu: 0.6, sigma: 0.01, lower: 0.56, upper: 0.64, unit: ''}
     laser_dz: {prior: normal, mu: 0.0, sigma: 0.0005, lower: -0.002, upper: 0.002, unit: m}
-    s_extra_px: {prior: loguniform, lower: 0.01, upper: 2.0, scale: log, unit: px}
   times: [43200.0, 86400.0, 172800.0]
   likelihood: {correlation: ar1}
   optimizer: {n_starts: 2, maxeval: 4000, seed: 0}

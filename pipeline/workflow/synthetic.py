@@ -211,6 +211,10 @@ def experiment_config(base: dict, spec: dict = SERIES) -> dict:
         # the camera's nuisance parameters add ~10 dimensions: the local polish needs more steps
         # (1500 stopped it short, MAXEVAL_REACHED, and rrte sample refuses an unconverged fit)
         fs["optimizer"]["maxeval"] = 4000
+        # sigma_scale, estimated per photo, already scales the scatter: s_extra_px was unidentified
+        # (on its lower bound, 0.01 px, in every fit of this series), and an unidentified parameter
+        # against a bound is what an ensemble sampler mixes worst
+        del fs["parameters"]["s_extra_px"]
     c["fit"] = fs
     return c
 
