@@ -38,5 +38,5 @@ fit:
   times: [43200.0, 86400.0, 172800.0]
   likelihood: {correlation: ar1}
   optimizer: {n_starts: 2, maxeval: 4000, seed: 0}
-  sampler: {max_steps: 2000, check_every: 50, target_tau: 50, tau_rtol: 0.05, seed: 0}
+  sampler: {max_steps: 3000, check_every: 50, target_tau: 50, tau_rtol: 0.05, seed: 0}
   camera_uncertainty: true

@@ -211,6 +211,8 @@ def experiment_config(base: dict, spec: dict = SERIES) -> dict:
         # the camera's nuisance parameters add ~10 dimensions: the local polish needs more steps
         # (1500 stopped it short, MAXEVAL_REACHED, and rrte sample refuses an unconverged fit)
         fs["optimizer"]["maxeval"] = 4000
+        # 14 free parameters: tau ~ 47 steps, so 50 tau after burn-in needs ~2500 steps
+        fs["sampler"]["max_steps"] = 3000
         # sigma_scale, estimated per photo, already scales the scatter: s_extra_px was unidentified
         # (on its lower bound, 0.01 px, in every fit of this series), and an unidentified parameter
         # against a bound is what an ensemble sampler mixes worst
