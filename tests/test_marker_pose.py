@@ -61,6 +61,27 @@ def test_refined_marker_corners_put_the_camera_within_0_3_mm(rendered):
     assert refined.reprojection_rms_px < 0.5 * aruco.reprojection_rms_px
 
 
+def test_refined_corners_are_exact_on_sharp_and_blurred_edges_at_any_sub_pixel_phase():
+    """A dark square box-filtered exactly (each pixel its covered fraction), with and without a
+    lens-like blur: the edge sums locate its corners at every sub-pixel phase, where a half-way
+    crossing of interpolated pixels is off by up to ~0.09 px on the one-pixel-sharp edges."""
+    import cv2
+    rng = np.random.default_rng(4)
+    c = np.arange(90)
+    overlap = lambda a, b: np.clip(np.minimum(c + 0.5, b) - np.maximum(c - 0.5, a), 0, 1)  # noqa: E731
+    for trial in range(6):
+        x0, y0 = 25 + rng.uniform(0, 1), 22 + rng.uniform(0, 1)
+        x1, y1 = x0 + 40 + rng.uniform(0, 1), y0 + 40 + rng.uniform(0, 1)
+        lin = (0.6 - 0.55 * np.outer(overlap(y0, y1), overlap(x0, x1))).astype(np.float32)
+        if trial % 2:
+            lin = cv2.GaussianBlur(lin, (0, 0), 0.8)
+        truth = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])  # pixel (col, row) centred at (col, row)
+        start = truth + rng.uniform(-0.5, 0.5, truth.shape)  # ArUco's corners: half a pixel off
+        found = markers.refine_marker_corners(lin, start)
+        # sharp: exact to rounding; blurred: the blur's tail beyond the window (~4 sigma) is left
+        assert np.abs(found - truth).max() < (1e-3 if trial % 2 else 1e-6), (trial, found - truth)
+
+
 def test_pose_covariance_is_the_scatter_of_repeated_solutions():
     cam = look_at([0.21, -1.0, 0.075], [0.2, 0.05, 0.07], up=[0.03, 0, 1], fx=2400.0, width=880, height=320,
                   dist=[-0.08, 0.02, 0, 0, 0])

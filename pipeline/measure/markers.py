@@ -6,10 +6,12 @@ the pose of ``camera.pose: markers``) and the renderer (which draws them).
 * :func:`detect_markers`: ``cv2.aruco.ArucoDetector`` with sub-pixel corner refinement.
 * :func:`refine_marker_corners`: ArUco's corners of a blurred marker lie inside the true square
   (``cornerSubPix`` finds saddle points; a marker's corner is an L whose blur pulls it inward, by
-  ~0.5 px for a 1 px blur). Each of the four outer edges is located instead, at sub-pixel, where
-  the linear intensity across it crosses half-way between the black border and the white margin
-  (unbiased for any symmetric blur), the edge points are undistorted and a straight line is fitted
-  to each side; the corners are where adjacent lines meet.
+  ~0.5 px for a 1 px blur). Each of the four outer edges is located instead, at sub-pixel, one
+  point per pixel row or column from the sum of the linear intensities across it scaled between
+  the black border and the white margin (the white part's length: exact for a straight edge under
+  any symmetric blur or pixel footprint, and linear in the pixels so their noise averages out), the
+  edge points are undistorted and a straight line is fitted to each side; the corners are where
+  adjacent lines meet.
 * :func:`solve_marker_pose`: markers fixed on the outer face of the front glass at known world
   positions -> ``cv2.solvePnP`` (IPPE for coplanar markers, then Levenberg-Marquardt refinement)
   -> world->camera pose, its covariance from the PnP Jacobian (the corners' scatter estimated from
@@ -80,31 +82,47 @@ def linear_gray(image: np.ndarray | str | os.PathLike) -> np.ndarray:
 
 
 def _edge_points(lin: np.ndarray, a: np.ndarray, b: np.ndarray, inward: np.ndarray, reach: float) -> np.ndarray:
-    """Sub-pixel points of the straight edge from corner a to b: along normals at the middle 70 %
-    of the side, the linear intensity's half-way crossing between the dark inside (``inward``)
-    and the bright outside, within ``reach`` px of the ArUco side."""
-    length = float(np.linalg.norm(b - a))
-    t = np.linspace(0.15, 0.85, max(6, int(length * 0.7)))
-    n = -inward / np.linalg.norm(inward)  # outward normal
-    d = np.arange(-reach, reach + 1e-9, 0.25)
-    base = a[None, :] + t[:, None] * (b - a)[None, :]
-    pts = base[:, None, :] + d[None, :, None] * n[None, None, :]
-    prof = cv2.remap(lin, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
-    k = max(2, len(d) // 4)
-    lo, hi = prof[:, :k].mean(axis=1), prof[:, -k:].mean(axis=1)
+    """Sub-pixel points of the straight edge from corner a to b, dark on the ``inward`` side.
+
+    One point per pixel row (a steep side) or column (a flat one) over the middle 70 % of the
+    side: across the edge, within ``reach`` px of the side a-b, the pixels' linear intensities
+    scaled to 0 (the window's dark end) .. 1 (its bright end) sum to the bright part's length, so
+    the edge lies that far in from the bright end. A pixel's value is the scene integrated
+    against the pixel filter, so for a straight edge and any symmetric filter (a sensor's box,
+    a lens's blur) this sum is exact whatever the edge's slope and sub-pixel phase, where a
+    threshold crossing of interpolated pixels is biased by up to ~0.09 px on a one-pixel-sharp
+    edge; and it is linear in the pixels, so their noise (a renderer's samples, a sensor's
+    photons) averages out along the side instead of biasing it.
+    """
+    H, W = lin.shape
+    n = -inward / np.linalg.norm(inward)  # outward: toward the white margin
+    steep = abs(n[0]) >= abs(n[1])  # the edge runs more along y than x: sum along rows
+    ax, ay = (a, b) if steep else (a[::-1], b[::-1])  # (across, along) coordinates of the corners
+    across_sign = np.sign(n[0] if steep else n[1])  # +1: bright toward larger 'across'
+    lo_t, hi_t = sorted((ax[1], ay[1]))
+    span = hi_t - lo_t
     out = []
-    for i in range(len(t)):
-        if not hi[i] - lo[i] > 0.2 * max(hi[i], 1e-12):  # no clear dark-to-bright edge here
+    for r in range(int(np.ceil(lo_t + 0.15 * span)), int(np.floor(lo_t + 0.85 * span)) + 1):
+        x = ax[0] + (r - ax[1]) * (ay[0] - ax[0]) / (ay[1] - ax[1])  # the side's 'across' position here
+        c0, c1 = int(round(x - reach)), int(round(x + reach))
+        limit = W if steep else H
+        if c0 < 0 or c1 >= limit or not 0 <= r < (H if steep else W):
             continue
-        half = 0.5 * (lo[i] + hi[i])
-        above = np.flatnonzero(prof[i] >= half)
-        j = above[0] if len(above) else 0
-        if j == 0 or np.any(prof[i, j:] < half):  # not one clean crossing
+        prof = (lin[r, c0:c1 + 1] if steep else lin[c0:c1 + 1, r]).astype(np.float64)
+        if across_sign < 0:
+            prof = prof[::-1]
+        m = 2 if len(prof) >= 6 else 1  # the ends: dark inside, bright outside
+        dark, bright = prof[:m].mean(), prof[-m:].mean()
+        if not bright - dark > 0.2 * max(bright, 1e-12):  # no clear dark-to-bright edge here
             continue
-        f = (half - prof[i, j - 1]) / (prof[i, j] - prof[i, j - 1])
-        out.append(base[i] + (d[j - 1] + f * (d[j] - d[j - 1])) * n)
-    return np.array(out).reshape(-1, 2)
+        frac = (prof - dark) / (bright - dark)
+        length = float(np.sum(frac))
+        if not 0.0 < length < len(prof):
+            continue
+        # bright end's outer pixel boundary minus the bright length, in the 'across' coordinate
+        pos = c1 + 0.5 - length if across_sign > 0 else c0 - 0.5 + length
+        out.append((pos, r) if steep else (r, pos))
+    return np.array(out, float).reshape(-1, 2)
 
 
 def _line(q: np.ndarray) -> tuple[np.ndarray, float]:
@@ -134,8 +152,9 @@ def refine_marker_corners(lin: np.ndarray, corners: np.ndarray, camera: Camera |
     """
     c0 = np.asarray(corners, np.float64)
     side = float(np.mean(np.linalg.norm(c0 - np.roll(c0, -1, axis=0), axis=1)))
-    # the black border is one cell of 6 (4x4 markers) or more: stay inside it and its white margin
-    reach = float(np.clip(side / 12.0, 1.0, 4.0))
+    # the black border is one cell of 6 (4x4 markers) or more: stay inside it (with ArUco's corners
+    # ~0.5 px inside) and its white margin, and reach out of a blur of sigma ~1 px
+    reach = float(np.clip(side / 9.0, 1.0, 6.0))
     # the dark and bright levels are read at the ends of each profile, which must be centred on the
     # edge: from ArUco's corners (~0.5 px inside) the bright end still sees the blur and the
     # crossing comes out inside; a second pass from the first pass's corners is centred
