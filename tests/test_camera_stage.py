@@ -73,6 +73,30 @@ def test_the_image_does_not_depend_on_the_number_of_threads():
     assert many["stats"]["rays_per_px"] == 9
 
 
+def test_edge_pixels_get_the_full_samples_and_flat_ones_their_centre():
+    """supersample 1, edge_supersample 8 against 8 x 8 everywhere (same seed, so the same samples):
+    the edge pixels are the 8 x 8 render exactly, the others differ from it only by the radiance's
+    smooth variation across a pixel, at a fraction of the rays."""
+    def board(**keys):
+        cfg = _small_board(**keys)
+        cfg["render"]["background"]["edge_softness"] = 0.0  # hard edges
+        return cfg
+
+    full = render.render(board(supersample=8), progress=False)
+    adaptive = render.render(board(supersample=1, edge_supersample=8), progress=False, want_map=True)
+    centres = render.render(board(supersample=1), progress=False)["background"]
+    a, b = adaptive["background"], full["background"]
+    edges = render.edge_pixels(centres, "box")
+    assert 0.05 < edges.mean() < 0.6
+    assert np.array_equal(a[edges], b[edges])
+    assert np.abs(a - b)[~edges].max() < 0.01 * b.max()
+    assert np.abs(centres - b).max() > 0.1 * b.max()  # the test can tell: hard edges, one ray is far off
+    s = adaptive["stats"]
+    assert s["edge_pixel_fraction"] == edges.mean()
+    assert s["rays_per_px"] == 1 + 64 * edges.mean() < 0.7 * 64
+    assert np.isfinite(adaptive["raymap"][..., 0]).mean() > 0.5  # the pilot's centre rays are the map
+
+
 def test_raymap_is_where_the_centre_ray_meets_the_planes():
     from pipeline.optics import tracer as tr
     from pipeline.render import truth

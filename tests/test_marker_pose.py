@@ -29,21 +29,19 @@ def _centre(rvec, tvec):
 
 @pytest.fixture(scope="module")
 def rendered():
-    """Four 20 mm markers on the front glass, rendered by rrte from 1 m (fx 2000 px: 40 px markers)."""
+    """Four 20 mm markers on the front glass, rendered by rrte from 1 m (fx 2000 px: 40 px markers),
+    8 x 8 rays in the pixels near an edge: with 2 x 2 everywhere the edges' sampling noise alone
+    (0.09 px rms in the corners) moves the camera 1.6 mm."""
     from pipeline.render import photo, render
     cfg = config.load(CONFIGS / "bouncing_330.yaml")
     cfg["camera"].update(width=820, height=320, fx=2000.0, position=[0.205, -1.0, 0.072], target=[0.2, 0.05, 0.07],
                          up=[0.02, 0.0, 1.0])
-    cfg["render"].update(laser=False, supersample=2)
+    cfg["render"].update(laser=False, supersample=1, edge_supersample=8)
     cfg["markers"] = _markers()
     res = render.render(cfg, progress=False)
     return cfg, res["camera"], photo.to_srgb8(res["rgb"], exposure=10)
 
 
-@pytest.mark.xfail(strict=True, reason="with issue 14's camera stage (jittered k x k samples) the refined corners "
-                                       "scatter by up to 0.21 px about their true projections (mean 0.001 px) and "
-                                       "the camera centre comes out 1.35 mm off (1.63 mm at supersample 4; 0.077 mm "
-                                       "with the renderer before it)")
 def test_refined_marker_corners_put_the_camera_within_0_3_mm(rendered):
     cfg, cam, img8 = rendered
     mk = markers.markers_from_config(cfg["markers"])
@@ -52,10 +50,10 @@ def test_refined_marker_corners_put_the_camera_within_0_3_mm(rendered):
     assert sorted(refined.ids) == [0, 1, 2, 3]
     err = np.linalg.norm(_centre(refined.rvec, refined.tvec) - cam.center)
     assert err < 3e-4, err
-    # the corners the pose came from are on the true projections to ~0.1 px
+    # the corners the pose came from are on the true projections to ~0.02 px (measured 0.018 max)
     world = {m["id"]: m["corners_world"] for m in mk}
     truth = np.vstack([cam.project(world[i]) for i in refined.ids])
-    assert np.abs(refined.image_points - truth).max() < 0.2
+    assert np.abs(refined.image_points - truth).max() < 0.06
     # ArUco's own corners lie inside the squares: the test can tell the difference
     assert np.abs(aruco.image_points - truth).max() > 0.3
     assert refined.reprojection_rms_px < 0.5 * aruco.reprojection_rms_px

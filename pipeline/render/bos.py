@@ -31,20 +31,21 @@ _WIN = 7  # cornerSubPix half-window, px (squares are ~26 px)
 
 
 def bos_config(water: bool = False, width: int = 1600, height: int = 1000, fx: float = 2200.0,
-               rays_per_px: int = 16, pixel_filter: str = "box") -> dict:
-    """The BOS scene (module docstring); ``water``: a homogeneous n = 1.333 liquid instead."""
+               rays_per_px: int = 16, pixel_filter: str = "box", edge_rays_per_px: int | None = None) -> dict:
+    """The BOS scene (module docstring); ``water``: a homogeneous n = 1.333 liquid instead;
+    ``edge_rays_per_px``: that many in the pixels near an edge (``render.edge_supersample``)."""
     cfg = config.load(config.DEFAULT_CONFIG.with_name("checkerboard.yaml"))
     t = cfg["tank"]
     t.update(inner_length=0.5, inner_width=0.1, inner_height=0.15, liquid_height=0.12)
     if water:
         cfg["medium"].update(model="homogeneous", n0=1.333)
-    k = int(round(np.sqrt(rays_per_px)))
-    if k * k != rays_per_px:
+    k, ke = (int(round(np.sqrt(n))) if n else None for n in (rays_per_px, edge_rays_per_px))
+    if k * k != rays_per_px or (ke and ke * ke != edge_rays_per_px):
         raise ValueError("rays_per_px must be a square (k x k jittered strata)")
     # a smaller image is a crop of the same view (same fx), for quick checks
     cfg["camera"].update(width=width, height=height, fx=fx, cx=None, cy=None,
                          position=[0.25, -0.75, 0.06], target=[0.25, 0.05, 0.06])
-    cfg["render"].update(laser=False, supersample=k, pixel_filter=pixel_filter)
+    cfg["render"].update(laser=False, supersample=k, pixel_filter=pixel_filter, edge_supersample=ke)
     cfg["render"]["background"].update(type="checkerboard", plane_y=0.1 + t["wall_thickness"] + 0.002,
                                        origin=[-0.01, -0.01], square=0.01, squares=[52, 14], edge_softness=0.0)
     return cfg
@@ -121,7 +122,7 @@ def run_scene(cfg: dict) -> dict:
     res = render.render(cfg, progress=False)
     wall = time.perf_counter() - t0
     cm = copy.deepcopy(cfg)
-    cm["render"]["supersample"] = 1
+    cm["render"].update(supersample=1, edge_supersample=None)
     t1 = time.perf_counter()
     mres = render.render(cm, progress=False, want_map=True)
     t_map = time.perf_counter() - t1

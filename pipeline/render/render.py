@@ -231,7 +231,7 @@ def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, o
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _camera_kernel(row0, row1, W, tile, order, k, filt, seed, center, lens, lk, tilt, Rm,
+def _camera_kernel(row0, row1, W, tile, order, kmap, filt, seed, center, lens, lk, tilt, Rm,
                    boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box, tank_box, n2cam,
                    grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex, beam_y,
                    want_map, out, out_map, out_steps):
@@ -240,8 +240,9 @@ def _camera_kernel(row0, row1, W, tile, order, k, filt, seed, center, lens, lk, 
     ``order`` permutes the tiles so that each thread's contiguous share of the prange mixes
     cheap (air) and costly (graded liquid) tiles. A pixel's samples depend only on its index and
     ``seed`` (:func:`pipeline.render.pixels.pixel_shift`), so the result does not depend on the
-    threads or the tiling. ``out`` (rows, W, 2): beam and background radiance averaged over the
-    k x k samples; ``out_map`` (rows, W, 8) the centre ray's background / beam-plane hits.
+    threads or the tiling. ``kmap`` (rows, W): each pixel's k. ``out`` (rows, W, 2): beam and
+    background radiance averaged over its k x k samples; ``out_map`` (rows, W, 8) the centre
+    ray's background / beam-plane hits. A pixel whose k is 0 is left as it is.
     """
     ntx = (W + tile - 1) // tile
     cap = int(opts[tr.O_MAXEV])
@@ -258,6 +259,9 @@ def _camera_kernel(row0, row1, W, tile, order, k, filt, seed, center, lens, lk, 
         nsteps = 0
         for r in range(row0 + ty * tile, min(row1, row0 + (ty + 1) * tile)):
             for c in range(tx * tile, min(W, (tx + 1) * tile)):
+                k = int(kmap[r - row0, c])
+                if k == 0:  # already rendered (a pilot's centre ray where one ray is the estimate)
+                    continue
                 acc0, acc1 = 0.0, 0.0
                 for j in range(k * k):
                     du, dv = px.sample_offset(j, k, seed, r * W + c, filt)
@@ -356,10 +360,32 @@ def estimate_memory(cfg: dict) -> float:
     return n_first * 7 * 8 * 2 + n_walk + pixels * 8 * 12
 
 
+#: Relative contrast between a pixel centre and a neighbour's that marks an edge pixel
+#: (``render.edge_supersample``): a hard edge's is ~1, a smooth gradient's per pixel far below.
+EDGE_CONTRAST = 0.05
+
+
+def edge_pixels(centre: np.ndarray, pixel_filter: str) -> np.ndarray:
+    """Pixels whose filter footprint an edge may cross: where the radiance at the pixel centres
+    within one pixel (the box filter's reach) or two (tent, Gaussian) differs by more than
+    :data:`EDGE_CONTRAST` of the largest."""
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    size = 3 if pixel_filter == "box" else 5
+    hi, lo = maximum_filter(centre, size=size, mode="nearest"), minimum_filter(centre, size=size, mode="nearest")
+    return hi - lo > EDGE_CONTRAST * hi
+
+
 def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.PhotonGrid, hg_g: float,
                  progress: bool = True, want_map: bool = False) -> dict:
     """Trace the camera rays of every pixel (``render.supersample``^2 per pixel, filtered as
     ``render.pixel_filter``; :mod:`pipeline.render.pixels`) on every core, tile by tile.
+
+    With ``render.edge_supersample`` = ke > supersample, a pilot pass traces each pixel centre
+    first, and the pixels near an edge (:func:`edge_pixels`) get ke^2 samples: a stratified
+    estimate's error lives on edges (a uniform region's samples all agree), so that is where
+    samples pay. The choice depends on the scene only, never on the random samples it then
+    takes, so each pixel's estimate stays unbiased; the pilot's centre rays are the ray map.
 
     Returns
     -------
@@ -373,7 +399,6 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
 
     r = cfg["render"]
     W, H = cam.width, cam.height
-    spp = r["supersample"] ** 2
     opts = _camera_settings().options(True)
     boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
     bg = _background_params(cfg)
@@ -381,31 +406,51 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
     reg = scene.region_of(cam.center)
     n2cam = float(scene.media[scene.box_medium[reg]].index(cam.center[None])[0] ** 2)
     lens, lk, tilt, Rm = px.lens_params(cam)
+    k, ke = r["supersample"], r["edge_supersample"] or r["supersample"]
     out = np.zeros((H, W, 2))
     rmap = np.full((H, W, 8), np.nan) if want_map else np.zeros((1, 1, 8))
     band = 8 * _TILE
     ntx = (W + _TILE - 1) // _TILE
     steps = 0
     t0, c0 = time.perf_counter(), time.process_time()
-    bar = tqdm(total=H, desc="camera rows", disable=not progress, leave=False)
-    for r0 in range(0, H, band):
-        r1 = min(H, r0 + band)
-        nt = ntx * ((r1 - r0 + _TILE - 1) // _TILE)
-        order = np.random.default_rng(nt).permutation(nt)  # fixed: it only balances the threads
-        st = np.zeros(nt, np.int64)
-        _camera_kernel(r0, r1, W, _TILE, order, r["supersample"], px.FILTERS[r["pixel_filter"]], r["seed"], cam.center, lens,
-                       lk, tilt, Rm, boxes, box_med, kinds, pars, tab, off, sigt, opts, boxes[sc.LIQUID].copy(),
-                       boxes[sc.GLASS].copy(), n2cam, grid.origin, grid.cell, grid.shape, grid.start,
-                       grid.position, grid.direction, grid.power, r["kernel_radius"], hg_g, bg, mk, mtex,
-                       float(cfg["laser"]["position"][1]), want_map, out[r0:r1],
-                       rmap[r0:r1] if want_map else rmap, st)
-        steps += int(st.sum())
-        bar.update(r1 - r0)
+    passes = 2 if ke > k else 1
+    bar = tqdm(total=H * passes, desc="camera rows", disable=not progress, leave=False)
+
+    def run(kmap: np.ndarray, image: np.ndarray, with_map: bool) -> int:
+        n = 0
+        for r0 in range(0, H, band):
+            r1 = min(H, r0 + band)
+            nt = ntx * ((r1 - r0 + _TILE - 1) // _TILE)
+            order = np.random.default_rng(nt).permutation(nt)  # fixed: it only balances the threads
+            st = np.zeros(nt, np.int64)
+            _camera_kernel(r0, r1, W, _TILE, order, kmap[r0:r1], px.FILTERS[r["pixel_filter"]], r["seed"], cam.center,
+                           lens, lk, tilt, Rm, boxes, box_med, kinds, pars, tab, off, sigt, opts,
+                           boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), n2cam, grid.origin, grid.cell, grid.shape,
+                           grid.start, grid.position, grid.direction, grid.power, r["kernel_radius"], hg_g, bg, mk,
+                           mtex, float(cfg["laser"]["position"][1]), with_map, image[r0:r1],
+                           rmap[r0:r1] if with_map else rmap, st)
+            n += int(st.sum())
+            bar.update(r1 - r0)
+        return n
+
+    kmap = np.full((H, W), k, np.uint8)
+    if passes == 2:  # a pilot of pixel centres finds the edges, which then get ke x ke samples
+        pilot = np.zeros((H, W, 2))
+        steps += run(np.ones((H, W), np.uint8), pilot, want_map)
+        edges = edge_pixels(pilot.sum(axis=2), r["pixel_filter"])
+        kmap[edges] = ke
+        if k == 1:  # one ray away from the edges: the pilot's
+            out[:] = pilot
+            kmap[~edges] = 0
+    steps += run(kmap, out, want_map and passes == 1)
     bar.close()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    rays = int(np.sum(kmap.astype(np.int64) ** 2)) + (H * W if passes == 2 else 0)  # the image's, pilot included
+    map_rays = H * W if want_map and passes == 1 and k > 1 else 0
     stats = dict(seconds_camera=wall, cpu_seconds_camera=cpu, camera_cpu_over_wall=cpu / wall if wall > 0 else 0.0,
-                 camera_threads=nb.get_num_threads(), camera_rays=H * W * spp + (H * W if want_map and spp > 1 else 0),
-                 rays_per_px=spp, camera_ray_steps=steps, camera_ray_steps_per_s=steps / wall if wall > 0 else 0.0)
+                 camera_threads=nb.get_num_threads(), camera_rays=rays + map_rays, rays_per_px=rays / (H * W),
+                 edge_pixel_fraction=float(np.mean(kmap == ke)) if passes == 2 else 0.0,
+                 camera_ray_steps=steps, camera_ray_steps_per_s=steps / wall if wall > 0 else 0.0)
     return dict(out=out, map=rmap if want_map else None, stats=stats)
 
 
