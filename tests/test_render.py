@@ -216,7 +216,9 @@ def test_simulate_writes_exr_with_truth_preview_and_photo(tmp_path):
     img, meta = imageio.read_image(jpg)
     assert img.shape[:2] == (100, 160)
     assert meta["capture_time"].isoformat().startswith("2014-05-06T07:08:09")
-    assert imageio.read_image(png)[0].shape[:2] == (100, 160)
+    from pipeline.render.preview import read_crop
+    x0, y0, x1, y1 = read_crop(png)  # cropped to the tank (tests/test_preview.py)
+    assert imageio.read_image(png)[0].shape[:2] == (y1 - y0, x1 - x0) and 0 < x1 - x0 <= 160 and 0 < y1 - y0 <= 100
 
 
 def test_photo_like_keeps_colours_and_clips_the_core():

@@ -1,6 +1,7 @@
-"""From rendered radiance to what a person or a camera gives: an sRGB preview, and a photo-like
-JPEG with the defects extraction must survive (shot and read noise, a Bayer mosaic and its
-demosaicing, a saturated beam core, JPEG compression, EXIF capture time)."""
+"""From rendered radiance to what a person or a camera gives: sRGB tone mapping (the preview with
+the tank drawn in is :mod:`pipeline.render.preview`), and a photo-like JPEG with the defects
+extraction must survive (shot and read noise, a Bayer mosaic and its demosaicing, a saturated
+beam core, JPEG compression, EXIF capture time)."""
 
 from __future__ import annotations
 
@@ -28,14 +29,6 @@ def to_srgb8(rgb: np.ndarray, exposure: float | None = None) -> np.ndarray:
     """Tone-map linear radiance to 8-bit sRGB (clip after exposure)."""
     k = auto_exposure(rgb) if exposure is None else exposure
     return (np.clip(linear_to_srgb(np.clip(rgb * k, 0, 1)), 0, 1) * 255 + 0.5).astype(np.uint8)
-
-
-def write_preview(path, rgb: np.ndarray, exposure: float | None = None) -> None:
-    """An 8-bit sRGB PNG a person can look at."""
-    img = to_srgb8(rgb, exposure)
-    ok, buf = cv2.imencode(".png", img[..., ::-1])
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
 
 
 def photo_like(rgb: np.ndarray, cfg: dict) -> np.ndarray:

@@ -539,7 +539,8 @@ def command(args: argparse.Namespace) -> int:
              "truth.depth_m": res["truth_depth_m"].astype(np.float32)}
     imageio.write_exr(args.output, chans, header)
     if args.preview:
-        photo.write_preview(args.preview, res["rgb"])
+        from . import preview
+        preview.write_preview(args.preview, res["rgb"], cfg, res["scene"], res["camera"])
     if args.photo:
         photo.write_photo(args.photo, res["rgb"], cfg)
     if args.raymap:
