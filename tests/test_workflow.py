@@ -92,8 +92,10 @@ def sweep_run(tmp_path_factory):
         submit = tmp / "submit.sh"
         submit.write_text(SUBMIT.format(log=log))
         submit.chmod(0o755)
+        # a status check every second, not Snakemake's default 10 s: each stage of a point waits
+        # for the check that sees its input finished, which was most of this fixture's time
         args = ["--executor", "cluster-generic", "--cluster-generic-submit-cmd", str(submit), "--jobs", "2",
-                "--latency-wait", "5"]
+                "--latency-wait", "5", "--seconds-between-status-checks", "1"]
     else:
         log, args = None, ["--cores", "2"]
     t0 = time.perf_counter()
