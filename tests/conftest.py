@@ -15,10 +15,12 @@ def default_config_text() -> str:
     return (CONFIGS / "bouncing_330.yaml").read_text()
 
 
-# The slowest files (warm, one core: workflow ~150 s, sample ~80 s, chain ~55 s) go first, so that
+# The files of the slowest tests (CI log of 2026-12-18, fresh clone: the sweep fixture 104 s, the
+# one-photo posterior 82 s, the batch tracer's cold compile of its parallel kernel 129 s, the
+# small calibration 179 s before it was halved) go first, so that
 # pytest-xdist (--dist loadfile, in pyproject.toml's addopts) starts them at once instead of
 # leaving one to run alone at the end. The sort is stable: each file keeps its own order.
-SLOW_FILES_FIRST = ("test_workflow.py", "test_sample.py", "test_chain.py")
+SLOW_FILES_FIRST = ("test_workflow.py", "test_chain.py", "test_stratified.py", "test_sample.py")
 
 
 def pytest_collection_modifyitems(items: list) -> None:

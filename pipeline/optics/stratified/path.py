@@ -465,8 +465,10 @@ def trace_stratified_many(scene: Scene, origins: np.ndarray, directions: np.ndar
     N = max(len(O), len(D))
     if len(O) not in (1, N) or len(D) not in (1, N):
         raise InputError("trace_stratified_many: origins and directions must have the same number of rows.")
-    O = np.ascontiguousarray(np.broadcast_to(O, (N, 3)))
-    D = np.ascontiguousarray(np.broadcast_to(D, (N, 3)))
+    # always writable copies: a read-only view (what broadcast_to leaves of an (N, 3) input) is
+    # another Numba type, and each type compiles the parallel kernel anew (a minute or two)
+    O = np.array(np.broadcast_to(O, (N, 3)), order="C")
+    D = np.array(np.broadcast_to(D, (N, 3)), order="C")
     if not np.isfinite(O).all():
         raise InputError("trace_stratified_many: origins must be finite coordinates.")
     dd = np.einsum("ij,ij->i", D, D)
@@ -489,7 +491,7 @@ def trace_stratified_many(scene: Scene, origins: np.ndarray, directions: np.ndar
             S = S[None, :]
         if S.ndim != 2 or S.shape[0] not in (1, N) or not np.isfinite(S).all():
             raise InputError("trace_stratified_many: s_out must be finite arc lengths, (M,) or (N, M).")
-        S = np.ascontiguousarray(np.broadcast_to(S, (N, S.shape[1])))
+        S = np.array(np.broadcast_to(S, (N, S.shape[1])), order="C")  # writable, as O and D
     M = S.shape[1]
     end, end_dir = np.empty((N, 3)), np.empty((N, 3))
     length, opl, w, err = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
