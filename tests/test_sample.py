@@ -96,19 +96,55 @@ def binomial_region(n: int, p: float, alpha: float = 1e-3) -> tuple[float, float
     return stats.binom.ppf(alpha / 2, n, p) / n, stats.binom.isf(alpha / 2, n, p) / n
 
 
+def coverage_check_power(n: int, c: float, alpha: float = 1e-3) -> float:
+    """Probability that the coverage check of :func:`test_simulation_based_calibration_small` fails
+    (the 68 % or the 95 % coverage of n datasets outside its :func:`binomial_region`) when every
+    posterior sd is c times too small (c = 1: its false-alarm rate). Exact: the truth's distance
+    from the posterior median, in reported sd, is N(0, c^2) per dataset, so the counts inside
+    the 68 % and between the 68 % and 95 % interval are multinomial."""
+    p68 = 2 * stats.norm.cdf(1 / c) - 1
+    p95 = 2 * stats.norm.cdf(stats.norm.ppf(0.975) / c) - 1
+    (lo68, hi68), (lo95, hi95) = binomial_region(n, 0.68, alpha), binomial_region(n, 0.95, alpha)
+    keep = 0.0
+    for a in range(n + 1):
+        for b in range(n + 1 - a):
+            if lo68 <= a / n <= hi68 and lo95 <= (a + b) / n <= hi95:
+                keep += stats.multinomial.pmf([a, b, n - a - b], n, [p68, p95 - p68, 1 - p95])
+    return 1.0 - keep
+
+
+#: datasets of the small calibration; its power is asserted in test_small_calibration_has_its_power
+SBC_N = 20
+
+
+def test_small_calibration_has_its_power():
+    # what the small calibration below can and cannot see (the full one, 100 datasets with every
+    # parameter free, is `rrte bench infer`'s toy.coverage_*: power 0.98 against c = sqrt(2.4))
+    assert coverage_check_power(SBC_N, 1.0) < 1e-3                  # false alarm (D alone)
+    assert coverage_check_power(SBC_N, math.sqrt(6.0)) > 0.9        # sd too small by sqrt(6)
+    assert coverage_check_power(SBC_N, 2.0) > 0.65                  # ... by 2
+    assert coverage_check_power(SBC_N, math.sqrt(2.4)) < 0.25       # ... by sqrt(2.4): rarely seen
+    assert coverage_check_power(100, math.sqrt(2.4)) > 0.95
+
+
 def test_simulation_based_calibration_small():
-    # small version of the bench (pipeline.infer.sample.bench_infer runs >= 100 datasets, all parameters
-    # free): 20 prior draws, laser height and angle fixed, 12 px point spacing, 16 walkers, chains
-    # of 50 tau with a 5 % tau-change rule. The tolerance is the binomial region for 20 datasets at
-    # a 1e-3 false-alarm rate, e.g. [0.35, 0.95] for 68 %; it still catches the typical failure,
-    # intervals too narrow by the sqrt(2.4-6) that ignoring correlated neighbours costs (coverage
-    # of a "68 %" interval then < 0.35). The pooled coverage over the free parameters uses the same
-    # region: averaging correlated indicators cannot increase the variance of the fraction.
-    n = 20
-    r = calibration_run(n, seed=3, fixed={"z0": 0.033, "theta0": 0.0}, spacing_px=12.0, max_steps=3000,
-                        tau_rtol=0.05, nwalkers=16)
+    # small version of the bench (pipeline.infer.sample.calibration_run from `rrte bench infer`
+    # runs 100 datasets, all parameters free): SBC_N prior draws of the decay length ell and the
+    # layer height h (D = ell^2 / 2t), the laser height and angle, the extra scatter and the
+    # correlation length (18 px, modelled: AR(1) likelihood) known; 12 px point spacing, 8
+    # walkers, chains of 20 tau (ESS ~ 150: a 95 % interval's ends scatter by ~0.2 sd, which
+    # lowers its coverage by ~0.005, far inside the region). Half the cost per dataset of the
+    # four free parameters and 50 tau, most of it now the MAP fit (5000 evaluations). The region
+    # is the binomial one at a 1e-3 false-alarm rate ([0.30, 0.95] for 68 %, [0.75, 1] for 95 %);
+    # the check fails with probability 0.92 when the posterior sd is too small by sqrt(6), the
+    # upper end of what ignoring correlated neighbours costs, 0.70 by 2, but only 0.23 by
+    # sqrt(2.4): that takes the bench (test_small_calibration_has_its_power). The pooled coverage
+    # over ell and h uses the same region: averaging correlated indicators cannot increase the
+    # variance of the fraction.
+    r = calibration_run(SBC_N, seed=3, fixed={"z0": 0.033, "theta0": 0.0, "s_extra_px": 0.1, "corr_length_px": 18.0},
+                        spacing_px=12.0, max_steps=3000, target_tau=20.0, tau_rtol=0.05, nwalkers=8)
     for lvl, p in (("68", 0.68), ("95", 0.95)):
-        lo, hi = binomial_region(n, p)
+        lo, hi = binomial_region(SBC_N, p)
         assert lo <= r["coverage_" + lvl] <= hi, r
         assert lo <= r["coverage_" + lvl + "_pooled"] <= hi, r
     assert r["fits_not_converged"] <= 1
