@@ -368,6 +368,12 @@ def trace_one(x0, d0, region, w0, s0, opl0, tau0, boxes, box_med, kinds, pars, t
             crossed = False
             yt = (y[0], y[1], y[2], y[3], y[4], y[5], y[6], y[7], y[8])
             while steps < max_steps:
+                if method == DP45 and kind == md.STRATIFIED and abs(yt[5]) * h > par[1]:
+                    # At most one spline cell of height per step: in the uniform liquid below or
+                    # above a thin layer the error estimate sees no gradient at any stage, and an
+                    # unbounded step would jump over the layer (issue 16: 0.11 m steps through a
+                    # 0.36 mm layer, the ray rose to the surface instead of turning).
+                    h = par[1] / abs(yt[5])
                 yn, err = _step(method, kind, par, tabm, yt, h, rtol, atol)
                 if method == DP45:
                     if err > 1.0:
