@@ -1,0 +1,412 @@
+"""Simulation-based calibration of D with the camera measured the way a user measures it (issue 17).
+
+Every draw builds its own experiment and runs the user's path through it:
+
+1. the physics from the prior (:data:`PRIORS`: D and the laser's height offset; the rest of the
+   medium is the default scene's, known to the fit);
+2. a true camera around a lab-like setup (:func:`true_camera`): focal length, principal point,
+   radial and tangential distortion, the camera centre off the nominal by ~1 cm and the view
+   turned by up to 3 degrees in yaw, pitch and roll;
+3. ChArUco views rendered through that lens (:func:`pipeline.workflow.synthetic_beam.charuco_views`)
+   and calibrated by ``rrte calibrate``'s code (``distortion_model: auto``,
+   :func:`pipeline.measure.calibration.calibrate_files`);
+4. the photo rendered by ``rrte simulate --photo`` through the true camera, with four ArUco markers
+   on the front glass (:data:`MARKERS`);
+5. ``rrte extract`` with the calibrated camera and ``camera.pose: markers`` (the pose and its
+   covariance from :func:`pipeline.measure.markers.solve_marker_pose`), then ``rrte fit`` and
+   ``rrte sample`` with ``fit.camera_uncertainty`` on (the camera's errors as nuisance
+   parameters, :mod:`pipeline.infer.forward`).
+
+The rank of the true D among the posterior draws and whether the central 68 % / 95 % intervals
+contain it are recorded per draw, with what the camera measurement got wrong in units of its own
+reported errors (intrinsics in the calibration's standard errors, the marker pose's error as a
+Mahalanobis distance in its covariance) and how far the measured camera moves the beam at the
+true parameters compared with the spread the posterior's camera nuisance parameters allow.
+
+Per-draw work is small (640 x 400 photos, 16 laser sub-rays, 8 calibration views, a short chain) and
+every draw is one JSON file written atomically into the run's folder as it finishes, so a killed
+run continues where it stopped (``python -m pipeline.workflow.camera_sbc --draws N --folder DIR``).
+:func:`bench_camera_sbc` is the ``camera_sbc_*`` part of ``rrte bench infer``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import yaml
+
+from .. import config
+
+WIDTH, HEIGHT = 640, 400
+#: nominal focal length (px): the default scene's 1280 px camera at half the resolution
+FX = 800.0
+#: the lab's nominal camera: 0.6 m in front of the tank's middle, looking at the laser's plane
+POSITION, TARGET = (0.2, -0.6, 0.04), (0.2, 0.05, 0.04)
+#: four 20 mm markers on the outer face of the front glass, above the beam at both ends
+MARKERS = {"dictionary": "DICT_4X4_50", "size": 0.02, "items": [
+    {"id": i, "center": [x, -0.005, z]} for i, (x, z) in enumerate([(0.04, 0.125), (0.36, 0.125),
+                                                                    (0.04, 0.07), (0.36, 0.07)])]}
+#: the fit's priors; the truth of each draw is drawn from them
+PRIORS = {
+    "D": {"prior": "loguniform", "lower": 2e-10, "upper": 1e-9, "scale": "log", "unit": "m^2/s"},
+    "laser_dz": {"prior": "normal", "mu": 0.0, "sigma": 5e-4, "lower": -2e-3, "upper": 2e-3, "unit": "m"},
+    "s_extra_px": {"prior": "loguniform", "lower": 0.01, "upper": 2.0, "scale": "log", "unit": "px"},
+}
+#: a 1.5 mm beam (1/e^2 radius) is ~1 px sigma at this scale, as the default scene's beam is at 1280 px
+LASER_WAIST = 1.5e-3
+#: the render: few sub-rays and photons (the extraction sees a smooth beam all the same); the
+#: markers' paper reflects a tenth of the beam's peak radiance, as in a photo exposed for the beam
+RENDER = {"sub_rays": 16, "photon_spacing": 4e-4, "kernel_radius": 1e-3,
+          "background": {"type": "checkerboard", "plane_y": 0.3, "origin": [5.0, 5.0], "square": 0.001,
+                         "squares": [1, 1], "white": 0.003, "black": 0.0003, "wall": 0.0003,
+                         "edge_softness": 0.3}}
+N_VIEWS = 8
+SAMPLER = {"nwalkers": 32, "max_steps": 400, "check_every": 50, "target_tau": 20, "tau_rtol": 0.2}
+
+
+# ----------------------------------------------------------------------------- one draw's experiment
+def true_camera(rng: np.random.Generator) -> dict[str, Any]:
+    """A camera as a lab sets it up: intrinsics, distortion and a pose near the nominal one.
+
+    Returns ``K`` (3, 3), ``dist`` (5,) and the world -> camera ``rvec``, ``tvec``.
+    """
+    from ..optics.camera import look_at
+
+    fx = FX * math.exp(rng.normal(0.0, 0.03))
+    cx = (WIDTH - 1) / 2 + rng.normal(0.0, 6.0)
+    cy = (HEIGHT - 1) / 2 + rng.normal(0.0, 6.0)
+    dist = np.array([rng.uniform(-0.12, -0.02), rng.uniform(0.0, 0.04), rng.normal(0.0, 5e-4),
+                     rng.normal(0.0, 5e-4), 0.0])
+    centre = np.array(POSITION) + rng.normal(0.0, [0.01, 0.02, 0.005])
+    cam = look_at(centre, TARGET, fx=fx, width=WIDTH, height=HEIGHT)
+    # yaw, pitch and roll about the camera's own axes: the view is not aimed exactly
+    turn = cv2.Rodrigues(np.radians(rng.uniform(-3.0, 3.0, 3)))[0]
+    R = turn @ cam.R
+    K = np.array([[fx, 0.0, cx], [0.0, fx, cy], [0.0, 0.0, 1.0]])
+    return {"K": K, "dist": dist, "rvec": cv2.Rodrigues(R)[0].ravel(), "tvec": -R @ centre}
+
+
+def _scene(truth: dict[str, float]) -> dict:
+    """The default scene with the draw's physics and the bench's laser and markers."""
+    raw, _ = config.read_yaml(config.DEFAULT_CONFIG)
+    raw["name"] = "camera_sbc"
+    raw["medium"]["D"] = float(truth["D"])
+    raw["laser"]["waist"] = LASER_WAIST
+    raw["markers"] = json.loads(json.dumps(MARKERS))
+    raw["photo"] = {"capture_time": "2024-03-02T09:00:00"}
+    return raw
+
+
+def render_config(truth: dict[str, float], cam: dict[str, Any], seed: int) -> dict:
+    """What ``rrte simulate`` renders: the true camera, the laser at its true height."""
+    raw = _scene(truth)
+    raw["laser"]["position"][2] += float(truth["laser_dz"])
+    K = cam["K"]
+    raw["camera"] = {"width": WIDTH, "height": HEIGHT, "fx": float(K[0, 0]), "fy": float(K[1, 1]),
+                     "cx": float(K[0, 2]), "cy": float(K[1, 2]), "dist": [float(v) for v in cam["dist"]],
+                     "pose": "rvec_tvec", "rvec": [float(v) for v in cam["rvec"]],
+                     "tvec": [float(v) for v in cam["tvec"]]}
+    raw["render"] = {**json.loads(json.dumps(RENDER)), "seed": seed}
+    raw["photo"]["seed"] = seed
+    return raw
+
+
+def fit_config(truth: dict[str, float], seed: int, calibration_file: str | os.PathLike,
+               sampler: dict | None = None) -> dict:
+    """What the experimenter knows: the tank, laser and markers, the calibration file, the priors."""
+    raw = _scene({**truth, "D": math.sqrt(PRIORS["D"]["lower"] * PRIORS["D"]["upper"])})
+    raw["camera"] = {"width": WIDTH, "height": HEIGHT, "calibration_file": str(calibration_file), "pose": "markers"}
+    raw["fit"] = {"parameters": json.loads(json.dumps(PRIORS)), "times": [raw["medium"]["time"]],
+                  "likelihood": {"correlation": "ar1"}, "camera_uncertainty": True,
+                  "optimizer": {"n_starts": 1, "maxeval": 4000, "seed": seed},
+                  "sampler": {**SAMPLER, **(sampler or {}), "seed": seed}}
+    return raw
+
+
+def draw_truth(seed: int) -> tuple[dict[str, float], dict[str, Any]]:
+    """The draw's physics (from :data:`PRIORS`) and its true camera."""
+    from ..infer.priors import ParameterSet
+
+    rng = np.random.default_rng([17, seed])
+    params = ParameterSet.from_config({k: v for k, v in PRIORS.items() if k != "s_extra_px"})
+    truth = params.to_dict(params.sample_prior(1, rng)[0])
+    return truth, true_camera(rng)
+
+
+def calibrate_views(cam: dict[str, Any], folder: Path, seed: int, n_views: int = N_VIEWS,
+                    size: tuple[int, int] = (WIDTH, HEIGHT)) -> dict[str, Any]:
+    """ChArUco views through the true lens, calibrated by ``rrte calibrate``'s code into
+    ``folder/camera.yaml``; the calibrated intrinsics, their standard errors and the RMS."""
+    from ..measure.calibration import calibrate_files, calibration_config, make_board, read_standard_errors
+    from .synthetic_beam import charuco_views
+
+    section = {"distortion_model": "auto"}
+    board = make_board(calibration_config(section)["board"])
+    images, _ = charuco_views(board, cam["K"], cam["dist"], size, n_views=n_views, seed=seed)
+    paths = []
+    for i, im in enumerate(images):
+        p = folder / f"view_{i}.png"
+        cv2.imwrite(str(p), im)
+        paths.append(p)
+    got, rms, _ = calibrate_files(paths, section, folder / "camera.yaml")
+    return {"K": got.K, "dist": got.dist, "rms_px": rms, "std": read_standard_errors(folder / "camera.yaml")}
+
+
+def camera_errors(cam: dict[str, Any], cal: dict[str, Any], pose: dict[str, Any]) -> dict[str, float]:
+    """What the camera measurement got wrong, in units of its own reported errors.
+
+    ``z_fx``, ``z_cx``, ``z_cy``, ``z_k1``: calibrated minus true over the calibration's standard
+    error; ``pose_mahalanobis``: the marker pose's error (rvec, tvec) in its covariance (a chi^2
+    with 6 degrees of freedom when the covariance is honest; it holds the intrinsics fixed);
+    ``centre_error_mm``: the solved camera centre's distance from the true one.
+    """
+    K, Kc, sd = cam["K"], cal["K"], cal["std"]
+    out = {"z_fx": (Kc[0, 0] - K[0, 0]) / sd["fx"], "z_cx": (Kc[0, 2] - K[0, 2]) / sd["cx"],
+           "z_cy": (Kc[1, 2] - K[1, 2]) / sd["cy"],
+           "z_k1": (cal["dist"][0] - cam["dist"][0]) / sd["k1"] if "k1" in sd else math.nan}
+    e = np.r_[np.asarray(pose["rvec"]) - cam["rvec"], np.asarray(pose["tvec"]) - cam["tvec"]]
+    cov = np.asarray(pose["covariance"], float)
+    out["pose_mahalanobis"] = float(e @ np.linalg.pinv(cov) @ e)
+    out["centre_error_mm"] = 1e3 * float(np.linalg.norm(_centre(pose["rvec"], pose["tvec"])
+                                                        - _centre(cam["rvec"], cam["tvec"])))
+    return {k: float(v) for k, v in out.items()}
+
+
+def _centre(rvec, tvec) -> np.ndarray:
+    R = cv2.Rodrigues(np.asarray(rvec, float))[0]
+    return -R.T @ np.asarray(tvec, float)
+
+
+def _rms_distance(points: np.ndarray, poly: np.ndarray) -> float:
+    """RMS distance of one beam's points to another's polyline, px (pieces split at NaN rows)."""
+    from .synthetic_beam import distance_to_polyline
+
+    p = np.asarray(points, float)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    q = np.asarray(poly, float)
+    q = q[np.all(np.isfinite(q), axis=1)]
+    if len(p) == 0 or len(q) < 2:
+        return math.nan
+    return float(np.sqrt(np.mean(distance_to_polyline(p, q)[0] ** 2)))
+
+
+def beam_shift(fit_cfg: dict, true_cfg: dict, truth: dict[str, float], like: Any, names: Sequence[str]) -> dict:
+    """How far the measured camera moves the predicted beam at the true physics, px RMS
+    (``camera_beam_shift_px``), beside what one standard error of each camera nuisance parameter
+    moves it, added in quadrature (``camera_prior_shift_px``): a ratio well above 1 is a camera
+    error the posterior's camera parameters cannot explain."""
+    from ..infer import forward
+
+    theta = {k: float(truth[k]) for k in ("D", "laser_dz")}
+    tc = json.loads(json.dumps(true_cfg))
+    tc["fit"] = {"times": fit_cfg["fit"]["times"]}
+    true_beam = np.asarray(forward.build_forward_model(tc)(theta, 0))
+    fm = like.forward
+    seen = np.asarray(fm(theta, 0))
+    per = {}
+    for n in names:
+        if n.startswith("camera_"):
+            per[n] = _rms_distance(np.asarray(fm({**theta, n: 1.0}, 0)), seen)
+    prior = math.sqrt(sum(v ** 2 for v in per.values() if math.isfinite(v)))
+    return {"camera_beam_shift_px": _rms_distance(seen, true_beam), "camera_prior_shift_px": prior,
+            "camera_shift_per_sd_px": per}
+
+
+def run_draw(seed: int, folder: str | os.PathLike, sampler: dict | None = None) -> dict[str, Any]:
+    """One draw of the calibration, start to end, in ``folder`` (module docstring)."""
+    from .. import cli
+    from ..infer.chain import Chain
+    from ..infer.fit import build_problem
+
+    t0 = time.perf_counter()
+    d = Path(folder)
+    d.mkdir(parents=True, exist_ok=True)
+    truth, cam = draw_truth(seed)
+    times: dict[str, float] = {}
+    cal = calibrate_views(cam, d, seed)
+    times["calibrate_s"] = time.perf_counter() - t0
+    rcfg, fcfg = render_config(truth, cam, seed), fit_config(truth, seed, d / "camera.yaml", sampler)
+    (d / "render.yaml").write_text(yaml.safe_dump(rcfg))
+    (d / "experiment.yaml").write_text(yaml.safe_dump(fcfg))
+
+    def rrte(*argv: str) -> int:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
+            code = cli.main(list(argv))
+        if code not in (0, 1):
+            raise RuntimeError(f"rrte {argv[0]} exited with {code}: {err.getvalue().strip()}")
+        return code
+
+    t = time.perf_counter()
+    rrte("simulate", str(d / "render.yaml"), "-o", str(d / "render.exr"), "--photo", str(d / "photo.jpg"), "--quiet")
+    times["render_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    rrte("extract", str(d / "photo.jpg"), "-c", str(d / "experiment.yaml"), "-o", str(d / "c.csv"))
+    times["extract_s"] = time.perf_counter() - t
+    pose = json.loads((d / "c.json").read_text())["pose_from_markers"]
+    t = time.perf_counter()
+    fit_code = rrte("fit", str(d / "c.csv"), "-c", str(d / "experiment.yaml"), "-o", str(d / "fit.json"))
+    times["fit_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    rrte("sample", str(d / "c.csv"), "-c", str(d / "experiment.yaml"), "--fit", str(d / "fit.json"),
+         "-o", str(d / "chain.h5"), "--workers", "1", "--no-progress")
+    times["sample_s"] = time.perf_counter() - t
+    summary = json.loads((d / "chain.json").read_text())
+    _, _, params, like = build_problem([d / "c.csv"], d / "experiment.yaml")
+    chain = Chain.open(d / "chain.h5", summary["nwalkers"], params.ndim).chain
+    flat = chain[summary["burn_in"]::summary["thin"]].reshape(-1, params.ndim)
+    lnd = np.log(params.physical(flat)[:, params.names.index("D")])
+    ln_true = math.log(truth["D"])
+    fit = json.loads((d / "fit.json").read_text())
+    # the MAP +- Laplace interval of ln D beside the posterior's (the fit's covariance is in ln D)
+    z_map = ((math.log(fit["estimates"]["D"]) - ln_true) / fit["laplace_sd"]["D"]
+             if fit.get("estimates") and fit.get("laplace_sd") else math.nan)
+    return {
+        "seed": seed, "truth": truth,
+        "camera_true": {k: np.asarray(v).tolist() for k, v in cam.items()},
+        "calibration": {"K": cal["K"].tolist(), "dist": cal["dist"].tolist(), "rms_px": cal["rms_px"],
+                        "std": cal["std"]},
+        "marker_pose": {k: pose[k] for k in ("rvec", "tvec", "covariance", "reprojection_rms_px", "corner_sigma_px")},
+        "camera_errors": camera_errors(cam, cal, pose),
+        **beam_shift(fcfg, rcfg, truth, like, params.names),
+        "free": params.names, "fit_converged": bool(fit.get("converged")), "fit_exit": fit_code,
+        "fit_estimates": fit.get("estimates"), "laplace_z": z_map,
+        "sample_converged": bool(summary["converged"]), "n_steps": summary["n_steps"], "tau_max": summary["tau_max"],
+        "n_samples": len(lnd), "rank": int(np.sum(lnd < ln_true)),
+        "lnD_true": ln_true, "lnD_mean": float(np.mean(lnd)), "lnD_sd": float(np.std(lnd)),
+        "in68": bool(np.quantile(lnd, 0.16) <= ln_true <= np.quantile(lnd, 0.84)),
+        "in95": bool(np.quantile(lnd, 0.025) <= ln_true <= np.quantile(lnd, 0.975)),
+        "times": {**times, "total_s": time.perf_counter() - t0},
+    }
+
+
+# ----------------------------------------------------------------------------- many draws
+def _worker(args: tuple[int, str, dict | None]) -> tuple[int, dict | None, str | None]:
+    """Run one draw in its own folder and store its record as ``draw_<seed>.json`` (atomically);
+    a draw that fails is stored too (its error), so a rerun skips it unless asked to retry."""
+    from ..atomic import write_text
+
+    seed, root, sampler = args
+    out = Path(root) / f"draw_{seed:04d}.json"
+    try:
+        with tempfile.TemporaryDirectory(prefix=f"draw_{seed}_", dir=root) as tmp:
+            rec = run_draw(seed, tmp, sampler)
+    except Exception as exc:  # noqa: BLE001 -- a failed draw is a figure of the bench, not a crash of it
+        rec = {"seed": seed, "error": f"{exc.__class__.__name__}: {exc}"}
+    write_text(out, json.dumps(rec, default=float) + "\n")
+    return seed, rec, rec.get("error")
+
+
+def _init_worker() -> None:
+    import numba
+    numba.set_num_threads(1)  # one draw per core: the pool is the parallelism
+
+
+def run_draws(draws: int, folder: str | os.PathLike, workers: int | None = None, sampler: dict | None = None,
+              retry_failed: bool = False, progress: bool = True) -> list[dict]:
+    """Draws ``0 .. draws-1`` in a process pool, each stored as it finishes; those already in
+    ``folder`` are read back, not rerun (a killed run continues). Returns all records."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    root = Path(folder)
+    root.mkdir(parents=True, exist_ok=True)
+    records, todo = {}, []
+    for seed in range(draws):
+        p = root / f"draw_{seed:04d}.json"
+        rec = json.loads(p.read_text()) if p.is_file() else None
+        if rec is None or (retry_failed and "error" in rec):
+            todo.append(seed)
+        else:
+            records[seed] = rec
+    workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    bar = tqdm(total=draws, initial=draws - len(todo), desc="camera SBC draws", disable=not progress)
+    if todo:
+        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as ex:
+            futs = [ex.submit(_worker, (s, str(root), sampler)) for s in todo]
+            for f in as_completed(futs):
+                seed, rec, err = f.result()
+                records[seed] = rec
+                bar.update(1)
+                if err:
+                    bar.write(f"draw {seed}: {err}")
+    bar.close()
+    return [records[s] for s in sorted(records)]
+
+
+def summarize(records: list[dict]) -> dict[str, Any]:
+    """The bench's figures over the draws (failed draws counted, not used)."""
+    ok = [r for r in records if "error" not in r]
+    n = len(ok)
+    out: dict[str, Any] = {"camera_sbc_draws": n, "camera_sbc_failed": len(records) - n}
+    if not n:
+        return out
+    c68 = float(np.mean([r["in68"] for r in ok]))
+    c95 = float(np.mean([r["in95"] for r in ok]))
+    bias = np.array([(r["lnD_mean"] - r["lnD_true"]) / r["lnD_sd"] for r in ok])
+    ranks = np.array([r["rank"] / r["n_samples"] for r in ok])
+    errs = {k: np.array([r["camera_errors"][k] for r in ok]) for k in ok[0]["camera_errors"]}
+    ratio = np.array([r["camera_beam_shift_px"] / r["camera_prior_shift_px"] if r["camera_prior_shift_px"] else np.nan
+                      for r in ok])
+    out.update({
+        "camera_sbc_coverage_68": c68, "camera_sbc_coverage_68_se": math.sqrt(c68 * (1 - c68) / n),
+        "camera_sbc_coverage_95": c95, "camera_sbc_coverage_95_se": math.sqrt(c95 * (1 - c95) / n),
+        "camera_sbc_d_bias_sd": float(np.mean(bias)), "camera_sbc_d_bias_sd_se": float(np.std(bias) / math.sqrt(n)),
+        "camera_sbc_d_z_rms": float(np.sqrt(np.mean(bias ** 2))),
+        "camera_sbc_rank_histogram": np.histogram(ranks, bins=5, range=(0.0, 1.0))[0].tolist(),
+        "camera_sbc_d_rel_sd_median": float(np.median([r["lnD_sd"] for r in ok])),
+        "camera_sbc_fit_converged": int(sum(r["fit_converged"] for r in ok)),
+        "camera_sbc_sample_converged": int(sum(r["sample_converged"] for r in ok)),
+        "camera_sbc_draw_s_median": float(np.median([r["times"]["total_s"] for r in ok])),
+        # is the camera's measurement honest about its errors? z ~ N(0, 1), Mahalanobis ~ chi^2(6)
+        "camera_sbc_calibration_z_rms": {k[2:]: float(np.sqrt(np.nanmean(v ** 2))) for k, v in errs.items()
+                                         if k.startswith("z_")},
+        "camera_sbc_pose_mahalanobis_median": float(np.median(errs["pose_mahalanobis"])),
+        "camera_sbc_centre_error_mm_median": float(np.median(errs["centre_error_mm"])),
+        "camera_sbc_beam_shift_px_median": float(np.median([r["camera_beam_shift_px"] for r in ok])),
+        "camera_sbc_shift_over_prior_median": float(np.nanmedian(ratio)),
+    })
+    return out
+
+
+def bench_camera_sbc(draws: int = 30, folder: str | os.PathLike | None = None, workers: int | None = None,
+                     sampler: dict | None = None, progress: bool = True) -> dict[str, Any]:
+    """``camera_sbc_*`` of ``rrte bench infer``: :func:`run_draws` then :func:`summarize`
+    (``folder`` keeps the draws for a rerun; a temporary one otherwise)."""
+    t0 = time.perf_counter()
+    with contextlib.ExitStack() as stack:
+        root = folder or stack.enter_context(tempfile.TemporaryDirectory(prefix="rrte-camera-sbc-"))
+        records = run_draws(draws, root, workers, sampler, progress=progress)
+    return {**summarize(records), "camera_sbc_wall_s": time.perf_counter() - t0}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m pipeline.workflow.camera_sbc --draws N --folder DIR``: run (or continue) the
+    draws and print the summary as JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--draws", type=int, default=30, help="number of draws (seeds 0 .. N-1)")
+    ap.add_argument("--folder", default="camera_sbc", help="where the draws are stored (a rerun continues)")
+    ap.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    ap.add_argument("--max-steps", type=int, default=None, help="cap of each draw's chain")
+    ap.add_argument("--retry-failed", action="store_true", help="rerun draws stored as failed")
+    a = ap.parse_args(argv)
+    sampler = {"max_steps": a.max_steps} if a.max_steps else None
+    t0 = time.perf_counter()
+    records = run_draws(a.draws, a.folder, a.workers, sampler, retry_failed=a.retry_failed)
+    print(json.dumps({**summarize(records), "camera_sbc_wall_s": time.perf_counter() - t0}, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
