@@ -224,6 +224,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("name", choices=sorted(BENCHES), help="which hot path to measure")
     parser.add_argument("--json", action="store_true", help="print one JSON object (the default output)")
     parser.add_argument("-o", "--output", help="also write the JSON here")
+    parser.add_argument("--draws", type=int, default=None,
+                        help="infer: draws of the camera simulation-based calibration (default 30)")
 
 
 def command(args: argparse.Namespace) -> int:
@@ -232,7 +234,7 @@ def command(args: argparse.Namespace) -> int:
         fn = getattr(importlib.import_module(module), func)
     except (ModuleNotFoundError, AttributeError):
         raise NotBuiltError(f"bench {args.name}: its stage is not built yet.") from None
-    res = fn()
+    res = fn(camera_draws=args.draws) if args.name == "infer" and args.draws is not None else fn()
     res = {"bench": args.name, "rrte": __version__, "machine": platform.machine(),
            "cpus": os.cpu_count(), **res}
     text = json.dumps(res, indent=None if args.json else 1, default=float)
@@ -402,11 +404,13 @@ def bench_one_photo(workers: int | None = None, sigma0_free: bool = False) -> di
 
 
 def bench_infer(config_path: str = DEFAULT_CONFIG, n_sbc: int = 100, sigma_px: float = 0.3,
-                toy: bool = True) -> dict:
+                toy: bool = True, camera_draws: int = 30) -> dict:
     """Inference figures with the physical forward model (forward evaluation, MAP fit, a
     simulation-based calibration of the MAP + Laplace intervals of D over ``n_sbc`` prior draws,
     and the same with ``rrte fit``'s default noise estimation under ``plugin``: :func:`_sbc_one`),
-    beside the toy-model posterior calibration of ``pipeline.infer.sample.bench_infer``."""
+    the calibration of the posterior of D with the camera measured the user's way over
+    ``camera_draws`` draws (``camera_sbc_*``: :mod:`pipeline.workflow.camera_sbc`), beside the
+    toy-model posterior calibration of ``pipeline.infer.sample.bench_infer``."""
     from concurrent.futures import ProcessPoolExecutor
 
     from ..infer import forward
@@ -433,6 +437,9 @@ def bench_infer(config_path: str = DEFAULT_CONFIG, n_sbc: int = 100, sigma_px: f
     out["plugin"] = {**_coverage(plugin), "noise": "OU, correlation length 2-20 px, errors misreported by 1/2-2x",
                      "median_abs_log_error_corr_length": float(np.nanmedian(np.abs(noise[:, 0]))),
                      "median_abs_log_error_sigma_scale": float(np.nanmedian(np.abs(noise[:, 1])))}
+    if camera_draws:
+        from .camera_sbc import bench_camera_sbc
+        out.update(bench_camera_sbc(camera_draws))
     if toy:
         out["toy"] = toy_bench()
     return out
