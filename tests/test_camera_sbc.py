@@ -3,7 +3,6 @@ ChArUco views through the draw's true lens calibrated by ``rrte calibrate``'s co
 the true intrinsics within a few of the standard errors the calibration reports, and the ArUco
 marker pose must lie within its reported covariance."""
 
-import numpy as np
 from scipy.stats import chi2
 
 from pipeline.measure.markers import markers_from_config, solve_marker_pose
@@ -13,7 +12,7 @@ from pipeline.workflow.synthetic_beam import marker_plane_scene
 
 
 def test_draw_calibration_and_marker_pose_within_reported_errors(tmp_path):
-    truth, cam = camera_sbc.draw_truth(3)
+    _, cam = camera_sbc.draw_truth(3)
     # the draw's camera is a lab's: distorted, off-centre, turned by up to 3 degrees
     assert cam["dist"][0] < -0.01 and abs(cam["K"][0, 2] - (camera_sbc.WIDTH - 1) / 2) > 0.0
     cal = camera_sbc.calibrate_views(cam, tmp_path, seed=3)

@@ -39,8 +39,9 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -148,9 +149,20 @@ def calibrate_views(cam: dict[str, Any], folder: Path, seed: int, n_views: int =
                     size: tuple[int, int] = (WIDTH, HEIGHT)) -> dict[str, Any]:
     """ChArUco views through the true lens, calibrated by ``rrte calibrate``'s code into
     ``folder/camera.yaml``; the calibrated intrinsics, their standard errors and the RMS."""
-    from ..measure.calibration import calibrate_files, calibration_config, make_board, read_standard_errors
+    from ..measure.calibration import (
+        calibrate_files,
+        calibration_config,
+        make_board,
+        read_standard_errors,
+    )
+    from ..optics.camera import read_camera_yaml
     from .synthetic_beam import charuco_views
 
+    out = folder / "camera.yaml"
+    if out.is_file():  # a resumed draw: calibrated already
+        got, info = read_camera_yaml(out)
+        return {"K": got.K, "dist": got.dist, "rms_px": float(info.get("rms") or math.nan),
+                "std": read_standard_errors(out)}
     section = {"distortion_model": "auto"}
     board = make_board(calibration_config(section)["board"])
     images, _ = charuco_views(board, cam["K"], cam["dist"], size, n_views=n_views, seed=seed)
@@ -159,8 +171,10 @@ def calibrate_views(cam: dict[str, Any], folder: Path, seed: int, n_views: int =
         p = folder / f"view_{i}.png"
         cv2.imwrite(str(p), im)
         paths.append(p)
-    got, rms, _ = calibrate_files(paths, section, folder / "camera.yaml")
-    return {"K": got.K, "dist": got.dist, "rms_px": rms, "std": read_standard_errors(folder / "camera.yaml")}
+    got, rms, _ = calibrate_files(paths, section, out)
+    for p in paths:
+        p.unlink()
+    return {"K": got.K, "dist": got.dist, "rms_px": rms, "std": read_standard_errors(out)}
 
 
 def camera_errors(cam: dict[str, Any], cal: dict[str, Any], pose: dict[str, Any]) -> dict[str, float]:
@@ -201,17 +215,22 @@ def _rms_distance(points: np.ndarray, poly: np.ndarray) -> float:
     return float(np.sqrt(np.mean(distance_to_polyline(p, q)[0] ** 2)))
 
 
+def _true_forward(render_cfg: dict, times: Sequence[float]):
+    """The fit's forward model with the true camera (the render's), defaults filled in."""
+    from ..infer import forward
+
+    tc = {k: v for k, v in render_cfg.items() if k not in ("render", "photo", "markers")}
+    return forward.build_forward_model({**config.validate(tc, "<camera_sbc true camera>"), "fit": {"times": list(times)}})
+
+
 def beam_shift(fit_cfg: dict, true_cfg: dict, truth: dict[str, float], like: Any, names: Sequence[str]) -> dict:
     """How far the measured camera moves the predicted beam at the true physics, px RMS
     (``camera_beam_shift_px``), beside what one standard error of each camera nuisance parameter
     moves it, added in quadrature (``camera_prior_shift_px``): a ratio well above 1 is a camera
     error the posterior's camera parameters cannot explain."""
-    from ..infer import forward
 
     theta = {k: float(truth[k]) for k in ("D", "laser_dz")}
-    tc = json.loads(json.dumps(true_cfg))
-    tc["fit"] = {"times": fit_cfg["fit"]["times"]}
-    true_beam = np.asarray(forward.build_forward_model(tc)(theta, 0))
+    true_beam = np.asarray(_true_forward(true_cfg, fit_cfg["fit"]["times"])(theta, 0))
     fm = like.forward
     seen = np.asarray(fm(theta, 0))
     per = {}
@@ -223,46 +242,154 @@ def beam_shift(fit_cfg: dict, true_cfg: dict, truth: dict[str, float], like: Any
             "camera_shift_per_sd_px": per}
 
 
-def run_draw(seed: int, folder: str | os.PathLike, sampler: dict | None = None) -> dict[str, Any]:
-    """One draw of the calibration, start to end, in ``folder`` (module docstring)."""
-    from .. import cli
-    from ..infer.chain import Chain
-    from ..infer.fit import build_problem
+def _signed_offsets(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Signed distance of each point from a polyline (left of its direction positive), px."""
+    from .synthetic_beam import distance_to_polyline
 
-    t0 = time.perf_counter()
+    dist, s = distance_to_polyline(points, poly)
+    seg = np.diff(poly, axis=0)
+    s0 = np.r_[0.0, np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))]
+    i = np.clip(np.searchsorted(s0, s) - 1, 0, len(seg) - 1)
+    foot = poly[i] + seg[i] * ((s - s0[i]) / np.maximum(np.hypot(seg[i, 0], seg[i, 1]), 1e-12))[:, None]
+    d = points - foot
+    return np.sign(seg[i, 0] * d[:, 1] - seg[i, 1] * d[:, 0]) * dist
+
+
+def camera_diagnosis(seed: int, folder: str | os.PathLike, sigma_px: float = 0.1,
+                     corr_length_px: float = 3.5) -> dict[str, Any]:
+    """Which camera error the posterior misses, without a render or a chain: the draw's camera
+    calibrated as in :func:`run_draw`, its marker pose solved by the real marker code from a photo
+    of the markers alone (:func:`pipeline.workflow.synthetic_beam.marker_plane_scene`, the
+    independent plane renderer, through the true lens and pose), the fit's camera nuisance
+    parameters set up by ``rrte fit``'s code from that pose; then, at the true physics, the
+    measured camera's beam compared with the true camera's (signed offsets across the beam, px).
+
+    Linearised, the offsets are explained by the camera parameters (units of their standard
+    errors; ``camera_needed_sd``: the least-squares values without priors, ``camera_rms_after_px``:
+    what is left) and by ln D and the laser height with the camera held at its measured value
+    (``lnD_shift_camera_fixed``, the bias a fit that trusts the camera gets) or with the camera
+    parameters free under their N(0, 1) priors and independent errors of ``sigma_px`` every
+    ``corr_length_px`` (``lnD_shift_camera_free``).
+    """
+    from ..infer import fit as fitmod
+    from ..measure.markers import markers_from_config, solve_marker_pose
+    from ..optics.camera import Camera
+    from .synthetic_beam import marker_plane_scene
+
     d = Path(folder)
     d.mkdir(parents=True, exist_ok=True)
     truth, cam = draw_truth(seed)
-    times: dict[str, float] = {}
     cal = calibrate_views(cam, d, seed)
-    times["calibrate_s"] = time.perf_counter() - t0
-    rcfg, fcfg = render_config(truth, cam, seed), fit_config(truth, seed, d / "camera.yaml", sampler)
-    (d / "render.yaml").write_text(yaml.safe_dump(rcfg))
-    (d / "experiment.yaml").write_text(yaml.safe_dump(fcfg))
+    true_cam = Camera(cam["K"], cam["dist"], cam["rvec"], cam["tvec"], WIDTH, HEIGHT)
+    items = [{**m, "size": MARKERS["size"]} for m in MARKERS["items"]]
+    img = marker_plane_scene(true_cam, items, plane_y=MARKERS["items"][0]["center"][1], ppm=4000.0, seed=seed) / 255.0
+    cal_cam = Camera(cal["K"], cal["dist"], np.zeros(3), np.zeros(3), WIDTH, HEIGHT)
+    pose = solve_marker_pose(img, cal_cam, markers_from_config(MARKERS))
+    # the fit's camera set-up reads the pose from the centerline's sidecar, as after rrte extract
+    (d / "c.json").write_text(json.dumps({"pose_from_markers": pose.to_dict()}))
+    (d / "experiment.yaml").write_text(yaml.safe_dump(fit_config(truth, seed, d / "camera.yaml")))
+    cfg, fs = fitmod.load_inference_config(d / "experiment.yaml")
+    fitmod.camera_setup(cfg, fs, [d / "c.csv"])
+    fm = fitmod.get_forward_model(cfg)
+    names = [n for n in fs["parameters"] if n.startswith("camera_")]
+    theta = {k: float(truth[k]) for k in ("D", "laser_dz")}
+    true_beam = np.asarray(_true_forward(render_config(truth, cam, seed), fs["times"])(theta, 0))
+    true_beam = true_beam[np.all(np.isfinite(true_beam), axis=1)]
 
-    def rrte(*argv: str) -> int:
+    def offsets(**change: float) -> np.ndarray:
+        th = dict(theta)
+        for k, v in change.items():
+            th[k] = th.get(k, 0.0) + v
+        p = np.asarray(fm(th, 0), float)
+        return _signed_offsets(p[np.all(np.isfinite(p), axis=1)], true_beam)
+
+    r0 = offsets()
+    cols, labels = [], []
+    for n in names:
+        cols.append(offsets(**{n: 1.0}) - r0)
+        labels.append(n)
+    dlnd = 0.01
+    cols.append((offsets(D=theta["D"] * math.expm1(dlnd)) - r0) / dlnd)
+    cols.append((offsets(laser_dz=1e-4) - r0) / 1e-4)
+    n = min(len(c) for c in cols + [r0])
+    J, r = np.column_stack([c[:n] for c in cols]), r0[:n]
+    nc = len(names)
+    u, *_ = np.linalg.lstsq(J[:, :nc], -r, rcond=None)
+    phys, *_ = np.linalg.lstsq(J[:, nc:], -r, rcond=None)
+    # camera free under N(0, 1) priors, D and the laser flat; data weight 1 / (sigma^2 corr length)
+    w = 1.0 / (sigma_px ** 2 * corr_length_px)
+    A = w * J.T @ J + np.diag(np.r_[np.ones(nc), 0.0, 0.0])
+    both = np.linalg.solve(A, -w * J.T @ r)
+    cov = np.linalg.inv(A)
+    return {
+        "seed": seed, "camera_errors": camera_errors(cam, cal, pose.to_dict()),
+        "calibration_std": cal["std"], "distortion_true": cam["dist"].tolist(), "distortion_cal": cal["dist"].tolist(),
+        "beam_offset_rms_px": float(np.sqrt(np.mean(r ** 2))),
+        "camera_needed_sd": dict(zip(labels, map(float, u))),
+        "camera_rms_after_px": float(np.sqrt(np.mean((r + J[:, :nc] @ u) ** 2))),
+        "lnD_shift_camera_fixed": float(phys[0]), "lnD_shift_camera_free": float(both[nc]),
+        "lnD_sd_camera_free": float(math.sqrt(cov[nc, nc])),
+        "lnD_z_camera_free": float(both[nc]) / float(math.sqrt(cov[nc, nc])),
+    }
+
+
+def run_draw(seed: int, folder: str | os.PathLike, sampler: dict | None = None) -> dict[str, Any]:
+    """One draw of the calibration, start to end, in ``folder`` (module docstring).
+
+    Each stage is skipped where its output is already in ``folder`` (a killed draw resumes at the
+    stage it was in; every stage writes its files atomically); the render's EXR is removed once
+    extracted. Returns the draw's record (:func:`draw_record`).
+    """
+    from .. import cli
+
+    d = Path(folder)
+    d.mkdir(parents=True, exist_ok=True)
+    truth, cam = draw_truth(seed)
+    times: dict[str, float] = json.loads((d / "times.json").read_text()) if (d / "times.json").is_file() else {}
+
+    def stage(name: str, output: str, fn) -> None:
+        if (d / output).is_file():
+            return
+        t = time.perf_counter()
+        fn()
+        times[f"{name}_s"] = time.perf_counter() - t
+        (d / "times.json").write_text(json.dumps(times))
+
+    def rrte(*argv: str) -> None:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
             code = cli.main(list(argv))
         if code not in (0, 1):
             raise RuntimeError(f"rrte {argv[0]} exited with {code}: {err.getvalue().strip()}")
-        return code
 
-    t = time.perf_counter()
-    rrte("simulate", str(d / "render.yaml"), "-o", str(d / "render.exr"), "--photo", str(d / "photo.jpg"), "--quiet")
-    times["render_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    rrte("extract", str(d / "photo.jpg"), "-c", str(d / "experiment.yaml"), "-o", str(d / "c.csv"))
-    times["extract_s"] = time.perf_counter() - t
+    stage("calibrate", "camera.yaml", lambda: calibrate_views(cam, d, seed))
+    (d / "render.yaml").write_text(yaml.safe_dump(render_config(truth, cam, seed)))
+    (d / "experiment.yaml").write_text(yaml.safe_dump(fit_config(truth, seed, d / "camera.yaml", sampler)))
+    stage("render", "photo.jpg", lambda: rrte("simulate", str(d / "render.yaml"), "-o", str(d / "render.exr"),
+                                              "--photo", str(d / "photo.jpg"), "--quiet"))
+    stage("extract", "c.json", lambda: rrte("extract", str(d / "photo.jpg"), "-c", str(d / "experiment.yaml"),
+                                            "-o", str(d / "c.csv")))
+    (d / "render.exr").unlink(missing_ok=True)
+    stage("fit", "fit.json", lambda: rrte("fit", str(d / "c.csv"), "-c", str(d / "experiment.yaml"),
+                                          "-o", str(d / "fit.json")))
+    stage("sample", "chain.json", lambda: rrte("sample", str(d / "c.csv"), "-c", str(d / "experiment.yaml"),
+                                               "--fit", str(d / "fit.json"), "-o", str(d / "chain.h5"),
+                                               "--workers", "1", "--no-progress"))
+    return {**draw_record(seed, d), "times": {**times, "total_s": sum(times.values())}}
+
+
+def draw_record(seed: int, folder: str | os.PathLike) -> dict[str, Any]:
+    """A finished draw's figures from its files: the rank of the true D among the posterior
+    draws, whether the central 68 / 95 % intervals hold it, the MAP's Laplace z, and what the
+    camera measurement got wrong (:func:`camera_errors`, :func:`beam_shift`)."""
+    from ..infer.chain import Chain
+    from ..infer.fit import build_problem
+
+    d = Path(folder)
+    truth, cam = draw_truth(seed)
+    cal = calibrate_views(cam, d, seed)
     pose = json.loads((d / "c.json").read_text())["pose_from_markers"]
-    t = time.perf_counter()
-    fit_code = rrte("fit", str(d / "c.csv"), "-c", str(d / "experiment.yaml"), "-o", str(d / "fit.json"))
-    times["fit_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    rrte("sample", str(d / "c.csv"), "-c", str(d / "experiment.yaml"), "--fit", str(d / "fit.json"),
-         "-o", str(d / "chain.h5"), "--workers", "1", "--no-progress")
-    times["sample_s"] = time.perf_counter() - t
     summary = json.loads((d / "chain.json").read_text())
-    _, _, params, like = build_problem([d / "c.csv"], d / "experiment.yaml")
+    _, fs, params, like = build_problem([d / "c.csv"], d / "experiment.yaml")
     chain = Chain.open(d / "chain.h5", summary["nwalkers"], params.ndim).chain
     flat = chain[summary["burn_in"]::summary["thin"]].reshape(-1, params.ndim)
     lnd = np.log(params.physical(flat)[:, params.names.index("D")])
@@ -271,6 +398,7 @@ def run_draw(seed: int, folder: str | os.PathLike, sampler: dict | None = None) 
     # the MAP +- Laplace interval of ln D beside the posterior's (the fit's covariance is in ln D)
     z_map = ((math.log(fit["estimates"]["D"]) - ln_true) / fit["laplace_sd"]["D"]
              if fit.get("estimates") and fit.get("laplace_sd") else math.nan)
+    rcfg = yaml.safe_load((d / "render.yaml").read_text())
     return {
         "seed": seed, "truth": truth,
         "camera_true": {k: np.asarray(v).tolist() for k, v in cam.items()},
@@ -278,29 +406,28 @@ def run_draw(seed: int, folder: str | os.PathLike, sampler: dict | None = None) 
                         "std": cal["std"]},
         "marker_pose": {k: pose[k] for k in ("rvec", "tvec", "covariance", "reprojection_rms_px", "corner_sigma_px")},
         "camera_errors": camera_errors(cam, cal, pose),
-        **beam_shift(fcfg, rcfg, truth, like, params.names),
-        "free": params.names, "fit_converged": bool(fit.get("converged")), "fit_exit": fit_code,
+        **beam_shift({"fit": fs}, rcfg, truth, like, params.names),
+        "free": params.names, "fit_converged": bool(fit.get("converged")), "fit_reason": fit.get("reason"),
         "fit_estimates": fit.get("estimates"), "laplace_z": z_map,
         "sample_converged": bool(summary["converged"]), "n_steps": summary["n_steps"], "tau_max": summary["tau_max"],
         "n_samples": len(lnd), "rank": int(np.sum(lnd < ln_true)),
         "lnD_true": ln_true, "lnD_mean": float(np.mean(lnd)), "lnD_sd": float(np.std(lnd)),
         "in68": bool(np.quantile(lnd, 0.16) <= ln_true <= np.quantile(lnd, 0.84)),
         "in95": bool(np.quantile(lnd, 0.025) <= ln_true <= np.quantile(lnd, 0.975)),
-        "times": {**times, "total_s": time.perf_counter() - t0},
     }
 
 
 # ----------------------------------------------------------------------------- many draws
 def _worker(args: tuple[int, str, dict | None]) -> tuple[int, dict | None, str | None]:
-    """Run one draw in its own folder and store its record as ``draw_<seed>.json`` (atomically);
-    a draw that fails is stored too (its error), so a rerun skips it unless asked to retry."""
+    """Run one draw in its folder ``draw_<seed>/`` and store its record as ``draw_<seed>.json``
+    (atomically); a draw that fails is stored too (its error), so a rerun skips it unless asked to
+    retry, and a retried or killed draw resumes at the stage it stopped in."""
     from ..atomic import write_text
 
     seed, root, sampler = args
     out = Path(root) / f"draw_{seed:04d}.json"
     try:
-        with tempfile.TemporaryDirectory(prefix=f"draw_{seed}_", dir=root) as tmp:
-            rec = run_draw(seed, tmp, sampler)
+        rec = run_draw(seed, Path(root) / f"draw_{seed:04d}", sampler)
     except Exception as exc:  # noqa: BLE001 -- a failed draw is a figure of the bench, not a crash of it
         rec = {"seed": seed, "error": f"{exc.__class__.__name__}: {exc}"}
     write_text(out, json.dumps(rec, default=float) + "\n")
@@ -313,9 +440,9 @@ def _init_worker() -> None:
 
 
 def run_draws(draws: int, folder: str | os.PathLike, workers: int | None = None, sampler: dict | None = None,
-              retry_failed: bool = False, progress: bool = True) -> list[dict]:
-    """Draws ``0 .. draws-1`` in a process pool, each stored as it finishes; those already in
-    ``folder`` are read back, not rerun (a killed run continues). Returns all records."""
+              retry_failed: bool = False, progress: bool = True, first: int = 0) -> list[dict]:
+    """Draws ``first .. draws-1`` in a process pool, each stored as it finishes; those already in
+    ``folder`` are read back, not rerun (a killed run continues). Returns their records."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm import tqdm
@@ -323,7 +450,7 @@ def run_draws(draws: int, folder: str | os.PathLike, workers: int | None = None,
     root = Path(folder)
     root.mkdir(parents=True, exist_ok=True)
     records, todo = {}, []
-    for seed in range(draws):
+    for seed in range(first, draws):
         p = root / f"draw_{seed:04d}.json"
         rec = json.loads(p.read_text()) if p.is_file() else None
         if rec is None or (retry_failed and "error" in rec):
@@ -331,7 +458,7 @@ def run_draws(draws: int, folder: str | os.PathLike, workers: int | None = None,
         else:
             records[seed] = rec
     workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
-    bar = tqdm(total=draws, initial=draws - len(todo), desc="camera SBC draws", disable=not progress)
+    bar = tqdm(total=draws - first, initial=draws - first - len(todo), desc="camera SBC draws", disable=not progress)
     if todo:
         with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as ex:
             futs = [ex.submit(_worker, (s, str(root), sampler)) for s in todo]
@@ -400,10 +527,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     ap.add_argument("--max-steps", type=int, default=None, help="cap of each draw's chain")
     ap.add_argument("--retry-failed", action="store_true", help="rerun draws stored as failed")
+    ap.add_argument("--first", type=int, default=0, help="first seed (another process runs the ones before)")
+    ap.add_argument("--summary-only", action="store_true", help="summarise every draw stored in the folder")
     a = ap.parse_args(argv)
     sampler = {"max_steps": a.max_steps} if a.max_steps else None
     t0 = time.perf_counter()
-    records = run_draws(a.draws, a.folder, a.workers, sampler, retry_failed=a.retry_failed)
+    if not a.summary_only:
+        run_draws(a.draws, a.folder, a.workers, sampler, retry_failed=a.retry_failed, first=a.first)
+    records = [json.loads(p.read_text()) for p in sorted(Path(a.folder).glob("draw_*.json"))]
     print(json.dumps({**summarize(records), "camera_sbc_wall_s": time.perf_counter() - t0}, default=float))
     return 0
 
