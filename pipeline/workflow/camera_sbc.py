@@ -36,6 +36,7 @@ import contextlib
 import io
 import json
 import math
+import multiprocessing
 import os
 import tempfile
 import time
@@ -434,11 +435,6 @@ def _worker(args: tuple[int, str, dict | None]) -> tuple[int, dict | None, str |
     return seed, rec, rec.get("error")
 
 
-def _init_worker() -> None:
-    import numba
-    numba.set_num_threads(1)  # one draw per core: the pool is the parallelism
-
-
 def run_draws(draws: int, folder: str | os.PathLike, workers: int | None = None, sampler: dict | None = None,
               retry_failed: bool = False, progress: bool = True, first: int = 0) -> list[dict]:
     """Draws ``first .. draws-1`` in a process pool, each stored as it finishes; those already in
@@ -459,16 +455,27 @@ def run_draws(draws: int, folder: str | os.PathLike, workers: int | None = None,
             records[seed] = rec
     workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
     bar = tqdm(total=draws - first, initial=draws - first - len(todo), desc="camera SBC draws", disable=not progress)
-    if todo:
-        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker) as ex:
-            futs = [ex.submit(_worker, (s, str(root), sampler)) for s in todo]
-            for f in as_completed(futs):
-                seed, rec, err = f.result()
-                records[seed] = rec
-                bar.update(1)
-                if err:
-                    bar.write(f"draw {seed}: {err}")
-    bar.close()
+    # one draw per core, the pool being the parallelism: fresh (spawned) workers read one kernel
+    # thread from the environment (this module names no kernel library, so that editing it leaves
+    # the key of the kernel cache, see pipeline/__init__.py, alone)
+    env = os.environ.get("NUMBA_NUM_THREADS")
+    os.environ["NUMBA_NUM_THREADS"] = "1"
+    try:
+        if todo:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+                futs = [ex.submit(_worker, (s, str(root), sampler)) for s in todo]
+                for f in as_completed(futs):
+                    seed, rec, err = f.result()
+                    records[seed] = rec
+                    bar.update(1)
+                    if err:
+                        bar.write(f"draw {seed}: {err}")
+    finally:
+        if env is None:
+            os.environ.pop("NUMBA_NUM_THREADS", None)
+        else:
+            os.environ["NUMBA_NUM_THREADS"] = env
+        bar.close()
     return [records[s] for s in sorted(records)]
 
 
