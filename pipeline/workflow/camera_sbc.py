@@ -270,7 +270,9 @@ def camera_diagnosis(seed: int, folder: str | os.PathLike, sigma_px: float = 0.1
     what is left) and by ln D and the laser height with the camera held at its measured value
     (``lnD_shift_camera_fixed``, the bias a fit that trusts the camera gets) or with the camera
     parameters free under their N(0, 1) priors and independent errors of ``sigma_px`` every
-    ``corr_length_px`` (``lnD_shift_camera_free``).
+    ``corr_length_px`` (``lnD_shift_camera_free``, in its sd ``lnD_z_camera_free``).
+    ``beam_offset_true_tangential_px``: the offset left with the calibration's p1, p2 replaced by
+    the true ones (the pose re-solved with that lens).
     """
     from ..infer import fit as fitmod
     from ..measure.markers import markers_from_config, solve_marker_pose
@@ -305,15 +307,29 @@ def camera_diagnosis(seed: int, folder: str | os.PathLike, sigma_px: float = 0.1
         return _signed_offsets(p[np.all(np.isfinite(p), axis=1)], true_beam)
 
     r0 = offsets()
+
+    def diff(o: np.ndarray) -> np.ndarray:  # a moved beam can have a point more or less
+        m = min(len(o), len(r0))
+        return o[:m] - r0[:m]
+
     cols, labels = [], []
     for n in names:
-        cols.append(offsets(**{n: 1.0}) - r0)
+        cols.append(diff(offsets(**{n: 1.0})))
         labels.append(n)
     dlnd = 0.01
-    cols.append((offsets(D=theta["D"] * math.expm1(dlnd)) - r0) / dlnd)
-    cols.append((offsets(laser_dz=1e-4) - r0) / 1e-4)
-    n = min(len(c) for c in cols + [r0])
+    cols.append(diff(offsets(D=theta["D"] * math.expm1(dlnd))) / dlnd)
+    cols.append(diff(offsets(laser_dz=1e-4)) / 1e-4)
+    n = min(len(c) for c in cols)
     J, r = np.column_stack([c[:n] for c in cols]), r0[:n]
+    # the same with the calibration's tangential coefficients replaced by the true ones (the pose
+    # re-solved from the same photo with that lens): how much of the offset they make
+    tang = cal_cam.dist.copy()
+    tang[2:4] = cam["dist"][2:4]
+    tang_cam = Camera(cal["K"], tang, np.zeros(3), np.zeros(3), WIDTH, HEIGHT)
+    p2 = solve_marker_pose(img, tang_cam, markers_from_config(MARKERS))
+    tc = render_config(truth, {"K": cal["K"], "dist": tang, "rvec": p2.rvec, "tvec": p2.tvec}, seed)
+    tb = np.asarray(_true_forward(tc, fs["times"])(theta, 0))
+    offset_tangential = _rms_distance(tb, true_beam)
     nc = len(names)
     u, *_ = np.linalg.lstsq(J[:, :nc], -r, rcond=None)
     phys, *_ = np.linalg.lstsq(J[:, nc:], -r, rcond=None)
@@ -326,6 +342,7 @@ def camera_diagnosis(seed: int, folder: str | os.PathLike, sigma_px: float = 0.1
         "seed": seed, "camera_errors": camera_errors(cam, cal, pose.to_dict()),
         "calibration_std": cal["std"], "distortion_true": cam["dist"].tolist(), "distortion_cal": cal["dist"].tolist(),
         "beam_offset_rms_px": float(np.sqrt(np.mean(r ** 2))),
+        "beam_offset_true_tangential_px": offset_tangential,
         "camera_needed_sd": dict(zip(labels, map(float, u))),
         "camera_rms_after_px": float(np.sqrt(np.mean((r + J[:, :nc] @ u) ** 2))),
         "lnD_shift_camera_fixed": float(phys[0]), "lnD_shift_camera_free": float(both[nc]),
