@@ -22,7 +22,7 @@ experiments:
 # Sampling of the default run. The chain is capped at max_steps (the posterior summary says when
 # the cap, not convergence, stopped it); null uses the experiment's fit.sampler.max_steps.
 sample:
-  max_steps: 1500
+  max_steps: null
   threads: 2
 
 # HTML beam-fit report per experiment (rrte report). false: stop after sampling.
