@@ -137,6 +137,7 @@ def inputs(tmp_path_factory):
     lp = LogPosterior(params, like)
     fit = fit_map(lp, params, n_starts=1, maxeval=200)
     assert fit.converged, fit.reason
+    fit.extra["likelihood"] = like.settings()  # as rrte fit stores them
     fit.write_json(out / "fit.json")
     bad = fit_map(lp, params, n_starts=1, maxeval=8)
     assert not bad.converged
@@ -244,6 +245,16 @@ def test_parameter_table_units_intervals_truth(inputs, full):
     # truth from the EXR header's scene config
     assert float(cells(by[("D", "1e-10 m^2/s")])["truth"]) == pytest.approx(TRUE_D * 1e10, rel=1e-3)
     assert float(cells(by[("h0", "m")])["truth"]) == pytest.approx(TRUE_H0, rel=1e-3)
+
+
+def test_residual_correlation_of_independent_noise_is_none(inputs, full):
+    # the photos' noise is independent with the standard errors the likelihood assumes: no correlation left
+    html, data, _ = full
+    rc = data.residual_correlation
+    assert abs(rc["kappa2"] - 1.0) < 3 * rc["null_sd"] and not rc["detected"]
+    assert rc["dof"] == rc["blocks"] - 2  # D and h0 fitted
+    assert rc["D_interval"] == "posterior" and rc["D_ci95_widened"][0] <= rc["D_ci95"][0]
+    assert rc["text"].startswith("none detected") and rc["text"] in parse(html).by_id("fit-diagnostics")["text"]
 
 
 def test_sampler_table_counts_the_samples_of_the_summary(inputs, full):

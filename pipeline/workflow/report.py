@@ -774,6 +774,9 @@ class ReportData:
     fit_rows: list[tuple[str, str]]
     sampler_info: list[tuple[str, str]]
     elapsed_s: float = 0.0
+    #: the correlation the noise model leaves in the MAP residuals (pipeline.infer.residuals) and
+    #: D's 95 % interval widened by it; None where it cannot be computed
+    residual_correlation: dict | None = None
 
 
 def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Sequence[str | Path],
@@ -1109,6 +1112,12 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                                                       f"{100 * share['width_share']:.0f} % of the interval width "
                                                       f"({len(share['parameters'])} camera parameters)"))
 
+    resid = _residual_correlation(photos, fitd, theta_map, names, table, coords, window)
+    if resid is not None:
+        fit_rows.append(("residual correlation", resid["text"]))
+        if resid["detected"]:
+            warnings.append(resid["text"])
+
     # --- reproduction
     reproductions = []
     if reproduce:
@@ -1160,7 +1169,57 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                       inputs=inputs, fit=fitd, fit_ok=fit_ok, posterior=post, post_ok=post_ok, names=names,
                       table=table, photos=photos, profiles=profiles, reproductions=reproductions,
                       figures=figures, warnings=warnings, sampler_rows=sampler_rows, fit_rows=fit_rows,
-                      sampler_info=sampler_info, elapsed_s=time.perf_counter() - t_start)
+                      sampler_info=sampler_info, elapsed_s=time.perf_counter() - t_start,
+                      residual_correlation=resid)
+
+
+def _residual_correlation(photos: Sequence[PhotoResult], fitd: Mapping[str, Any], theta_map: Mapping[str, float],
+                          names: Sequence[str], table: Sequence[dict], coords: str,
+                          window: Sequence[float]) -> dict | None:
+    """:func:`pipeline.infer.residuals.residual_correlation` of the MAP residuals, with its sentence."""
+    from ..infer.fit import read_centerline_csv
+    from ..infer.residuals import NOISE_PARAMETERS, residual_correlation, widened
+
+    settings = (fitd.get("extra") or {}).get("likelihood")
+    if not settings:
+        return None  # a fit JSON without its noise settings
+    # whitened with the standard errors the likelihood used: the fit reads an extraction CSV's
+    # sigma_perp_px as both sx and sy, the report's error bars use sigma_x/sigma_y
+    fit_cls = [read_centerline_csv(ph.centerline.path, coords) for ph in photos]
+    triples = [(*_residuals(c.points, c.s, c.sigma, ph.map_curve, window), c.s) for c, ph in zip(fit_cls, photos)]
+    try:
+        out = residual_correlation(triples, settings,
+                                   s_extra=float(theta_map.get("s_extra_px", 0.0)),
+                                   n_fitted=sum(n not in NOISE_PARAMETERS for n in names))
+    except ValueError as exc:
+        return {"detected": False, "text": f"not estimated ({exc})"}
+    N, k = out["block_px"], out["kappa"]
+    row = next((r for r in table if r["name"] == "D"), None)
+    ci, centre, what = None, None, ""
+    if row is not None and row.get("ci95"):
+        ci, centre, what = row["ci95"], row["median"], "posterior"
+    elif row is not None and row.get("laplace_sd") is not None and row.get("map") is not None:
+        centre, what = row["map"], "Laplace"
+        ci = [centre - 1.96 * row["laplace_sd"], centre + 1.96 * row["laplace_sd"]]
+    if ci is not None:
+        out["D_ci95"], out["D_ci95_widened"] = [c * D_UNIT for c in ci], [c * D_UNIT for c in widened(centre, ci, k)]
+        out["D_interval"] = what
+        if row.get("truth") is not None:
+            lo, hi = widened(centre, ci, k)
+            out["truth_in_widened_95"] = bool(lo <= row["truth"] <= hi)
+    head = f"the noise model leaves correlation in the residuals at lags up to {N:g} px"
+    k_txt = f"x{k:.2f} +- {out['kappa_sd']:.2f} ({out['blocks']} blocks, {out['dof']} dof)"
+    if out["kappa2"] < 1.0 - 2.0 * out["null_sd"]:
+        out["text"] = f"the residuals vary less than the noise model says at lags up to {N:g} px: {k_txt}"
+    elif not out["detected"]:
+        out["text"] = f"none detected at lags up to {N:g} px: {k_txt}, within 2 sd of 1"
+    else:
+        out["text"] = f"{head}: intervals may be too narrow by {k_txt}"
+        if ci is not None:
+            lo, hi = widened(centre, ci, k)
+            out["text"] += (f"; D's 95 % interval ({what}) widened by {k:.2f}: [{lo:.4f}, {hi:.4f}] e-10 m^2/s "
+                            f"(not applied to the posterior)")
+    return out
 
 
 # ----------------------------------------------------------------------------- HTML
@@ -1247,4 +1306,6 @@ def command(args: argparse.Namespace) -> int:
         state.append("posterior " + ("converged" if data.post_ok else "NOT CONVERGED"))
     print(f"{args.output}: report of {data.experiment}, {len(data.photos)} photo(s); {', '.join(state)}; "
           f"{data.elapsed_s:.1f} s")
+    if data.residual_correlation is not None:
+        print(f"residual correlation: {data.residual_correlation['text']}")
     return 0
