@@ -121,6 +121,20 @@ def _partial(kind, par, tab, pan, r, x, beta2):
     return _gauss(kind, par, tab, za, sg, beta2, x, pan[r, P_UB], nn, cell, ga, na, ca)
 
 
+@njit(cache=True, inline="always")
+def _last_panel_at_or_below(pan, col, p0, p1, v):
+    """The last panel r in [p0, p1) with pan[r, col] <= v (p0 if none), by bisection: the column
+    (a panel's lower height or a cumulative integral) increases along the leg."""
+    lo, hi = p0, p1 - 1
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if pan[mid, col] <= v:
+            lo = mid
+        else:
+            hi = mid - 1
+    return lo
+
+
 @njit(cache=True)
 def _leg_at_z(kind, par, tab, pan, legrow, z):
     """Cumulative (T, S, O) from the leg's z_lo to height z (clamped into the leg)."""
@@ -129,14 +143,7 @@ def _leg_at_z(kind, par, tab, pan, legrow, z):
         return 0.0, 0.0, 0.0
     if z >= legrow[L_ZHI]:
         return legrow[L_T], legrow[L_S], legrow[L_O]
-    lo, hi = p0, p1 - 1
-    while lo < hi:  # last panel whose lower end is <= z
-        mid = (lo + hi + 1) // 2
-        if pan[mid, P_ZL] <= z:
-            lo = mid
-        else:
-            hi = mid - 1
-    r = lo
+    r = _last_panel_at_or_below(pan, P_ZL, p0, p1, z)
     za, sg = pan[r, P_ZA], pan[r, P_SG]
     x = math.sqrt(max(sg * (z - za), 0.0))
     x = min(max(x, pan[r, P_UA]), pan[r, P_UB])
@@ -157,14 +164,7 @@ def _leg_invert(kind, par, tab, pan, legrow, q, target):
     if target >= tot:
         return legrow[L_ZHI], legrow[L_T], legrow[L_S], legrow[L_O]
     col = P_T + q
-    lo, hi = p0, p1 - 1
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if pan[mid, col] <= target:
-            lo = mid
-        else:
-            hi = mid - 1
-    r = lo
+    r = _last_panel_at_or_below(pan, col, p0, p1, target)
     za, sg, ua, ub = pan[r, P_ZA], pan[r, P_SG], pan[r, P_UA], pan[r, P_UB]
     base = pan[r, col]
     nxt = pan[r + 1, col] if r + 1 < p1 else tot
