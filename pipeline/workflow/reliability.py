@@ -475,8 +475,11 @@ def kill_chain(folder: Path, kills: int = 50, seed: int = 0) -> dict[str, Any]:
 
     folder.mkdir(parents=True, exist_ok=True)
     ref = folder / "uninterrupted.h5"
+    # timed with the killed runs' own checkpoint overhead, so that the kills' waits (at most
+    # t_full / kills each, t_full / 2 in all on average) stay below one whole run however fast or
+    # loaded the machine is: the kills interrupt the run instead of arriving after it finished
     t = time.perf_counter()
-    _sample(ref, 0.05)
+    _sample(ref, 1.0)
     t_full = time.perf_counter() - t
     want = Chain.open(ref, 8, 2).chain
     path = folder / "killed.h5"
@@ -487,7 +490,7 @@ def kill_chain(folder: Path, kills: int = 50, seed: int = 0) -> dict[str, Any]:
     for _ in range(kills):
         p = ctx.Process(target=_sample, args=(path, 1.0))
         p.start()
-        time.sleep(rng.uniform(0.0, t_full / 12))
+        time.sleep(rng.uniform(0.0, t_full / kills))
         p.kill()  # SIGKILL: no cleanup of any kind
         p.join()
         torn += any(f.name.startswith(f".{path.name}.") for f in folder.iterdir())
