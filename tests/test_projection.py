@@ -112,3 +112,31 @@ def test_beam_points_lie_on_the_exact_laser_path():
     exact = strat.trace_stratified(scene, cfg["laser"]["position"], cfg["laser"]["direction"], max_length=1.0)
     assert len(X) > 1000
     assert np.linalg.norm(X - exact.point_at(s), axis=1).max() < 1e-9
+
+
+def test_unconverged_projections_are_not_visible():
+    """Issue 14: a point whose Newton solve stopped short of ``tol_m`` has no true pixel; the
+    ground truth must not mark it visible (nor let the distance channel draw through it)."""
+    cfg, cam, scene = _setup()
+    main = tr.trace(scene, cfg["laser"]["position"], cfg["laser"]["direction"], tr.settings_from_config(cfg))
+    full = truth.ground_truth(cfg, scene, cam, main=main, spacing=5e-3)
+    one = truth.ground_truth(cfg, scene, cam, main=main, spacing=5e-3, max_iter=1)
+    px = np.array(one["beam_px"])
+    conv, vis = np.array(one["converged"]), np.array(one["visible"])
+    on_sensor = np.isfinite(px).all(1) & (px[:, 0] >= -0.5) & (px[:, 0] <= cam.width - 0.5) \
+        & (px[:, 1] >= -0.5) & (px[:, 1] <= cam.height - 0.5)
+    # one Newton step from the pinhole guess leaves points on the sensor but unconverged: the
+    # case the old test (finite pixel on the sensor) marked visible
+    assert np.sum(on_sensor & ~conv) > 5
+    np.testing.assert_array_equal(vis, on_sensor & conv)
+    # with the default iterations every point converges, and the visible ones are where the
+    # refracted ray really meets the point (independent re-solve from the pinhole guess)
+    assert all(full["converged"]) and sum(full["visible"]) > 20
+    X = np.array(full["beam_xyz_m"])
+    for i in np.flatnonzero(full["visible"])[::10]:
+        u, miss, _ = truth.project_refracted(scene, cam, X[i])
+        assert miss < 1e-9 and np.abs(u - np.array(full["beam_px"][i])).max() < 1e-4
+    # the distance channel draws only between visible neighbours
+    drawn = np.isfinite(truth.distance_channels(one, cam)[0]).sum()
+    assert (drawn > 0) == bool(np.any(vis[:-1] & vis[1:]))
+    assert drawn < np.isfinite(truth.distance_channels(full, cam)[0]).sum()

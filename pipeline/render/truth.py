@@ -131,9 +131,13 @@ def beam_points(path: tr.Path, scene: sc.Scene, spacing: float) -> tuple[np.ndar
 
 
 def ground_truth(cfg: dict, scene: sc.Scene, cam: cammod.Camera, main: tr.Path | None = None,
-                 spacing: float | None = None) -> dict:
+                 spacing: float | None = None, tol_m: float = 1e-9, max_iter: int = 12) -> dict:
     """JSON-able ground truth: the central laser ray's main branch in the liquid (3D, m) and its
-    refracted projection (px), every ``spacing`` m of arc length (default ~1 px on the image)."""
+    refracted projection (px), every ``spacing`` m of arc length (default ~1 px on the image).
+
+    A point is ``visible`` only where its projection converged (the refracted ray misses it by
+    less than ``tol_m``; :func:`project_refracted` with ``max_iter``) and lands on the sensor: an
+    unconverged Newton solve leaves a pixel that is not where the point is seen."""
     if main is None:
         main = tr.trace(scene, cfg["laser"]["position"], cfg["laser"]["direction"], tr.settings_from_config(cfg))
     if spacing is None:
@@ -144,13 +148,15 @@ def ground_truth(cfg: dict, scene: sc.Scene, cam: cammod.Camera, main: tr.Path |
     miss = np.full(len(X), np.inf)
     guess, J = None, None
     for i, x in enumerate(X):
-        px[i], miss[i], J = project_refracted(scene, cam, x, guess, jacobian=J)
+        px[i], miss[i], J = project_refracted(scene, cam, x, guess, tol_m=tol_m, max_iter=max_iter, jacobian=J)
         guess = px[i] if np.all(np.isfinite(px[i])) else None
-    ok = np.isfinite(px).all(1) & (px[:, 0] >= -0.5) & (px[:, 0] <= cam.width - 0.5) \
+    converged = miss < tol_m
+    ok = np.isfinite(px).all(1) & converged & (px[:, 0] >= -0.5) & (px[:, 0] <= cam.width - 0.5) \
         & (px[:, 1] >= -0.5) & (px[:, 1] <= cam.height - 0.5)
     depth_cam = (X - cam.center) @ cam.R[2]
     return dict(frame="world: x along the tank, y across, z up; origin inner bottom corner; m",
                 beam_s_m=s.tolist(), beam_xyz_m=X.tolist(), beam_px=px.tolist(), visible=ok.tolist(),
+                converged=converged.tolist(),
                 depth_m=depth_cam.tolist(), miss_m_max=float(miss[np.isfinite(miss)].max()) if np.isfinite(miss).any() else None,
                 pinhole_px=cam.project(X).tolist() if len(X) else [],
                 events=main.event_table())
