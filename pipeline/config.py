@@ -198,10 +198,40 @@ def _physical_checks(cfg: dict, source: str, root: yaml.Node | None) -> None:
     if inside_outer:
         _fail(source, root, ["laser", "position"],
               f"laser.position = {list(p)} is inside the tank; the laser must sit outside the glass")
+    _check_index_table(cfg, source, root)
     tr = cfg["tracer"]
     if tr["max_length"] / tr["step"] > 5e8 and tr["method"] == "rk4":
         _fail(source, root, ["tracer", "step"],
               f"tracer.step = {tr['step']} m would need more than 5e8 RK4 steps for tracer.max_length = {tr['max_length']} m")
+
+
+def _check_index_table(cfg: dict, source: str, root: yaml.Node | None) -> None:
+    """``medium.index_table`` (or the built-in table) parses and covers the mass fractions the
+    concentration profile reaches (w_bottom and w_top bound it: diffusion only mixes them);
+    ``model: table`` has its ``medium.n_samples``, covering the liquid."""
+    from .physics import index_table
+
+    med = cfg["medium"]
+    for key in ("index_table", "n_samples"):
+        spec = med.get(key)
+        if isinstance(spec, dict) and isinstance(spec.get("file"), str) \
+                and not Path(spec["file"]).expanduser().is_absolute():
+            return  # next to the config: checked by finish() once resolve_paths has made it absolute
+    if med["model"] == "table":
+        try:
+            index_table.samples_from_medium(med, cfg["tank"]["liquid_height"])
+        except InputError as exc:
+            _fail(source, root, ["medium", "n_samples"], str(exc).rstrip("."))
+    try:
+        table = index_table.from_medium(med)
+    except InputError as exc:
+        _fail(source, root, ["medium", "index_table"], str(exc).rstrip("."))
+    if med["model"] in {"series", "erf", "fick"}:
+        for key in ("w_bottom", "w_top"):
+            if not table.covers(med[key]):
+                _fail(source, root, ["medium", key],
+                      f"medium.{key} = {med[key]} is out of range of the index table ({table.source}); "
+                      f"allowed {table.w_min:g}..{table.w_max:g}")
 
 
 def _beam_enters_liquid(p: np.ndarray, d: np.ndarray, tank: dict) -> bool:
@@ -353,7 +383,8 @@ def experiment_record(cfg: dict) -> dict:
 
 
 #: Keys of a config that name files; relative ones are relative to the config file
-PATH_KEYS: tuple[tuple[str, ...], ...] = (("camera", "calibration_file"),)
+PATH_KEYS: tuple[tuple[str, ...], ...] = (("camera", "calibration_file"), ("medium", "index_table", "file"),
+                                          ("medium", "n_samples", "file"))
 
 
 def resolve_paths(cfg: dict, config_path: str | Path) -> dict:
@@ -388,4 +419,11 @@ def load(path: str | Path) -> dict:
         (:func:`resolve_paths`) absolute.
     """
     data, root = read_yaml(path)
-    return resolve_paths(validate(data, str(path), root), path)
+    return finish(validate(data, str(path), root), path, root)
+
+
+def finish(cfg: dict, config_path: str | Path, root: yaml.Node | None = None) -> dict:
+    """:func:`resolve_paths`, then the checks that need the resolved files (the index table's CSV)."""
+    resolve_paths(cfg, config_path)
+    _check_index_table(cfg, str(config_path), root)
+    return cfg

@@ -122,3 +122,16 @@ def test_ctrl_c_in_the_sampler_workers_is_one_line(exp, tmp_path):
     from pipeline.infer.chain import Chain
     cfg = yaml.safe_load((exp / "exp.yaml").read_text())
     assert Chain.open(tmp_path / "chain.h5", cfg["fit"]["sampler"]["nwalkers"], 3).iteration > 0
+
+
+def test_posterior_summary_records_the_index_table(exp, tmp_path):
+    # docs/formats.md: the summary names the n(w) table the forward model used (here the built-in)
+    from pipeline import cli
+    from pipeline.physics import index_table
+
+    summary = tmp_path / "chain.json"
+    rc = cli.main(["sample", str(exp / "c.csv"), "-c", str(exp / "exp.yaml"), "--fit", str(exp / "fit.json"),
+                   "-o", str(tmp_path / "chain.h5"), "--summary", str(summary), "--max-steps", "20",
+                   "--workers", "1", "--no-progress"])
+    assert rc in (0, 1)  # 20 steps: capped, not converged
+    assert json.loads(summary.read_text())["index_table"] == index_table.builtin().record()

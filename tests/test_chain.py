@@ -41,6 +41,8 @@ def test_D_recovered_within_one_percent(experiment, image):
                         f"{image}.fit.json"], cwd=d, capture_output=True, text=True)
     fit = json.loads((d / f"{image}.fit.json").read_text())
     assert r.returncode == 0 and fit["converged"], fit.get("reason")
+    from pipeline.physics import index_table
+    assert fit["index_table"] == index_table.builtin().record()  # the table the fit used
     D = fit["estimates"]["D"]
     assert abs(D / TRUE_D - 1) < 0.01
     # and the truth lies inside the (Laplace) 95 % interval of ln D

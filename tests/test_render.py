@@ -209,6 +209,9 @@ def test_simulate_writes_exr_with_truth_preview_and_photo(tmp_path):
     truth = imageio.header_json(attrs, "truth")
     cfg_back = imageio.header_json(attrs, "config")
     assert cfg_back["name"] == "bouncing_330" and len(truth["beam_px"]) > 10
+    # the n(w) table the render used (here the built-in one) is in the header (docs/formats.md)
+    from pipeline.physics import index_table
+    assert imageio.header_json(attrs, "index_table") == index_table.builtin().record()
     # the truth distance channel is zero on the projected centerline
     px = np.array(truth["beam_px"])[np.array(truth["visible"])]
     u, v = np.round(px[len(px) // 2]).astype(int)

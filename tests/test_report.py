@@ -183,6 +183,9 @@ def test_header_and_provenance(inputs, full):
     assert d.by_id("experiment-name")["text"].strip() == "bouncing_330"
     assert d.by_id("config-sha256")["text"].strip() == hashlib.sha256(inputs["config"].read_bytes()).hexdigest()
     assert __version__ in d.by_id("software-version")["text"]
+    from pipeline.physics import index_table
+    line = d.by_id("index-table")["text"]
+    assert "ICUMSA" in line and "589 nm" in line and index_table.builtin().sha256[:12] in line
     assert d.by_id("report-date")["text"].strip()[:4].isdigit()
     rows = d.inside("inputs", "tr")
     table = " ".join(r["text"] for r in rows)

@@ -27,6 +27,7 @@ import numpy as np
 from .. import config
 from ..atomic import atomic_path, check_writable
 from ..errors import InputError, NotBuiltError
+from ..physics import index_table
 from .identified import IdentifiedParameterSet, identified_from_fit, mixing_length_sq, photo_times
 from .likelihood import CenterlineData, Likelihood, LogPosterior
 from .priors import ParameterSet
@@ -81,6 +82,8 @@ class FitResult:
     extra: dict[str, Any] = field(default_factory=dict)
     #: D t + sigma0^2/2 of the earliest photo with its Laplace intervals (pipeline.infer.identified)
     identified: dict[str, Any] | None = None
+    #: the n(w) table the forward model used (pipeline.physics.index_table.IndexTable.record)
+    index_table: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (non-finite numbers become null)."""
@@ -823,10 +826,27 @@ def load_inference_config(path: str | Path) -> tuple[dict, dict]:
         raise InputError(f"{path}: a config must be a YAML mapping of keys to values.")
     if "fit" not in data:
         raise InputError(f"{path}: missing the 'fit' section (fit.parameters with a prior and bounds per parameter).")
-    cfg = cfgmod.resolve_paths(cfgmod.validate(data, str(path), root), path)
+    cfg = cfgmod.finish(cfgmod.validate(data, str(path), root), path, root)
     fit_section = validate_fit_section(cfg["fit"], str(path), root)
     cfg["fit"] = fit_section
+    _check_bounds_in_table(cfg, fit_section, str(path))
     return cfg, fit_section
+
+
+def _check_bounds_in_table(cfg: dict, fs: dict, source: str) -> None:
+    """A fitted ``w_bottom`` must stay inside the index table's w range: its bounds are checked
+    here, once, rather than met as an error in the middle of a fit."""
+    if cfg["medium"]["model"] not in ("series", "erf", "fick") or fs.get("profile") == "spline":
+        return
+    table = index_table.from_medium(cfg["medium"])
+    for name, p in (fs.get("parameters") or {}).items():
+        if name != "w_bottom" and not name.startswith("w_bottom_"):
+            continue
+        for end in ("lower", "upper"):
+            v = p.get(end) if isinstance(p, dict) else None
+            if isinstance(v, (int, float)) and not table.covers(v):
+                raise InputError(f"{source}: fit.parameters.{name}.{end} = {v:g} is outside the index table's w range "
+                                 f"{table.w_min:g}..{table.w_max:g} ({table.source}).")
 
 
 def validate_fit_section(section: Any, source: str = "<config>", root: Any = None) -> dict:
@@ -1092,6 +1112,7 @@ def command(args: argparse.Namespace) -> int:
                                          identified_laplace_sd(res, params, like, times))
     res.extra["inputs"] = [str(p) for p in args.centerlines]
     res.extra["config"] = str(args.config)
+    res.index_table = index_table.from_medium(cfg["medium"]).record()
     res.write_json(args.output)
     state = "converged" if res.converged else "NOT converged"
     print(f"rrte fit: {state} ({res.reason}); -log posterior {res.objective:.6g}, "

@@ -54,7 +54,7 @@ from ..errors import InputError
 from ..optics import camera as cammod
 from ..optics import scene as sc
 from ..optics import stratified
-from ..physics import diffusion
+from ..physics import diffusion, index_table
 from ..physics import medium as md
 
 PHYSICAL = ("D", "sigma0", "h0", "w_bottom")
@@ -496,7 +496,9 @@ class ForwardModel:
         if not self.free_form:
             diffusion._medium_params(med)  # the fixed settings, checked once
             if med["model"] == "series":
-                self._series = diffusion.SeriesIndexProfile(self.z, self.H, med["w_top"])
+                # the config's n(w) table passed in as a value (its arrays reach the Numba PCHIP)
+                self._series = diffusion.SeriesIndexProfile(self.z, self.H, med["w_top"],
+                                                            table=index_table.from_medium(med))
         # the tank packed once with a placeholder liquid: an evaluation only refills its spline table
         liquid = md.stratified(self.z, np.ones(self.nodes), clamped=True)
         scene = sc.Scene(self._scene.boxes, self._scene.box_medium, [liquid] + self._scene.media[1:],

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..atomic import check_writable
 from ..errors import InputError
+from ..physics import index_table
 from . import chain as chain_mod
 from .fit import _json_safe, write_json
 from .priors import ParameterSet
@@ -449,6 +450,7 @@ def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> 
         post.summary["sampler_coordinates"] = _json_safe(coords.describe())
     post.summary["likelihood"] = _json_safe(like.settings())
     post.summary["inputs"] = [str(p) for p in args.centerlines]
+    post.summary["index_table"] = index_table.from_medium(cfg["medium"]).record()
     if args.move_to:
         # rename before the summary is written, so that the summary never names a missing file
         os.replace(out, args.move_to)

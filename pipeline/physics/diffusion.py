@@ -32,7 +32,7 @@ from scipy.linalg import solve_banded
 from scipy.special import erfc, ndtr
 
 from ..errors import InputError
-from . import sucrose
+from . import index_table, sucrose
 
 #: Most cosine terms the series will sum; beyond this (τ tiny: a nearly sharp step) the exact
 #: image-sum form is used instead, which needs only a few images there (no Gibbs ringing either).
@@ -332,7 +332,7 @@ def _series_points(x, tau, H, h0, dW, w_top, tol, out):
 
 
 class SeriesIndexProfile:
-    """n(z) = ``sucrose.refractive_index(profile_series(z, t, ...))`` on fixed heights, for many
+    """n(z) = ``table.refractive_index(profile_series(z, t, ...))`` on fixed heights, for many
     parameter sets (the fit evaluates it once per likelihood evaluation).
 
     The heights, H and w_top are checked once here; a call checks only its five scalars (one
@@ -351,22 +351,22 @@ class SeriesIndexProfile:
         Initial mass fraction above ``h0``.
     tol : float
         As in :func:`profile_series`.
+    table : IndexTable, optional
+        n(w) (:func:`pipeline.physics.index_table.from_medium`); default the built-in sucrose table.
     """
 
-    def __init__(self, z: ArrayLike, H: float, w_top: float, tol: float = 1e-12):
+    def __init__(self, z: ArrayLike, H: float, w_top: float, tol: float = 1e-12,
+                 table: index_table.IndexTable | None = None):
+        self.table = table if table is not None else index_table.builtin()
         self.H = _check_geometry(H, 0.0, 0.0, None)[0]
         self.z = np.ascontiguousarray(_check_z(z, self.H), dtype=float).ravel()
-        w_top = _finite("medium.w_top", w_top)
-        if not sucrose.W_MIN <= w_top <= sucrose.W_MAX:
-            raise InputError(f"medium.w_top: sucrose mass fraction must lie in [0, 0.85], got {w_top:g}.")
-        self.w_top = w_top
+        self.w_top = index_table.check_covers(self.table, "medium.w_top", _finite("medium.w_top", w_top))
+        self._w_lo, self._w_hi = self.table.w_min, self.table.w_max
         self.tol = float(tol)
 
     def _check(self, D: float, sigma0: float, h0: float, w_bottom: float, time: float) -> None:
         # the messages of concentration(), raised in its order
-        v = _finite("medium.w_bottom", w_bottom)
-        if not sucrose.W_MIN <= v <= sucrose.W_MAX:
-            raise InputError(f"medium.w_bottom: sucrose mass fraction must lie in [0, 0.85], got {v:g}.")
+        index_table.check_covers(self.table, "medium.w_bottom", _finite("medium.w_bottom", w_bottom))
         for key, x in (("h0", h0), ("sigma0", sigma0), ("D", D), ("time", time)):
             _finite(f"medium.{key}", x)
         if time < 0:
@@ -377,7 +377,7 @@ class SeriesIndexProfile:
         """n at the heights for these parameters (m^2/s, m, m, mass fraction, s)."""
         # NaN fails every comparison, so it takes the checking branch too
         if not (D >= 0.0 and sigma0 >= 0.0 and 0.0 <= h0 <= self.H and time >= 0.0
-                and sucrose.W_MIN <= w_bottom <= sucrose.W_MAX and D * time < math.inf
+                and self._w_lo <= w_bottom <= self._w_hi and D * time < math.inf
                 and sigma0 < math.inf):
             self._check(D, sigma0, h0, w_bottom, time)
         tau = D * time + 0.5 * sigma0**2
@@ -386,7 +386,7 @@ class SeriesIndexProfile:
                                              self.tol, w) >= 0):
             w = profile_series(self.z, time, H=self.H, h0=h0, sigma0=sigma0, D=D, w_bottom=w_bottom,
                                w_top=self.w_top, tol=self.tol)
-        return sucrose.refractive_index_into(w, np.empty(self.z.size))
+        return self.table.refractive_index_into(w, np.empty(self.z.size))
 
 
 def profile_erf(z: ArrayLike, t: ArrayLike, *, h0: float, sigma0: float, D: float, w_bottom: float,
@@ -613,7 +613,7 @@ def _medium_params(medium: dict) -> dict:
     from ..config import schema  # local import: config imports heavy YAML machinery
 
     props = schema()["properties"]["medium"]["properties"]
-    p = {}
+    p = {"table": index_table.from_medium(medium)}
     for key in ("model", "w_bottom", "w_top", "h0", "sigma0", "D", "D_model", "time"):
         if key in medium:
             p[key] = medium[key]
@@ -628,11 +628,8 @@ def _medium_params(medium: dict) -> dict:
         )
     if p["D_model"] not in ("constant", "stokes_einstein"):
         raise InputError(f"medium.D_model: expected 'constant' or 'stokes_einstein', got {p['D_model']!r}.")
-    for key in ("w_bottom", "w_top"):
-        v = _finite(f"medium.{key}", p[key])
-        if not sucrose.W_MIN <= v <= sucrose.W_MAX:
-            raise InputError(f"medium.{key}: sucrose mass fraction must lie in [0, 0.85], got {v:g}.")
-        p[key] = v
+    for key in ("w_bottom", "w_top"):  # the mass fractions the profile reaches: the table must cover them
+        p[key] = index_table.check_covers(p["table"], f"medium.{key}", _finite(f"medium.{key}", p[key]))
     for key in ("h0", "sigma0", "D", "time"):
         p[key] = _finite(f"medium.{key}", p[key])
     if p["time"] < 0:
@@ -689,7 +686,8 @@ def concentration(z: ArrayLike, medium: dict, H: float) -> np.ndarray:
 
 
 def index_profile(z: ArrayLike, medium: dict, H: float) -> np.ndarray:
-    """Refractive index n(z) = sucrose.refractive_index(concentration(z, medium, H)).
+    """Refractive index n(z) = table.refractive_index(concentration(z, medium, H)), the table
+    being ``medium['index_table']`` or the built-in sucrose one (:mod:`pipeline.physics.index_table`).
 
     Parameters
     ----------
@@ -703,6 +701,6 @@ def index_profile(z: ArrayLike, medium: dict, H: float) -> np.ndarray:
     Returns
     -------
     numpy.ndarray
-        n_D(20 °C, 589 nm), same shape as ``z``.
+        n at the table's temperature and wavelength, same shape as ``z``.
     """
-    return sucrose.refractive_index(concentration(z, medium, H))
+    return index_table.from_medium(medium).refractive_index(concentration(z, medium, H))

@@ -376,9 +376,18 @@ def liquid_from_config(cfg: dict) -> Medium:
         return linear_n2(med["n0"], med["n_slope"], **optics)
     if model == "sech":
         return sech(med["n0"], med["alpha"], med["z_center"], **optics)
+    z = np.linspace(0.0, tank["liquid_height"], med["grid_nodes"])
+    if model == "table":
+        from scipy.interpolate import PchipInterpolator
+
+        from .index_table import samples_from_medium
+
+        # measured samples, perhaps few and uneven: monotone PCHIP (no overshoot between them)
+        # carried onto the tracer's uniform spline grid; not-a-knot ends, as nothing says dn/dz = 0
+        zs, ns, _ = samples_from_medium(med, tank["liquid_height"])
+        return stratified(z, PchipInterpolator(zs, ns)(z), clamped=False, **optics)
     from . import diffusion  # sucrose profiles: series, erf, fick
 
-    z = np.linspace(0.0, tank["liquid_height"], med["grid_nodes"])
     n = diffusion.index_profile(z, med, tank["liquid_height"])
     # Series and Fick profiles have no flux at the bottom and surface: dn/dz = 0 there exactly.
     return stratified(z, n, clamped=model != "erf", **optics)

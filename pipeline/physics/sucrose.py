@@ -22,11 +22,11 @@ diffusion coefficient is a Stokes–Einstein *estimate* (REFERENCES.md §2), not
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike
 from scipy.interpolate import PchipInterpolator
 
 from ..errors import InputError
+from .index_table import IndexTable
 
 W_MIN = 0.0
 W_MAX = 0.85
@@ -105,17 +105,17 @@ ETA_WATER = 1.002e-3  # Pa s, 20 °C (CRC header note)
 #: Stokes–Einstein, 0.5226e-5 cm2/s × (293.15/298.15) × (0.890/1.002) = 0.456e-5 cm2/s.
 D0_20C = 4.56e-10  # m2/s
 
-_N_PCHIP = PchipInterpolator(W_NODES, N_NODES, extrapolate=False)
-_DN_PCHIP = _N_PCHIP.derivative()
+#: The built-in index table: the default of ``medium.index_table`` (pipeline.physics.index_table).
+TABLE = IndexTable(W_NODES, N_NODES, source="ICUMSA SPS-3 (1974) sucrose, via OIV / CRC / fit (REFERENCES.md 1a)",
+                   temperature_C=20.0, wavelength_nm=589.0, what="sucrose mass fraction (ICUMSA table range)",
+                   key="sucrose._N_TABLE", builtin=True)
+_N_PCHIP = TABLE.pchip
+_DN_PCHIP = TABLE.dpchip
 _RHO_PCHIP = PchipInterpolator(W_RHO, RHO_NODES, extrapolate=False)
 _LNETA_PCHIP = PchipInterpolator(W_ETA, np.log(ETA_NODES), extrapolate=False)
 #: Log-slope used above the last viscosity row: the PCHIP end slope of ln(eta) at 0.70, so that
 #: ln(eta) and D(w) stay continuous with a continuous derivative at 0.70.
 LNETA_END_SLOPE = float(_LNETA_PCHIP.derivative()(W_ETA[-1]))
-#: The index PCHIP as scipy stores it (breakpoints; cubic coefficients, highest power first), for
-#: the Numba evaluation :func:`refractive_index_into`.
-_N_X = np.ascontiguousarray(_N_PCHIP.x, dtype=float)
-_N_C = np.ascontiguousarray(_N_PCHIP.c, dtype=float)
 
 
 def _check_range(x: ArrayLike, lo: float, hi: float, name: str, what: str, tol: float) -> np.ndarray:
@@ -146,51 +146,7 @@ def refractive_index(w: ArrayLike) -> np.ndarray:
     InputError
         If any ``w`` is outside [0, 0.85] (by more than ``W_TOL``) or not finite.
     """
-    a = _check_range(w, W_MIN, W_MAX, "w", "sucrose mass fraction (ICUMSA table range)", W_TOL)
-    return _N_PCHIP(a)
-
-
-@njit(cache=True)
-def _ppoly_at(x, c, v, hint):
-    """Value at v in [x[0], x[-1]] of the piecewise polynomial (x, c) in scipy's PPoly layout,
-    and its interval: scipy's interval rule (x[i] <= v < x[i+1], the last interval at v = x[-1];
-    ``hint`` is tried first, as scipy does with the previous point's) and term order
-    (c3 + c2 s + c1 s^2 + c0 s^3 as a running sum of powers), so the value is scipy's to the bit."""
-    n = x.size
-    if v == x[n - 1]:
-        i = n - 2
-    elif x[hint] <= v < x[hint + 1]:
-        i = hint
-    else:
-        lo, hi = 0, n - 1
-        while hi - lo > 1:
-            mid = (lo + hi) // 2
-            if v < x[mid]:
-                hi = mid
-            else:
-                lo = mid
-        i = lo
-    s = v - x[i]
-    res = 0.0
-    z = 1.0
-    k = c.shape[0]
-    for kp in range(k):
-        res = res + c[k - kp - 1, i] * z
-        z *= s
-    return res, i
-
-
-@njit(cache=True)
-def _index_kernel(w, lo, hi, tol, x, c, out):
-    """n of every w, clipped to [lo, hi] when within tol; the index of the first w that is not
-    (or is not finite), else -1."""
-    i = 0
-    for j in range(w.size):
-        v = w[j]
-        if not (lo - tol <= v <= hi + tol):
-            return j
-        out[j], i = _ppoly_at(x, c, min(max(v, lo), hi), i)
-    return -1
+    return TABLE.refractive_index(w)
 
 
 def refractive_index_into(w: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -216,9 +172,7 @@ def refractive_index_into(w: np.ndarray, out: np.ndarray) -> np.ndarray:
     InputError
         As :func:`refractive_index`.
     """
-    if _index_kernel(w, W_MIN, W_MAX, W_TOL, _N_X, _N_C, out) >= 0:
-        refractive_index(w)  # raises with the message of the general path
-    return out
+    return TABLE.refractive_index_into(w, out)
 
 
 def refractive_index_derivative(w: ArrayLike) -> np.ndarray:
@@ -234,8 +188,7 @@ def refractive_index_derivative(w: ArrayLike) -> np.ndarray:
     numpy.ndarray
         dn/dw, continuous in w (PCHIP is C1). Multiply by 0.01 for "per wt %".
     """
-    a = _check_range(w, W_MIN, W_MAX, "w", "sucrose mass fraction (ICUMSA table range)", W_TOL)
-    return _DN_PCHIP(a)
+    return TABLE.derivative(w)
 
 
 def mass_fraction(n: ArrayLike) -> np.ndarray:

@@ -577,8 +577,13 @@ def command(args: argparse.Namespace) -> int:
     res = render(cfg, progress=not args.quiet, want_map=bool(args.raymap))
     from .. import imageio
     from . import photo
+    from ..physics import index_table
+
     header = dict(config=json.dumps(cfg), truth=json.dumps(res["truth"]), software=f"rrte {__version__}",
                   units="W m^-2 sr^-1 (linear radiance)")
+    record = index_table.record_for(cfg["medium"], cfg["tank"]["liquid_height"])
+    if record is not None:  # the closed-form media use no table
+        header["index_table"] = json.dumps(record)
     chans = {"R": res["rgb"][..., 0], "G": res["rgb"][..., 1], "B": res["rgb"][..., 2],
              "truth.dist_px": res["truth_dist_px"].astype(np.float32),
              "truth.depth_m": res["truth_depth_m"].astype(np.float32)}

@@ -44,7 +44,7 @@ import numpy as np
 
 from .. import __version__
 from ..atomic import atomic_path, check_writable
-from ..errors import InputError, RrteError
+from ..errors import InputError, RrteError, read_text_input
 
 #: Parameters the forward model understands (``pipeline.infer.forward``), with their units.
 KNOWN_UNITS = {"D": "m^2/s", "sigma0": "m", "h0": "m", "w_bottom": "1 (mass fraction)", "laser_dz": "m",
@@ -77,12 +77,7 @@ def sha256_file(path: str | Path) -> str:
 
 def _read_json(path: str | Path, what: str) -> Any:
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"{path}: {what} not found.") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read {what} ({exc.__class__.__name__}).") from None
+    text = read_text_input(path, what)
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
@@ -727,10 +722,10 @@ def _medium_for(cfg: dict, theta: Mapping[str, float], k: int, time_s: float) ->
 
 
 def _profile(z: np.ndarray, med: dict, H: float) -> tuple[np.ndarray, np.ndarray]:
-    from ..physics import diffusion, sucrose
+    from ..physics import diffusion, index_table
 
     w = diffusion.concentration(z, med, H)
-    return sucrose.refractive_index(w), w
+    return index_table.from_medium(med).refractive_index(w), w
 
 
 def _residuals(points, s, sigma, poly, window) -> tuple[np.ndarray, np.ndarray]:
@@ -777,6 +772,10 @@ class ReportData:
     #: the correlation the noise model leaves in the MAP residuals (pipeline.infer.residuals) and
     #: D's 95 % interval widened by it; None where it cannot be computed
     residual_correlation: dict | None = None
+    #: the n(w) table of the config (pipeline.physics.index_table.IndexTable.record), and its
+    #: one-line description for the header
+    index_table: dict | None = None
+    index_table_line: str = ""
 
 
 def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Sequence[str | Path],
@@ -895,6 +894,14 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
         want = sc.get("input_sha256")
         if want and want != image_sha[i]:
             warnings.append(f"{c.sidecar_path}: was extracted from a file with another sha256 than {images[i]}.")
+    from ..physics import index_table
+
+    n_table = index_table.from_medium(cfg["medium"])
+    post_table = (post.summary or {}).get("index_table") if post else None
+    for role, rec in (("fit", fitd.get("index_table")), ("posterior summary", post_table)):
+        if isinstance(rec, dict) and rec.get("sha256") not in (None, n_table.sha256):
+            warnings.append(f"the {role} was computed with another index table (sha256 {str(rec['sha256'])[:12]}, "
+                            f"{rec.get('source')}) than the config's ({n_table.sha256[:12]}, {n_table.source}).")
     fit_ok = bool(fitd.get("converged")) and fitd.get("estimates") is not None
     post_ok = bool(post is not None and post.converged)
 
@@ -1170,7 +1177,7 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                       table=table, photos=photos, profiles=profiles, reproductions=reproductions,
                       figures=figures, warnings=warnings, sampler_rows=sampler_rows, fit_rows=fit_rows,
                       sampler_info=sampler_info, elapsed_s=time.perf_counter() - t_start,
-                      residual_correlation=resid)
+                      residual_correlation=resid, index_table=n_table.record(), index_table_line=n_table.header_line())
 
 
 def _residual_correlation(photos: Sequence[PhotoResult], fitd: Mapping[str, Any], theta_map: Mapping[str, float],
@@ -1308,4 +1315,5 @@ def command(args: argparse.Namespace) -> int:
           f"{data.elapsed_s:.1f} s")
     if data.residual_correlation is not None:
         print(f"residual correlation: {data.residual_correlation['text']}")
+    print(data.index_table_line)
     return 0

@@ -51,7 +51,10 @@ def command(args: argparse.Namespace) -> int:
         paths = tracer.trace_branches(sc, cfg["laser"]["position"], cfg["laser"]["direction"], settings)
     write_paths_csv(args.output, paths)
     if args.events:
+        from ..physics.index_table import record_for
+
         doc = dict(config=cfg, software=f"rrte {__version__}", regions=sc.names,
+                   index_table=record_for(cfg["medium"], cfg["tank"]["liquid_height"]),
                    branches=[dict(parent=p.parent, status=p.status, events=p.event_table(),
                                   length_m=float(p.s[-1])) for p in paths])
         with atomic_path(args.events) as tmp:
