@@ -240,6 +240,25 @@ def test_fit_bounds_outside_the_table_are_refused_before_the_fit(tmp_path, defau
     fit.load_inference_config(_write(tmp_path, data))
 
 
+def test_a_chain_is_not_continued_after_the_table_file_changed(tmp_path):
+    from pipeline.infer.chain import provenance, provenance_difference
+
+    f = tmp_path / "t.csv"
+    f.write_text("w,n\n0.0,1.333\n0.7,1.46\n")
+    cfg = {"medium": {"model": "series", "index_table": dict(META, file=str(f))}}
+    (tmp_path / "c.csv").write_text("a")
+    before = provenance(cfg, [tmp_path / "c.csv"], None, 8, ["D"])
+    assert before["index_table_sha256"] == index_table.from_medium(cfg["medium"]).sha256
+    assert provenance_difference(before, provenance(cfg, [tmp_path / "c.csv"], None, 8, ["D"])) is None
+    f.write_text("w,n\n0.0,1.333\n0.7,1.4601\n")  # the config's text stays the same
+    after = provenance(cfg, [tmp_path / "c.csv"], None, 8, ["D"])
+    assert after["config_sha256"] == before["config_sha256"]
+    assert "another index table" in provenance_difference(before, after)
+    # a chain written before the record existed is judged by the rest, as before
+    old = {k: v for k, v in before.items() if k != "index_table_sha256"}
+    assert provenance_difference(old, after) is None
+
+
 def test_bad_table_exits_2_from_the_cli(tmp_path, default_config_text, capsys):
     from pipeline import cli
 

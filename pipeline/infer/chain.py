@@ -17,7 +17,8 @@ sampler on the same file is refused at once, naming the process that writes it.
 
 :func:`provenance` records what a chain is a posterior *of*: the sha256 of the resolved config
 (without ``fit.sampler``, whose stopping rules and worker counts do not change the posterior), of
-each centerline CSV and of the fit JSON it started from, the walker count and the parameter names.
+each centerline CSV and of the fit JSON it started from, of the index table's rows (a table given
+as a file changes without the config's text), the walker count and the parameter names.
 An existing chain is continued only if its record matches (else exit 2, naming what differs).
 """
 
@@ -96,9 +97,13 @@ def provenance(config: dict, centerlines: Sequence[str | os.PathLike], fit_path:
     (:mod:`pipeline.infer.identified`): the same parameters sampled in other coordinates make
     another chain.
     """
+    from ..physics.index_table import from_medium
     from ..workflow.report import sha256_file
 
+    medium = config.get("medium") if isinstance(config.get("medium"), dict) else {}
     return {"config_sha256": content_sha256(config, drop=("fit.sampler",)),
+            # a table given as a file can change while the config's text does not
+            "index_table_sha256": from_medium(medium).sha256,
             "centerlines_sha256": {str(p): sha256_file(p) for p in centerlines},
             "fit_sha256": None if fit_path is None else sha256_file(fit_path),
             "nwalkers": int(nwalkers), "parameters": list(names),
@@ -117,6 +122,8 @@ def provenance_difference(stored: dict | None, current: dict) -> str | None:
         return f"it has {stored.get('nwalkers')} walkers, this run asks for {current['nwalkers']}"
     if stored.get("config_sha256") != current["config_sha256"]:
         return "it was sampled with a different config (the resolved content's sha256 differs)"
+    if "index_table_sha256" in stored and stored["index_table_sha256"] != current.get("index_table_sha256"):
+        return "it was sampled with another index table (the sha256 of medium.index_table's rows differs)"
     old = dict(stored.get("centerlines_sha256") or {})
     new = current["centerlines_sha256"]
     if sorted(old.values()) != sorted(new.values()):
