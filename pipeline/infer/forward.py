@@ -4,8 +4,8 @@ For a parameter vector (diffusion coefficient D, initial mixing width sigma0, la
 bottom concentration w_bottom, and nuisance offsets of the laser and the camera) and a photo's
 elapsed time t:
 
-1. the index profile n(z) = n_sucrose(w(z, t)) (``pipeline.physics.diffusion``, the config's profile
-   model) on a C2 spline;
+1. the index profile n(z) = n(w(z, t)) (``pipeline.physics.diffusion``, the config's profile
+   model; n(w) the config's ``medium.index_table`` or the built-in sucrose table) on a C2 spline;
 2. the laser path through the tank by the exact stratified solver (``pipeline.optics.stratified``):
    side-wall refraction, the curved legs, the bounces through the bottom glass;
 3. each point of the path as the camera sees it: through the front glass AND through the graded

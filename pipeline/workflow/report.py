@@ -498,9 +498,11 @@ def residual_figure(photos: Sequence["PhotoResult"], fit_ok: bool) -> bytes:
     return _png(fig)
 
 
-def profile_figure(profiles: Sequence[dict], H: float, post_ok: bool, have_post: bool) -> bytes:
+def profile_figure(profiles: Sequence[dict], H: float, post_ok: bool, have_post: bool,
+                   n_label: str = "refractive index n (589 nm, 20 °C)") -> bytes:
     """n(z) and w(z) per photo time: MAP, 68 % / 95 % posterior bands, truth; below, the same
-    relative to the MAP profile (the bands are often too narrow to see on the full scale)."""
+    relative to the MAP profile (the bands are often too narrow to see on the full scale).
+    ``n_label`` names the index axis with the index table's wavelength and temperature."""
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(10, 8.5), dpi=100, layout="constrained")
@@ -526,8 +528,8 @@ def profile_figure(profiles: Sequence[dict], H: float, post_ok: bool, have_post:
                 if pr.get(key + "_truth") is not None:
                     ax.plot((pr[key + "_truth"] - ref) * f, z, color="k", ls="--", lw=1.0,
                             label="truth" if (first and i == 0) else None)
-    axes[0, 0].set_xlabel("refractive index n (589 nm, 20 °C)")
-    axes[0, 1].set_xlabel("sucrose mass fraction w")
+    axes[0, 0].set_xlabel(n_label)
+    axes[0, 1].set_xlabel("mass fraction w")
     axes[1, 0].set_xlabel("n − n_MAP (1e-4)")
     axes[1, 1].set_xlabel("w − w_MAP (1e-3)")
     for ax in axes[:, 0]:
@@ -994,7 +996,9 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
         elif truth_k[k] is not None and any(p in truth_k[k] or f"{p}_{k}" in truth_k[k] for p in PHYSICAL):
             pr["n_truth"], pr["w_truth"] = _profile(z, _medium_for(cfg, {**theta_map, **truth_k[k]}, k, t), H)
         profiles.append(pr)
-    figures["profiles"] = profile_figure(profiles, H, post_ok, post is not None)
+    figures["profiles"] = profile_figure(profiles, H, post_ok, post is not None,
+                                         n_label=f"refractive index n ({n_table.wavelength_nm:g} nm, "
+                                                 f"{n_table.temperature_C:g} °C)")
     bar.update(1)
 
     # --- parameter table
