@@ -105,8 +105,9 @@ class IndexTable:
     temperature_C, wavelength_nm : float
         The conditions the table holds for.
     what : str
-        How range errors name w (``"sucrose mass fraction (ICUMSA table range)"`` for the
-        built-in table).
+        How range errors name w (``"sucrose mass fraction"`` for the built-in table).
+    range_name : str
+        How range errors name the table's w range (``"ICUMSA table range"`` for the built-in one).
     key : str
         The config key named in errors about the table itself.
 
@@ -117,15 +118,15 @@ class IndexTable:
     """
 
     def __init__(self, w: ArrayLike, n: ArrayLike, *, source: str, temperature_C: float, wavelength_nm: float,
-                 what: str = "mass fraction (range of medium.index_table)", key: str = "medium.index_table",
-                 builtin: bool = False):
+                 what: str = "mass fraction", range_name: str = "range of medium.index_table",
+                 key: str = "medium.index_table", builtin: bool = False):
         w = np.array(w, dtype=float).ravel()
         n = np.array(n, dtype=float).ravel()
         if w.size != n.size or w.size < 2:
             raise InputError(f"{key}: needs at least 2 rows of (w, n), got {min(w.size, n.size)}.")
         if not (np.all(np.isfinite(w)) and np.all(np.isfinite(n))):
             raise InputError(f"{key}: every w and n must be a finite number.")
-        if w[0] < 0.0 or w[-1] >= 1.0 or np.any((w < 0.0) | (w >= 1.0)):
+        if np.any((w < 0.0) | (w >= 1.0)):
             bad = w[(w < 0.0) | (w >= 1.0)][0]
             raise InputError(f"{key}: mass fraction w = {bad:g} is out of range; allowed 0 <= w < 1.")
         step = np.diff(w)
@@ -147,7 +148,7 @@ class IndexTable:
         self.source = str(source)
         self.temperature_C = float(temperature_C)
         self.wavelength_nm = float(wavelength_nm)
-        self.what = what
+        self.what, self.range_name = what, range_name
         self.builtin = bool(builtin)
         self.pchip = PchipInterpolator(w, n, extrapolate=False)
         self.dpchip = self.pchip.derivative()
@@ -174,7 +175,7 @@ class IndexTable:
 
     def range_error(self, key: str, v: float) -> InputError:
         """The InputError for a mass fraction ``v`` of config key ``key`` outside the table."""
-        return InputError(f"{key}: {self.what.split(' (')[0]} must lie in [{self.w_min:g}, {self.w_max:g}]"
+        return InputError(f"{key}: {self.what} must lie in [{self.w_min:g}, {self.w_max:g}]"
                           + ("" if self.builtin else " (the rows of medium.index_table)") + f", got {v:g}.")
 
     def _checked(self, x: ArrayLike) -> np.ndarray:
@@ -182,7 +183,7 @@ class IndexTable:
         lo, hi = self.w_min, self.w_max
         if a.size and (not np.all(np.isfinite(a)) or a.min() < lo - W_TOL or a.max() > hi + W_TOL):
             bad = a[~np.isfinite(a) | (a < lo - W_TOL) | (a > hi + W_TOL)].ravel()[0]
-            raise InputError(f"w: {self.what} must lie in [{lo:g}, {hi:g}], got {bad:.9g}.")
+            raise InputError(f"w: {self.what} ({self.range_name}) must lie in [{lo:g}, {hi:g}], got {bad:.9g}.")
         return np.clip(a, lo, hi)
 
     def refractive_index(self, w: ArrayLike) -> np.ndarray:

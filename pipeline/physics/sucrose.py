@@ -107,8 +107,8 @@ D0_20C = 4.56e-10  # m2/s
 
 #: The built-in index table: the default of ``medium.index_table`` (pipeline.physics.index_table).
 TABLE = IndexTable(W_NODES, N_NODES, source="ICUMSA SPS-3 (1974) sucrose, via OIV / CRC / fit (REFERENCES.md 1a)",
-                   temperature_C=20.0, wavelength_nm=589.0, what="sucrose mass fraction (ICUMSA table range)",
-                   key="sucrose._N_TABLE", builtin=True)
+                   temperature_C=20.0, wavelength_nm=589.0, what="sucrose mass fraction",
+                   range_name="ICUMSA table range", key="sucrose._N_TABLE", builtin=True)
 _N_PCHIP = TABLE.pchip
 _DN_PCHIP = TABLE.dpchip
 _RHO_PCHIP = PchipInterpolator(W_RHO, RHO_NODES, extrapolate=False)
