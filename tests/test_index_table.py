@@ -259,6 +259,28 @@ def test_a_chain_is_not_continued_after_the_table_file_changed(tmp_path):
     assert provenance_difference(old, after) is None
 
 
+def test_a_sweep_carries_the_base_configs_table_file_to_its_points(tmp_path, default_config_text):
+    # the CSV sits next to the base config; the point configs are written elsewhere
+    from pipeline.workflow import sweep
+
+    (tmp_path / "base").mkdir()
+    (tmp_path / "base" / "t.csv").write_text("w,n\n" + "".join(f"{w},{n}\n" for w, n in GLYCEROL_LIKE))
+    data = yaml.safe_load(default_config_text)
+    data["medium"]["index_table"] = dict(META, file="t.csv")
+    data["fit"] = {"parameters": {"D": {"prior": "loguniform", "lower": 1e-10, "upper": 2e-9, "scale": "log"}}}
+    _write(tmp_path / "base", data, "exp.yaml")
+    (tmp_path / "sweeps").mkdir()
+    (tmp_path / "sweeps" / "s.yaml").write_text(yaml.safe_dump({"base": "../base/exp.yaml",
+                                                                 "grid": {"medium.w_bottom": [0.5, 0.88]}}))
+    s = sweep.load_sweep(tmp_path / "sweeps" / "s.yaml")
+    out = tmp_path / "res" / "p001" / "config.yaml"
+    out.parent.mkdir(parents=True)
+    cfg = config.load(sweep.write_point_config(s, "p001", out))
+    assert cfg["medium"]["w_bottom"] == 0.88  # beyond the built-in table: the CSV's rows were read
+    assert index_table.from_medium(cfg["medium"]).record() == index_table.from_medium(
+        dict(index_table=dict(META, points=GLYCEROL_LIKE))).record()
+
+
 def test_bad_table_exits_2_from_the_cli(tmp_path, default_config_text, capsys):
     from pipeline import cli
 

@@ -53,7 +53,7 @@ import numpy as np
 import yaml
 
 from ..atomic import atomic_path, write_text
-from ..config import read_yaml, schema, validate
+from ..config import read_yaml, resolve_paths, schema, validate
 from ..errors import InputError
 
 #: JSON Schema of a sweep file.
@@ -288,6 +288,9 @@ def load_sweep(path: str | Path) -> Sweep:
     base, _ = read_yaml(base_path)
     if not isinstance(base, dict):
         raise InputError(f"{base_path}: a config must be a YAML mapping.")
+    # files the base config names (an index table CSV, a calibration) are next to it, not next to
+    # the point configs written elsewhere: made absolute before they are copied
+    resolve_paths(base, base_path)
     name = data.get("name") or path.stem
     if not re.match(r"^[A-Za-z0-9_.-]+$", name):
         raise InputError(f"{path}: sweep name {name!r} may use only letters, digits, '_', '.', '-'.")
