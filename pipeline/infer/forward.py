@@ -4,8 +4,8 @@ For a parameter vector (diffusion coefficient D, initial mixing width sigma0, la
 bottom concentration w_bottom, and nuisance offsets of the laser and the camera) and a photo's
 elapsed time t:
 
-1. the index profile n(z) = n_sucrose(w(z, t)) (``pipeline.physics.diffusion``, the config's profile
-   model) on a C2 spline;
+1. the index profile n(z) = n(w(z, t)) (``pipeline.physics.diffusion``, the config's profile
+   model; n(w) the config's ``medium.index_table`` or the built-in sucrose table) on a C2 spline;
 2. the laser path through the tank by the exact stratified solver (``pipeline.optics.stratified``):
    side-wall refraction, the curved legs, the bounces through the bottom glass;
 3. each point of the path as the camera sees it: through the front glass AND through the graded
@@ -54,7 +54,7 @@ from ..errors import InputError
 from ..optics import camera as cammod
 from ..optics import scene as sc
 from ..optics import stratified
-from ..physics import diffusion
+from ..physics import diffusion, index_table
 from ..physics import medium as md
 
 PHYSICAL = ("D", "sigma0", "h0", "w_bottom")
@@ -496,7 +496,9 @@ class ForwardModel:
         if not self.free_form:
             diffusion._medium_params(med)  # the fixed settings, checked once
             if med["model"] == "series":
-                self._series = diffusion.SeriesIndexProfile(self.z, self.H, med["w_top"])
+                # the config's n(w) table passed in as a value (its arrays reach the Numba PCHIP)
+                self._series = diffusion.SeriesIndexProfile(self.z, self.H, med["w_top"],
+                                                            table=index_table.from_medium(med))
         # the tank packed once with a placeholder liquid: an evaluation only refills its spline table
         liquid = md.stratified(self.z, np.ones(self.nodes), clamped=True)
         scene = sc.Scene(self._scene.boxes, self._scene.box_medium, [liquid] + self._scene.media[1:],
