@@ -10,8 +10,12 @@
 #
 # Paths in configs/workflow.yaml (experiment dirs, sweep_dir, synthetic_dir) are relative to this
 # file's folder; results go to `results` relative to the working directory (--directory).
+# With `guided: true` (configs/workflow.yaml) every photo is extracted again with the first fit's MAP
+# curve as guide and fitted again (pipeline/workflow/guided.py); sample and report use the guided
+# centerlines and fit.
 # Outputs are written atomically by the CLI; a killed run resumes with --rerun-incomplete, and
 # the emcee chain continues from its HDF5 backend (kept outside Snakemake's outputs, see sample).
+import dataclasses
 import os
 from pathlib import Path
 
@@ -20,6 +24,7 @@ from snakemake.utils import validate
 
 from pipeline.config import SCHEMA_PATH, load as load_config
 from pipeline.errors import InputError
+from pipeline.workflow import guided as guided_mod
 from pipeline.workflow import sweep as sweepmod
 from pipeline.workflow import synthetic as synthetic_mod
 
@@ -54,6 +59,7 @@ SCENES = list(config["scenes"])
 EXPERIMENTS = {e["name"]: e for e in config["experiments"]}
 SAMPLE = config["sample"]
 DO_REPORT = config["report"]
+GUIDED = config["guided"]
 
 for _s in SCENES:
     _check(REPO / "configs" / f"{_s}.yaml")
@@ -78,6 +84,7 @@ for _n in config["sweeps"]:
         raise WorkflowError(f"sweep check failed: {exc}")
     if SWEEPS[_n].name != _n:
         raise WorkflowError(f"{_p}: name: {SWEEPS[_n].name!r} differs from the file name {_n!r}.")
+    SWEEPS[_n] = dataclasses.replace(SWEEPS[_n], guided=GUIDED)
 
 
 
@@ -154,8 +161,16 @@ def _photo(wc):
     return str(Path(e["dir"]) / e["photos"][k])
 
 
-def _centerlines(wc):
-    return [f"{RESULTS}/{wc.exp}/centerlines/photo_{k}.csv" for k in range(len(EXPERIMENTS[wc.exp]["photos"]))]
+def _centerlines(wc, folder="centerlines"):
+    return [f"{RESULTS}/{wc.exp}/{folder}/photo_{k}.csv" for k in range(len(EXPERIMENTS[wc.exp]["photos"]))]
+
+
+# what sample and report use: the guided centerlines and their fit, or the first ones
+def _used_centerlines(wc):
+    return _centerlines(wc, "centerlines_guided" if GUIDED else "centerlines")
+
+
+USED_FIT = f"{RESULTS}/{{exp}}/fit_guided.json" if GUIDED else f"{RESULTS}/{{exp}}/fit.json"
 
 
 rule extract:
@@ -194,6 +209,50 @@ rule fit:
         "rrte fit {input.csv} -c {input.config} -o {output} > {log} 2>&1"
 
 
+# the extract <-> fit iteration (`guided: true`): one round, see pipeline/workflow/guided.py
+rule extract_guided:
+    input:
+        image=_photo,
+        config=lambda wc: EXPERIMENTS[wc.exp]["config_path"],
+        fit=f"{RESULTS}/{{exp}}/fit.json",
+    output:
+        csv=f"{RESULTS}/{{exp}}/centerlines_guided/photo_{{k}}.csv",
+        sidecar=f"{RESULTS}/{{exp}}/centerlines_guided/photo_{{k}}.json",
+        overlay=f"{RESULTS}/{{exp}}/centerlines_guided/photo_{{k}}_overlay.png",
+    params:
+        when=lambda wc: guided_mod.guide_photo_option(EXPERIMENTS[wc.exp]["config_path"], int(wc.k)),
+    log:
+        f"{RESULTS}/{{exp}}/logs/extract_guided_{{k}}.log",
+    benchmark:
+        f"{RESULTS}/{{exp}}/benchmarks/extract_guided_{{k}}.tsv"
+    resources:
+        mem_mb=2000,
+        runtime=10,
+    shell:
+        "rrte extract {input.image} -c {input.config} -o {output.csv} --overlay {output.overlay} "
+        "--guide {input.fit} {params.when} > {log} 2>&1"
+
+
+rule fit_guided:
+    input:
+        csv=lambda wc: _centerlines(wc, "centerlines_guided"),
+        unguided=_centerlines,
+        config=lambda wc: EXPERIMENTS[wc.exp]["config_path"],
+        fit=f"{RESULTS}/{{exp}}/fit.json",
+    output:
+        f"{RESULTS}/{{exp}}/fit_guided.json",
+    log:
+        f"{RESULTS}/{{exp}}/logs/fit_guided.log",
+    benchmark:
+        f"{RESULTS}/{{exp}}/benchmarks/fit_guided.tsv"
+    resources:
+        mem_mb=2000,
+        runtime=60,
+    shell:
+        "python -m pipeline.workflow.guided fit {input.csv} --unguided {input.unguided} --first-fit {input.fit} "
+        "-c {input.config} -o {output} > {log} 2>&1"
+
+
 # The emcee backend lives at <folder>/chain/posterior.h5, which is NOT a declared output:
 # Snakemake deletes the outputs of an interrupted job before rerunning it, which would throw the
 # chain away. A rerun continues that chain; when sampling ends rrte sample moves it onto the output
@@ -215,9 +274,9 @@ def _cap():
 
 rule sample:
     input:
-        csv=_centerlines,
+        csv=_used_centerlines,
         config=lambda wc: EXPERIMENTS[wc.exp]["config_path"],
-        fit=f"{RESULTS}/{{exp}}/fit.json",
+        fit=USED_FIT,
     output:
         posterior=f"{RESULTS}/{{exp}}/posterior.h5",
         summary=f"{RESULTS}/{{exp}}/posterior.json",
@@ -240,9 +299,9 @@ rule sample:
 rule report:
     input:
         images=lambda wc: [str(Path(EXPERIMENTS[wc.exp]["dir"]) / p) for p in EXPERIMENTS[wc.exp]["photos"]],
-        csv=_centerlines,
+        csv=_used_centerlines,
         config=lambda wc: EXPERIMENTS[wc.exp]["config_path"],
-        fit=f"{RESULTS}/{{exp}}/fit.json",
+        fit=USED_FIT,
         posterior=f"{RESULTS}/{{exp}}/posterior.h5",
         summary=f"{RESULTS}/{{exp}}/posterior.json",
     output:
@@ -335,11 +394,44 @@ rule sweep_fit:
         "rrte fit {input.csv} -c {input.config} -o {output} > {log} 2>&1"
 
 
-use rule sample as sweep_sample with:
+rule sweep_extract_guided:
     input:
-        csv=f"{SW}/centerline.csv",
+        image=lambda wc: f"{RESULTS}/sweeps/{wc.sweep}/{wc.point}/" + ("photo.jpg" if SWEEPS[wc.sweep].image == "photo" else "render.exr"),
         config=f"{SW}/config.yaml",
         fit=f"{SW}/fit.json",
+    output:
+        csv=f"{SW}/centerline_guided.csv",
+        sidecar=f"{SW}/centerline_guided.json",
+    log:
+        f"{SW}/logs/extract_guided.log",
+    benchmark:
+        f"{SW}/benchmarks/extract_guided.tsv"
+    resources:
+        mem_mb=2000,
+        runtime=10,
+    shell:
+        "rrte extract {input.image} -c {input.config} -o {output.csv} --guide {input.fit} > {log} 2>&1"
+
+
+use rule fit_guided as sweep_fit_guided with:
+    input:
+        csv=f"{SW}/centerline_guided.csv",
+        unguided=f"{SW}/centerline.csv",
+        config=f"{SW}/config.yaml",
+        fit=f"{SW}/fit.json",
+    output:
+        f"{SW}/fit_guided.json",
+    log:
+        f"{SW}/logs/fit_guided.log",
+    benchmark:
+        f"{SW}/benchmarks/fit_guided.tsv"
+
+
+use rule sample as sweep_sample with:
+    input:
+        csv=f"{SW}/centerline_guided.csv" if GUIDED else f"{SW}/centerline.csv",
+        config=f"{SW}/config.yaml",
+        fit=f"{SW}/fit_guided.json" if GUIDED else f"{SW}/fit.json",
     output:
         posterior=f"{SW}/posterior.h5",
         summary=f"{SW}/posterior.json",
@@ -356,8 +448,10 @@ use rule sample as sweep_sample with:
 
 def _sweep_point_outputs(wc):
     sw = SWEEPS[wc.sweep]
-    last = "posterior.json" if sw.stages == "sample" else "fit.json"
-    return [f"{RESULTS}/sweeps/{wc.sweep}/{p}/{last}" for p in sw.points]
+    last = ["posterior.json" if sw.stages == "sample" else sweepmod.fit_file(sw)]
+    if sw.guided:  # the summary puts the first fit beside the guided one
+        last.append("fit.json")
+    return [f"{RESULTS}/sweeps/{wc.sweep}/{p}/{f}" for p in sw.points for f in last]
 
 
 rule sweep_summary:
@@ -369,13 +463,14 @@ rule sweep_summary:
     params:
         sweep=lambda wc: str(SWEEPS[wc.sweep].path),
         results=f"{RESULTS}/sweeps/{{sweep}}",
+        guided="--guided" if GUIDED else "",
     log:
         f"{RESULTS}/sweeps/{{sweep}}/logs/summary.log",
     resources:
         mem_mb=1000,
         runtime=10,
     shell:
-        "python -m pipeline.workflow.sweep summarise {params.sweep} --results {params.results} --csv {output.csv} --html {output.html} > {log} 2>&1"
+        "python -m pipeline.workflow.sweep summarise {params.sweep} --results {params.results} --csv {output.csv} --html {output.html} {params.guided} > {log} 2>&1"
 
 
 def _summarise_after_failure():

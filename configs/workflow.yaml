@@ -25,6 +25,12 @@ sample:
   max_steps: null
   threads: 2
 
+# The extract <-> fit iteration: after the first fit, extract every photo again with the fit's MAP
+# curve as guide (rrte extract --guide fit.json: segments off the predicted beam are rejected) and
+# fit the guided centerlines (a copy of the first fit where they equal the unguided ones);
+# sample and report use them. false: sample the image-only centerlines (docs/extraction.md).
+guided: true
+
 # HTML beam-fit report per experiment (rrte report). false: stop after sampling.
 report: true
 report_options: "--quiet"

@@ -104,6 +104,15 @@ def test_fit_guide_keeps_the_beam_and_says_why_the_rest_goes(guided):
         assert np.median(d) > 5.0
 
 
+def test_guide_counts_what_it_rejected(guided):
+    # the sidecar's info (the workflow's report states it): every segment the guide rejected, and
+    # at least their points (plus any cut off the ends of the segments it kept)
+    cl = guided["centerline"]
+    off = [c for c in cl.candidates if c.reason.startswith("off the predicted beam")]
+    assert cl.info["guide_rejected_segments"] == len(off) > 0
+    assert cl.info["guide_rejected_points"] >= sum(len(c.points) for c in off) > 0
+
+
 def test_prior_guide(tmp_path):
     r = C.real_scene_case(tmp_path, guide="prior")
     _bars(r)

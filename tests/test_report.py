@@ -415,3 +415,32 @@ def test_reads_rrte_extract_csv_with_flagged_rows(inputs, tmp_path):
     clmod.write_centerline_csv(csv, cl)
     with pytest.raises(InputError, match="extracted.csv:7"):
         report.read_centerline(csv)
+
+
+def test_guided_centerlines_are_stated_with_what_the_guide_rejected(inputs, tmp_path, capsys):
+    """Sidecars of ``rrte extract --guide`` (info.guide and the guide's counts): the report says the
+    centerlines were guided and how many points the guide rejected, per photo and in all."""
+    csvs = []
+    for k, (p, pts, seg) in enumerate(zip(inputs["csvs"], (12, 5), (1, 2))):
+        q = tmp_path / p.name
+        q.write_bytes(p.read_bytes())
+        side = json.loads(p.with_suffix(".json").read_text())
+        side["info"] = {"guide": "fit MAP", "guide_photo": f"photo {k} of fit.times",
+                        "guide_rejected_points": pts, "guide_rejected_segments": seg}
+        q.with_suffix(".json").write_text(json.dumps(side))
+        csvs.append(q)
+    out = tmp_path / "r.html"
+    argv = ["report", "-c", str(inputs["config"]), "--images", *map(str, inputs["images"]), "--centerlines",
+            *map(str, csvs), "--fit", str(inputs["fit"]), "-o", str(out), "--quiet", "--no-reproduction"]
+    assert cli.main(argv) == 0
+    said = "centerlines guided by the fit MAP (all photos); the guide rejected 17 ridge points (3 segments)"
+    assert said in capsys.readouterr().out
+    page = out.read_text()
+    assert said in " ".join(page.split())  # the fit diagnostics' "centerlines" row
+    d = parse(page)
+    caps = [" ".join(e["text"].split()) for e in d.by_class("guide")]
+    assert caps == ["guided by the fit MAP, which rejected 12 ridge points (1 segment)",
+                    "guided by the fit MAP, which rejected 5 ridge points (2 segments)"], caps
+    # the same centerlines without a guide: no such words
+    assert cli.main(_argv(inputs, tmp_path / "plain.html", "--no-reproduction", posterior=False)) == 0
+    assert "guided by" not in (tmp_path / "plain.html").read_text() and not parse((tmp_path / "plain.html").read_text()).by_class("guide")

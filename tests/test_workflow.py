@@ -43,7 +43,8 @@ HANG_GUARD_S = 1800.0
 
 def snakemake(workdir: Path, *args: str, config: dict, timeout: float = HANG_GUARD_S, check: bool = False,
               background: bool = False):
-    cfg = [f"{k}={json.dumps(v)}" for k, v in config.items()]
+    # Snakemake reads True/False as booleans, JSON's true/false as strings
+    cfg = [f"{k}={v}" if isinstance(v, bool) else f"{k}={json.dumps(v)}" for k, v in config.items()]
     cmd = [sys.executable, "-m", "snakemake", "-s", str(SNAKEFILE), "--directory", str(workdir), *args, "--config", *cfg]
     env = {**os.environ}
     if background:
@@ -86,7 +87,7 @@ def base_config(tmp: Path, sweep: str) -> dict:
 def sweep_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("wf")
     make_sweep(tmp / "sweeps", "t3")
-    cfg = base_config(tmp, "t3")
+    cfg = {**base_config(tmp, "t3"), "guided": True}
     if HAVE_CLUSTER_GENERIC:
         log = tmp / "submitted.txt"
         submit = tmp / "submit.sh"
@@ -141,8 +142,9 @@ def test_summary_shows_recovered_D_beside_truth(sweep_run):
 @pytest.mark.skipif(not HAVE_CLUSTER_GENERIC, reason="snakemake-executor-plugin-cluster-generic is not installed")
 def test_jobs_ran_as_independent_submitted_scripts(sweep_run):
     lines = sweep_run["submit_log"].read_text().splitlines()
-    # one submission per job: 4 configs, 4 renders, 4 extractions, 3 fits (p003 stops at extract)
-    assert len(lines) == 15, lines
+    # one submission per job: 4 configs, 4 renders, 4 extractions, 3 fits (p003 stops at extract),
+    # 3 guided extractions and 3 guided fits
+    assert len(lines) == 21, lines
     scripts = [ln.split()[2] for ln in lines]
     assert len(set(scripts)) == len(scripts)  # every job its own script, own process, sharing only files
 
@@ -203,15 +205,16 @@ def test_interrupted_chain_is_continued(tmp_path):
     fit["sampler"] = {"nwalkers": 4, "max_steps": 40, "check_every": 20, "target_tau": 50, "seed": 1}
     make_sweep(tmp_path / "sweeps", "t1", bad_point=False, grid={"medium.D": [4.6e-10]}, stages="sample",
                set={**yaml.safe_load((ROOT / "configs" / "sweeps" / "d_three.yaml").read_text())["set"], "fit": fit})
-    cfg = base_config(tmp_path, "t1")
+    cfg = {**base_config(tmp_path, "t1"), "guided": True}
     res = tmp_path / "res" / "sweeps" / "t1" / "p000"
-    snakemake(tmp_path, "--cores", "2", "res/sweeps/t1/p000/fit.json", config=cfg, check=True)
+    # (with guided: true, the default, the workflow samples the guided centerline from the guided fit)
+    snakemake(tmp_path, "--cores", "2", "res/sweeps/t1/p000/fit_guided.json", config=cfg, check=True)
     # the partial chain a killed `rrte sample` leaves behind (20 of 40 steps)
     chain = res / "chain" / "posterior.h5"
     chain.parent.mkdir()
     env = {**os.environ}
-    subprocess.run(["rrte", "sample", str(res / "centerline.csv"), "-c", str(res / "config.yaml"), "--fit",
-                    str(res / "fit.json"), "-o", str(chain), "--summary", str(tmp_path / "partial.json"),
+    subprocess.run(["rrte", "sample", str(res / "centerline_guided.csv"), "-c", str(res / "config.yaml"), "--fit",
+                    str(res / "fit_guided.json"), "-o", str(chain), "--summary", str(tmp_path / "partial.json"),
                     "--max-steps", "20", "--workers", "1", "--no-progress"], env=env, capture_output=True, text=True)
     with h5py.File(chain, "r") as f:
         first = np.array(f["mcmc"]["chain"][:20])
@@ -225,6 +228,74 @@ def test_interrupted_chain_is_continued(tmp_path):
     rows = rows_of(tmp_path / "res" / "sweeps" / "t1" / "summary.csv")
     lo, hi = float(rows["p000"]["D_ci95_lo"]), float(rows["p000"]["D_ci95_hi"])
     assert lo < float(rows["p000"]["D_median"]) < hi and rows["p000"]["D_in_ci95"] in ("true", "false")
+
+
+def test_guided_round_ran_on_every_good_point_and_is_summarised(sweep_run):
+    # the extract <-> fit iteration (guided: true): each point extracted again with its fit's MAP
+    # curve as guide; the second fit is a byte copy of the first exactly when the guided
+    # centerline equals the unguided one; the summary reports the second fit
+    from pipeline.workflow.guided import same_centerlines
+    res = sweep_run["res"]
+    rows = rows_of(res / "summary.csv")
+    for p in ("p000", "p001", "p002"):
+        d = res / p
+        info = json.loads((d / "centerline_guided.json").read_text())["info"]
+        assert info["guide"] == "fit MAP", info
+        assert isinstance(info["guide_rejected_points"], int) and isinstance(info["guide_rejected_segments"], int)
+        assert info["guide_rejected_points"] >= info["guide_rejected_segments"] >= 0
+        same = same_centerlines([d / "centerline_guided.csv"], [d / "centerline.csv"])
+        copied = (d / "fit_guided.json").read_bytes() == (d / "fit.json").read_bytes()
+        log = (d / "logs" / "fit_guided.log").read_text()
+        assert copied == same and ("no second fit" in log) == same, (p, same, log[-500:])
+        fit = json.loads((d / "fit_guided.json").read_text())
+        assert float(rows[p]["D_fit"]) == pytest.approx(fit["estimates"]["D"], rel=1e-5)
+        first = json.loads((d / "fit.json").read_text())
+        assert float(rows[p]["D_fit_unguided"]) == pytest.approx(first["estimates"]["D"], rel=1e-5)
+        assert float(rows[p]["time_extract_guided_s"]) > 0 and float(rows[p]["time_fit_guided_s"]) > 0
+    assert not (res / "p003" / "centerline_guided.csv").exists()
+
+
+def test_guided_fit_refits_a_changed_centerline(sweep_run, tmp_path):
+    # a guided centerline that differs from the unguided one (here: its last 40 rows cut, as a
+    # rejected end segment would) is fitted again, not copied
+    from pipeline.workflow import guided
+    d = sweep_run["res"] / "p000"
+    lines = (d / "centerline.csv").read_text().splitlines(keepends=True)
+    cut = tmp_path / "centerline_guided.csv"
+    cut.write_text("".join(lines[:-40]))
+    (tmp_path / "centerline_guided.json").write_bytes((d / "centerline.json").read_bytes())
+    out = tmp_path / "fit_guided.json"
+    rc = guided.guided_fit([cut], [d / "centerline.csv"], d / "fit.json", d / "config.yaml", out)
+    fit = json.loads(out.read_text())
+    assert rc == 0 and fit["converged"] and fit["extra"]["inputs"] == [str(cut)]
+    assert out.read_bytes() != (d / "fit.json").read_bytes()
+    assert not guided.same_centerlines([cut], [d / "centerline.csv"])
+
+
+def _planned_commands(r) -> list[str]:
+    return [ln.strip() for ln in (r.stdout + r.stderr).splitlines()
+            if " rrte sample " in f" {ln.strip()}" or " rrte report " in f" {ln.strip()}"]
+
+
+def test_sample_and_report_use_the_guided_outputs(sweep_run, tmp_path):
+    # what `snakemake -n -p` would run: with guided on, rrte sample (sweep points and experiments)
+    # and rrte report read the guided centerlines and the guided fit; with it off, the first ones
+    tmp, cfg = sweep_run["tmp"], sweep_run["cfg"]
+    r = snakemake(tmp, "--cores", "1", "--dry-run", "-p", "res/sweeps/t3/p000/posterior.json", config=cfg, check=True)
+    cmd = [c for c in _planned_commands(r) if "rrte sample" in c]
+    assert len(cmd) == 1 and "res/sweeps/t3/p000/centerline_guided.csv -c" in cmd[0], cmd
+    assert "--fit res/sweeps/t3/p000/fit_guided.json" in cmd[0]
+    exp = {"results": "res", "scenes": [], "sweeps": [], "experiments": [
+        {"name": "lab", "dir": str(ROOT / "data_synthetic" / "lab_series"), "photos": ["photo_0.jpg", "photo_1.jpg"]}]}
+    for on in (True, False):
+        r = snakemake(tmp_path, "--cores", "1", "--dry-run", "-p", config={**exp, "guided": on}, check=True)
+        cmds = _planned_commands(r)
+        assert len(cmds) == 2, cmds
+        folder, fit = ("centerlines_guided", "fit_guided.json") if on else ("centerlines", "fit.json")
+        for c in cmds:
+            assert f"res/lab/{folder}/photo_0.csv res/lab/{folder}/photo_1.csv" in c and f"--fit res/lab/{fit}" in c, c
+        out = r.stdout + r.stderr
+        assert ("rule extract_guided:" in out) == on and ("rule fit_guided:" in out) == on
 
 
 def test_bad_workflow_config_is_refused_at_start_up(tmp_path):

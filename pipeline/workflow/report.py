@@ -665,6 +665,37 @@ class PhotoResult:
     stats: dict
     header_config: dict | None = None
     pp_band: np.ndarray | None = None  # (5, N) posterior-predictive displacement quantiles vs the MAP curve
+    #: the extraction's guide (``rrte extract --guide``) from the sidecar's info: ``source`` and the
+    #: ``points`` / ``segments`` it rejected; None for an image-only extraction
+    guide: dict | None = None
+
+
+def _guide_of(sidecar: dict | None) -> dict | None:
+    """What the sidecar says the extraction's guide did (see :class:`PhotoResult`)."""
+    info = (sidecar or {}).get("info") or {}
+    if not info.get("guide"):
+        return None
+    pts, seg = info.get("guide_rejected_points"), info.get("guide_rejected_segments")
+    return {"source": str(info["guide"]), "points": pts, "segments": seg,
+            "text": "did not count what it rejected (sidecar of an older rrte)" if pts is None else f"rejected {_rejected(pts, seg or 0)}"}
+
+
+def _rejected(points: int, segments: int) -> str:
+    return f"{points} ridge point{'' if points == 1 else 's'} ({segments} segment{'' if segments == 1 else 's'})"
+
+
+def guide_text(guides: Sequence[dict | None]) -> str | None:
+    """One sentence on the guided extraction, from each photo's :func:`_guide_of` (None: not
+    guided): which guide, how many photos and how many points it rejected; None when no photo was
+    guided."""
+    g = [x for x in guides if x is not None]
+    if not g:
+        return None
+    known = [x for x in g if x["points"] is not None]
+    n = f"; the guide rejected {_rejected(sum(x['points'] for x in known), sum(x['segments'] or 0 for x in known))}" \
+        if known else ""
+    which = "all" if len(g) == len(guides) else f"{len(g)} of {len(guides)}"
+    return f"centerlines guided by the {', '.join(sorted({x['source'] for x in g}))} ({which} photos){n}"
 
 
 def _camera_section_for_render(cfg: dict, k_theta: Mapping[str, float], k: int, cam, scale: float) -> dict:
@@ -960,7 +991,8 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
         photos.append(PhotoResult(index=k, image_path=images[k], width=imgs[k].shape[1], height=imgs[k].shape[0],
                                   time_s=float(fm.times[k]), display=_display_image(imgs[k]), centerline=c,
                                   map_curve=map_curve, draw_curves=curves, truth_px=truth_px, residual=r,
-                                  residual_sigma=rs, stats=stats, header_config=headers[k][0], pp_band=pp_band))
+                                  residual_sigma=rs, stats=stats, header_config=headers[k][0], pp_band=pp_band,
+                                  guide=_guide_of(c.sidecar)))
         bar.update(1)
         figures[f"photo_{k}"] = photo_figure(photos[-1], fit_ok)
         bar.update(1)
@@ -1085,7 +1117,8 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                 ("time", f"{_fmt(fitd.get('time_s'), 3)} s"),
                 ("-log posterior", _fmt(fitd.get("objective"), 8)),
                 ("starts agreeing", _fmt(fitd.get("agreement"))),
-                ("at a bound", ", ".join(fitd.get("at_bound") or []) or "none")]
+                ("at a bound", ", ".join(fitd.get("at_bound") or []) or "none"),
+                ("centerlines", guide_text([p.guide for p in photos]) or "extracted from the images alone (no guide)")]
     sampler_rows, sampler_info = [], []
     if post is not None:
         sm = post.summary or {}
@@ -1308,4 +1341,7 @@ def command(args: argparse.Namespace) -> int:
           f"{data.elapsed_s:.1f} s")
     if data.residual_correlation is not None:
         print(f"residual correlation: {data.residual_correlation['text']}")
+    gt = guide_text([p.guide for p in data.photos])
+    if gt is not None:
+        print(gt)
     return 0

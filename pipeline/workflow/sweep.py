@@ -37,6 +37,7 @@ import argparse
 import base64
 import copy
 import csv
+import dataclasses
 import html
 import io
 import itertools
@@ -210,6 +211,9 @@ class Sweep:
     points: dict[str, dict[str, Any]] = field(default_factory=dict)   # point -> {dotted key: value}
     configs: dict[str, dict] = field(default_factory=dict)            # point -> full config
     description: str = ""
+    #: the workflow's ``guided`` key (not a sweep-file key): each point is extracted again with its
+    #: fit as guide and fitted again (pipeline.workflow.guided); the summary reads that second fit
+    guided: bool = False
 
     @property
     def swept_keys(self) -> list[str]:
@@ -401,9 +405,16 @@ def stage_files(sweep: Sweep) -> list[tuple[str, str]]:
     """(stage, output file relative to the point folder) in pipeline order."""
     img = ("simulate", "photo.jpg" if sweep.image == "photo" else "render.exr")
     out = [img, ("extract", "centerline.csv"), ("fit", "fit.json")]
+    if sweep.guided:
+        out += [("extract_guided", "centerline_guided.csv"), ("fit_guided", "fit_guided.json")]
     if sweep.stages == "sample":
         out.append(("sample", "posterior.json"))
     return out
+
+
+def fit_file(sweep: Sweep) -> str:
+    """The fit a point's summary row, and its sampling, use: the guided one where there is one."""
+    return "fit_guided.json" if sweep.guided else "fit.json"
 
 
 def point_rows(sweep: Sweep, results: str | Path) -> tuple[list[dict[str, Any]], list[str]]:
@@ -425,7 +436,7 @@ def point_rows(sweep: Sweep, results: str | Path) -> tuple[list[dict[str, Any]],
         row["status"] = status
         for stage, _ in stage_files(sweep):
             row[f"time_{stage}_s"] = times.get(stage)
-        fit = _read_json(d / "fit.json") if status == "ok" else None
+        fit = _read_json(d / fit_file(sweep)) if status == "ok" else None
         post = _read_json(d / "posterior.json") if status == "ok" and sweep.stages == "sample" else None
         scales = {n: (p.get("scale") or "linear") for n, p in sweep.configs[point].get("fit", {}).get("parameters", {}).items()}
         if fit:
@@ -439,6 +450,10 @@ def point_rows(sweep: Sweep, results: str | Path) -> tuple[list[dict[str, Any]],
                     # laplace_sd is in the optimiser's coordinate: ln x for log-scale parameters
                     sd = abs(est) * sd if scales.get(name) == "log" else sd
                 row[f"{name}_fit_sd"] = sd
+        if fit and sweep.guided:
+            # the first fit beside the guided one: what the extract <-> fit round changed
+            for name, est in ((_read_json(d / "fit.json") or {}).get("estimates") or {}).items():
+                row[f"{name}_fit_unguided"] = est
         if post:
             row["sample_converged"] = bool(post.get("converged"))
             for name, s in (post.get("parameters") or {}).items():
@@ -464,6 +479,8 @@ def _columns(sweep: Sweep, rows: list[dict], params: list[str]) -> list[str]:
     cols = ["point", "status"] + sweep.swept_keys
     for name in params:
         cols += [f"{name}_true", f"{name}_fit", f"{name}_fit_sd", f"{name}_rel_err"]
+        if sweep.guided:
+            cols.append(f"{name}_fit_unguided")
         if sweep.stages == "sample":
             cols += [f"{name}_median", f"{name}_ci68_lo", f"{name}_ci68_hi", f"{name}_ci95_lo", f"{name}_ci95_hi",
                      f"{name}_in_ci68", f"{name}_in_ci95"]
@@ -621,6 +638,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--results", required=True, help="folder with one subfolder per point")
     p.add_argument("--csv")
     p.add_argument("--html")
+    p.add_argument("--guided", action="store_true", help="the points were extracted and fitted again with their "
+                   "fit as guide (the workflow's 'guided' key): summarise fit_guided.json")
     args = ap.parse_args(argv)
     try:
         sw = load_sweep(args.sweep)
@@ -630,7 +649,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.cmd == "config":
             write_point_config(sw, args.point, args.output)
         else:
-            c, h = summarise(sw, args.results, args.csv, args.html)
+            c, h = summarise(dataclasses.replace(sw, guided=args.guided), args.results, args.csv, args.html)
             print(f"{c}\n{h}")
     except RrteError as exc:
         print(f"pipeline.workflow.sweep {args.cmd}: {exc}", file=sys.stderr)

@@ -91,7 +91,7 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     live = apply_regions(candidates, live, cfg, (H, W))
     guide_note = None
     if guide is not None:
-        live, overruled = apply_guide(candidates, live, guide, cfg, min_len=max(8.0, 4.0 * s_r) * f)
+        live, overruled, guide_counts = apply_guide(candidates, live, guide, cfg, min_len=max(8.0, 4.0 * s_r) * f)
         guide_note = guide.source + (" (overruled by extract.keep)" if overruled else "")
         info_photo = guide.photo
         guide = None if overruled else guide
@@ -101,6 +101,9 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
     if guide_note is not None:
         info["guide"] = guide_note
         info["guide_photo"] = info_photo  # which photo's time the prediction is for
+        # points of the candidate segments (their ridge points), not rows of the centerline CSV
+        info["guide_rejected_segments"] = guide_counts["rejected_segments"]
+        info["guide_rejected_points"] = guide_counts["rejected_points"]
     poly, bridge, piece, ext = _beam_path(candidates, live, cfg, masks, f, (H, W), source, info, guide, max_jump_px)
     # 6. sub-pixel centres at full resolution
     cl = _measure(loc, sat_loc, masks, poly, bridge, piece, ext, cfg, candidates)

@@ -241,14 +241,17 @@ def _longest_run(ok: np.ndarray) -> tuple[int, int]:
 
 
 def apply_guide(candidates: list[Candidate], live: list[int], guide: Guide, cfg: dict,
-                min_len: float) -> tuple[list[int], bool]:
+                min_len: float) -> tuple[list[int], bool, dict[str, int]]:
     """Keep the live segments inside the guide's tube, each cut to its longest run of points
     inside; the rest get the reason.  Segments the user kept (``extract.keep``) stay as they are.
-    Returns the live indices left and whether a kept segment lies mostly outside the tube (the
-    guide is then wrong here: the path is linked from the image alone)."""
+    Returns the live indices left, whether a kept segment lies mostly outside the tube (the
+    guide is then wrong here: the path is linked from the image alone) and what the guide took
+    away: ``rejected_segments`` (whole segments) and ``rejected_points`` (their ridge points plus
+    those cut off the ends of kept segments), which the sidecar's ``info`` and the report state."""
     tol = guide.tolerance(cfg)
     out = []
     overruled = False
+    counts = {"rejected_segments": 0, "rejected_points": 0}
     for i in live:
         c = candidates[i]
         d, _, idx = guide.locate(c.points)
@@ -260,6 +263,7 @@ def apply_guide(candidates: list[Candidate], live: list[int], guide: Guide, cfg:
         a, b = _longest_run(inside)
         if b - a >= 2 and float(_arc(c.points[a:b])[-1]) >= min_len:
             if (a, b) != (0, len(c.points)):
+                counts["rejected_points"] += len(c.points) - (b - a)
                 c.points = c.points[a:b]
                 c.length = float(_arc(c.points)[-1])
             out.append(i)
@@ -267,7 +271,9 @@ def apply_guide(candidates: list[Candidate], live: list[int], guide: Guide, cfg:
         k = int(np.argmin(d - tol[idx]))
         c.reason = (f"off the predicted beam ({guide.source}): {float(np.median(d)):.1f} px from it, "
                     f"{float(tol[idx[k]]):.1f} px allowed")
-    return out, overruled
+        counts["rejected_segments"] += 1
+        counts["rejected_points"] += len(c.points)
+    return out, overruled, counts
 
 
 def _region_masks(polys, shape: tuple[int, int]) -> np.ndarray | None:
