@@ -235,7 +235,7 @@ def test_bad_inputs(tmp_path):
 
 
 def test_bench_extract_keys_small():
-    r = C.bench_extract(include_24mp=False)
+    r = C.bench_extract(include_24mp=False, include_split=False)  # the split scene: tests/test_real_scene.py
     for k in ("rms_px_clean", "rms_px_photo", "completeness", "max_false_segment_px", "seconds_1600x1000"):
         assert np.isfinite(r[k])
 

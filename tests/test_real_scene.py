@@ -262,3 +262,29 @@ def test_guide_with_the_marker_pose(tmp_path):
     # and a wider spread than the fit's alone, by the pose's uncertainty
     no_cov = guide_from_fit(cfg, fit, pose={"rvec": pose["rvec"], "tvec": pose["tvec"]})
     assert np.median(g.sd) > 2.0 * np.median(no_cov.sd)
+
+
+# ----------------------------------------------------------------------------- the beam a sharp layer splits
+# tests/data/split_scene (make_split_scene.py): the central ray dives into the layer and bounces,
+# most of the beam's width goes on straight along the layer's top (issue 16 item 3)
+@pytest.fixture(scope="module")
+def split_truth_guided(tmp_path_factory):
+    from pipeline.measure.centerline.bench import split_scene_case
+    return split_scene_case(tmp_path_factory.mktemp("split"), guide="truth")
+
+
+def test_split_scene_a_narrow_fit_guide_picks_the_central_rays_branch(split_truth_guided):
+    # from the image alone (measured: completeness 0.0, 582 points > 3 px, max 77 px) the
+    # extraction follows the straight part; a fit guide at the truth keeps the diving branch:
+    # most points within 3 px of the central ray
+    r = split_truth_guided
+    assert r["centerline"].info["guide"] == "fit MAP" and r["centerline"].info["guide_rejected_segments"] > 0
+    assert r["median_px"] < 3.0 and r["points_over_3px"] < 0.25 * r["n_valid"], r["points_over_3px"]
+
+
+@pytest.mark.xfail(strict=True, reason="issue 16 item 3, not done: the ridge of the bent part of the beam lies "
+                   "~2 px off the central ray (a fan of rays across the beam's width is not modelled) and the "
+                   "extraction stops after the first bounce (docs/extraction.md)")
+def test_split_scene_meets_the_real_scene_bars_with_a_fit_guide(split_truth_guided):
+    assert split_truth_guided["completeness"] >= 0.95
+    assert split_truth_guided["points_over_3px"] == 0

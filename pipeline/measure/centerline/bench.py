@@ -10,6 +10,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ...errors import NoBeamError
 from .extract import extract
 from .output import extract_file
 from .result import Centerline
@@ -18,12 +19,14 @@ from .settings import EXTRACT_DEFAULTS, extract_config
 
 #: The cluttered test scene of issue 16 (tests/data/real_scene/make_real_scene.py).
 REAL_SCENE = Path(__file__).resolve().parents[3] / "tests" / "data" / "real_scene"
+#: the sharp profile that splits the beam (issue 16; tests/data/split_scene/make_split_scene.py)
+SPLIT_SCENE = REAL_SCENE.parent / "split_scene"
 
 
 # =================================================================================================
 # benchmark
 # =================================================================================================
-def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
+def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool = True) -> dict[str, Any]:
     """Measure accuracy and speed on synthetic images generated here (see pipeline.workflow.synthetic_beam).
 
     Returns
@@ -41,7 +44,11 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
         ``completeness_real_scene``, ``points_over_1px_real_scene``, ``rms_px_real_scene`` on the
         cluttered test photo of tests/data/real_scene (:func:`real_scene_case`; absent without it),
         the same with the suffix ``_x2`` on the scene at twice the resolution and ``_x2_prior_guide``
-        there with ``--guide prior``;
+        there with ``--guide prior``; ``completeness_split_scene``, ``points_over_3px_split_scene``,
+        ``median_px_split_scene``, ``max_px_split_scene`` on the beam a sharp layer splits
+        (tests/data/split_scene, :func:`split_scene_case`; absent without it or with
+        ``include_split=False``: three more extractions), the same with the
+        suffix ``_prior_guide`` and ``_truth_guide`` (a fit guide at the scene's own parameters);
         ``seconds_1600x1000`` and ``seconds_24mp`` (wall time of :func:`extract` on the
         decoded photo, this machine), and ``threads``.
     """
@@ -115,6 +122,16 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
             out["completeness_" + key] = rs["completeness"]
             out["points_over_1px_" + key] = rs["points_over_1px"]
             out["rms_px_" + key] = rs["rms_px"]
+    # the beam split by a sharp layer: how much of the central ray's beam is followed, from the
+    # image alone and with the prior's guide (no bar yet: docs/extraction.md says how far it falls short)
+    if include_split and (SPLIT_SCENE / "photo.jpg").is_file():
+        import tempfile
+        for key, guide in (("split_scene", None), ("split_scene_prior_guide", "prior"),
+                           ("split_scene_truth_guide", "truth")):
+            with tempfile.TemporaryDirectory() as td:
+                rs = split_scene_case(td, guide=guide)
+            for fig in ("completeness", "points_over_3px", "median_px", "max_px"):
+                out[f"{fig}_{key}"] = rs[fig]
     out["threads"] = int(get_num_threads())
     return out
 
@@ -312,3 +329,34 @@ def real_scene_case(workdir: str | os.PathLike, scene_dir: str | os.PathLike = R
     r = compare_to_render_truth(cl, truth, overlap)
     r["points_over_1px"] = r["n_false"]
     return {**r, "centerline": cl, "truth": truth, "occluders": raw["occluders"], "config": cfg}
+
+
+def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None = None) -> dict[str, Any]:
+    """Extract the split-beam test photo (tests/data/split_scene) and compare it with the render's
+    central ray: :func:`real_scene_case`'s figures plus ``points_over_3px``, ``median_px`` and
+    ``max_px`` (valid points farther than 3 px from it, the median and largest distance).
+
+    ``guide`` is passed to ``extract_file`` ("prior", a fit JSON), or "truth": a fit guide at the
+    scene's own D, sigma0 and h0 with a narrow spread (2 % in D, 5 um in sigma0 and h0), the best a
+    fit could hand back.  A photo where no beam is found has completeness 0 and ``None`` for the rest.
+    """
+    import json
+
+    from ... import config as config_mod
+    from ...workflow import synthetic_beam as sb
+    if guide == "truth":
+        med = config_mod.load(SPLIT_SCENE / "scene.yaml")["medium"]
+        guide = Path(workdir) / "truth_fit.json"
+        cov = np.diag([0.02, 5e-6, 5e-6]) ** 2  # internal coordinates: ln D, sigma0, h0
+        guide.write_text(json.dumps({"estimates": {n: float(med[n]) for n in ("D", "sigma0", "h0")},
+                                     "converged": True, "laplace_cov": cov.tolist()}))
+    try:
+        r = real_scene_case(workdir, scene_dir=SPLIT_SCENE, guide=guide)
+    except NoBeamError:
+        return {"completeness": 0.0, "points_over_3px": None, "median_px": None, "max_px": None}
+    cl = r["centerline"]
+    xy = np.column_stack([cl.x[cl.valid], cl.y[cl.valid]])
+    d = np.min([sb.distance_to_polyline(xy, pc)[0] for pc in r["truth"]["pieces"]], axis=0) if len(xy) \
+        else np.zeros(0)
+    return {**r, "points_over_3px": int((d > 3.0).sum()), "median_px": float(np.median(d)) if len(d) else None,
+            "max_px": float(d.max()) if len(d) else None}
