@@ -54,7 +54,7 @@ def _trace_and_render(tmp: Path) -> None:
 
 
 def _forward(tmp: Path) -> None:
-    """The fitting forward model and the likelihood's kernels."""
+    """The fitting forward model, the likelihood's kernels and the batch stratified tracer."""
     from ..infer import forward
     from ..infer.likelihood import CenterlineData, Likelihood
 
@@ -64,6 +64,25 @@ def _forward(tmp: Path) -> None:
     data = CenterlineData(curve + 0.1, np.full(len(curve), 0.3), s)
     for noise in ("gaussian", "student_t"):
         Likelihood([data], fm, noise=noise, corr_length_px=5.0)({})
+    _stratified_batch()
+
+
+def _stratified_batch() -> None:
+    """The parallel kernel of ``trace_stratified_many`` (one ray, points and error estimate).
+
+    No stage calls it yet, but its compile (~70 s of one core, cold) is the longest of the test
+    suite's own; the forward model's group finishes first, so it costs ``rrte compile`` little here.
+    Every argument has the one Numba type the wrapper passes (C-contiguous float64 rows, an
+    (N, M) ``s_out``), so this one signature is the only one ever compiled.
+    """
+    from ..optics import scene as sc
+    from ..optics import stratified
+    from ..physics import medium as md
+
+    z = np.linspace(0.0, 0.1, 65)
+    liquid = md.stratified(z, 1.38 + 0.05 * np.tanh((0.05 - z) / 0.01), clamped=True)
+    stratified.trace_stratified_many(sc.single_medium_scene(liquid, 1.0), [0.0, 0.0, 0.06], [1.0, 0.0, -0.1],
+                                     s_out=[0.0, 0.1], max_length=0.2, error_estimate=True)
 
 
 #: name -> task; each runs in its own process (roughly a minute of compiling each on a fresh machine)
