@@ -15,20 +15,57 @@ def default_config_text() -> str:
     return (CONFIGS / "bouncing_330.yaml").read_text()
 
 
-# The files of the slowest tests (CI log of 2026-12-18, fresh clone: the sweep fixture 104 s, the
-# one-photo posterior 82 s, the batch tracer's cold compile of its parallel kernel 129 s, the
-# small calibration 179 s before it was halved) go first, so that
-# pytest-xdist (--dist loadfile, in pyproject.toml's addopts) starts them at once instead of
-# leaving one to run alone at the end. The sort is stable: each file keeps its own order.
-SLOW_FILES_FIRST = ("test_workflow.py", "test_chain.py", "test_stratified.py", "test_sample.py")
+# pytest-xdist runs the suite with ``--dist loadgroup`` (pyproject.toml's addopts): a work unit is an
+# ``xdist_group``, run whole by one worker, so the module fixtures of a group are built once. By
+# default a test's group is its file (what ``--dist loadfile`` did); SPLIT_GROUPS gives a slow test
+# that shares no fixture with the rest of its file its own group, so that the two slowest pieces of
+# work (test_chain's fit fixture and its one-photo posterior, ~130 s each on a quiet machine,
+# 2026-12-18) run side by side on two workers instead of one after the other.
+SPLIT_GROUPS = {
+    "test_chain.py::test_one_photo_posterior_with_cli_defaults": "test_chain.py::one_photo",
+    "test_extract_render.py::test_bright_render_standard_errors_are_honest": "test_extract_render.py::bright",
+    # the bench's render part reads the render tests' session fixture below: the same worker
+    "test_centerline.py::test_bench_extract_keys_small": "test_extract_render.py",
+}
+
+# The groups go out in this order, the slowest first (longest-first is what keeps two workers
+# finishing together; CI log of 2026-12-18, fresh clone, quiet machine: test_chain's fit fixture
+# 117-151 s, its one-photo posterior 129-136 s, the sweep fixture 82-104 s, the bright render 93 s,
+# test_report's inputs 68-79 s, test_stratified's batch kernel 73 s when it was compiled there,
+# test_centerline's bench 68 s); every other file follows in collection order. The sort is stable.
+SLOW_GROUPS_FIRST = ("test_chain.py", "test_chain.py::one_photo", "test_workflow.py", "test_extract_render.py::bright",
+                     "test_extract_render.py", "test_report.py", "test_sample.py", "test_centerline.py",
+                     "test_stratified.py")
+
+
+def _group(item) -> str:
+    name = item.path.name
+    return SPLIT_GROUPS.get(f"{name}::{getattr(item, 'originalname', item.name)}", name)
 
 
 def pytest_collection_modifyitems(items: list) -> None:
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(_group(item)))
+
     def rank(item) -> int:
-        name = item.path.name
-        return SLOW_FILES_FIRST.index(name) if name in SLOW_FILES_FIRST else len(SLOW_FILES_FIRST)
+        g = _group(item)
+        return SLOW_GROUPS_FIRST.index(g) if g in SLOW_GROUPS_FIRST else len(SLOW_GROUPS_FIRST)
 
     items.sort(key=rank)
+
+
+@pytest.fixture(scope="session")
+def bouncing_render_case(tmp_path_factory) -> dict:
+    """configs/bouncing_330.yaml rendered with ``rrte simulate`` at ``bench_render_case``'s reduced
+    size (800 x 500 px, 48 sub-rays) and extracted, with the figures against its truth.
+
+    test_extract_render's accuracy tests and test_centerline's ``bench_extract`` test read the same
+    case, rendered once (~50 s of the bench's 65 s, load ~5); both are in one xdist group.
+    """
+    from pipeline.measure import centerline
+
+    return centerline.bench_render_case(CONFIGS / "bouncing_330.yaml", tmp_path_factory.mktemp("bouncing_render"))
 
 
 def pytest_sessionstart(session) -> None:

@@ -234,10 +234,13 @@ def test_bad_inputs(tmp_path):
     assert sorted(x.name for x in tmp_path.iterdir()) == ["bad.jpg"]
 
 
-def test_bench_extract_keys_small():
-    r = C.bench_extract(include_24mp=False)
-    for k in ("rms_px_clean", "rms_px_photo", "completeness", "max_false_segment_px", "seconds_1600x1000"):
+def test_bench_extract_keys_small(bouncing_render_case):
+    # the render part from the render tests' own case (tests/conftest.py), not a second render
+    r = C.bench_extract(include_24mp=False, render_case=bouncing_render_case)
+    for k in ("rms_px_clean", "rms_px_photo", "completeness", "max_false_segment_px", "seconds_1600x1000",
+              "rms_px_render_photo", "completeness_render", "completeness_real_scene"):
         assert np.isfinite(r[k])
+    assert r["rms_px_render_photo"] == bouncing_render_case["photo"]["rms_px"]
 
 
 def test_predicted_points_across_bounces(photos):

@@ -24,8 +24,8 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "bouncing_330.yaml"
 
 
 @pytest.fixture(scope="module")
-def case(tmp_path_factory):
-    return C.bench_render_case(CONFIG, tmp_path_factory.mktemp("render"))
+def case(bouncing_render_case):
+    return bouncing_render_case  # tests/conftest.py: rendered once, shared with test_centerline's bench test
 
 
 @pytest.mark.parametrize("kind, rms_max", [("clean", 0.1), ("photo", 0.3)])

@@ -23,8 +23,20 @@ REAL_SCENE = Path(__file__).resolve().parents[3] / "tests" / "data" / "real_scen
 # =================================================================================================
 # benchmark
 # =================================================================================================
-def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
+def bench_extract(seed: int = 7, include_24mp: bool = True,
+                  render_case: dict[str, Any] | None = None) -> dict[str, Any]:
     """Measure accuracy and speed on synthetic images generated here (see pipeline.workflow.synthetic_beam).
+
+    Parameters
+    ----------
+    seed : int
+        Seed of the synthetic photo's noise.
+    include_24mp : bool
+        Also time the extraction of a 24-megapixel photo.
+    render_case : dict, optional
+        What :func:`bench_render_case` returned for configs/bouncing_330.yaml at its default
+        size, if the caller has made it already (the render is most of this bench's time; the
+        test suite shares one with its own render tests); by default it is rendered here.
 
     Returns
     -------
@@ -93,10 +105,12 @@ def bench_extract(seed: int = 7, include_24mp: bool = True) -> dict[str, Any]:
     # a physically based render of the shipped bouncing-beam scene (reduced size), if the repository's
     # configs are at hand
     cfg_path = config_mod.DEFAULT_CONFIG
-    if cfg_path.is_file():
+    rr = render_case
+    if rr is None and cfg_path.is_file():
         import tempfile
         with tempfile.TemporaryDirectory() as td:
             rr = bench_render_case(cfg_path, td)
+    if rr is not None:
         out["rms_px_render_clean"] = rr["clean"]["rms_px"]
         out["rms_px_render_photo"] = rr["photo"]["rms_px"]
         out["completeness_render"] = rr["photo"]["completeness"]
