@@ -1,6 +1,6 @@
 """Tests of the beam-fit report (``rrte report``, pipeline/workflow/report.py).
 
-Real inputs, built quickly: two renders of the paper's bouncing scene (320x200 px, 16 sub-rays)
+Real inputs, built quickly: two renders of the paper's bouncing scene (320x200 px, 4 sub-rays)
 at two diffusion times; centerlines from the forward model at the truth plus Gaussian noise of
 known sigma (extraction on images this small is unreliable, so the CSVs are synthetic, written
 with ``pipeline.infer.fit.write_centerline_csv``); a MAP fit of D and h0 with NLopt; a short emcee run.
@@ -97,7 +97,12 @@ def inputs(tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
     raw = yaml.safe_load((ROOT / "configs" / "bouncing_330.yaml").read_text())
     raw["camera"] = {"width": 320, "height": 200, "fx": 375.0}  # the default camera / 4
-    raw["render"] = {"sub_rays": 16}
+    # 4 laser sub-rays, and 4 in the report's reproduction renders below (its default 16): the
+    # sub-rays make only the images shown; every number asserted here comes from the synthetic
+    # centerlines, the fit, the chain or the renders' ground truth (the central laser ray traced
+    # and projected, pipeline.render.truth.ground_truth), none of which depends on them. The four
+    # renders were 59 s of the 100 s this file took under cProfile with 16 (load ~4.4).
+    raw["render"] = {"sub_rays": 4}
     raw["fit"] = {"parameters": {"D": {"lower": 1e-10, "upper": 1.5e-9, "prior": "loguniform", "scale": "log"},
                                  "h0": {"lower": 0.02, "upper": 0.04}},
                   "times": TIMES, "likelihood": {"correlation": "none", "sigma_scale": 1.0}}
@@ -173,7 +178,8 @@ def full(inputs):
     figs.mkdir()
     # the library entry point (the CLI is exercised by the tests below); it returns the numbers too
     data = report.write_report(out, inputs["config"], inputs["images"], inputs["csvs"], inputs["fit"],
-                               posterior=inputs["post"], summary=inputs["summary"], figures_dir=figs)
+                               posterior=inputs["post"], summary=inputs["summary"], figures_dir=figs,
+                               render_sub_rays=4)
     return out.read_text(), data, figs
 
 
