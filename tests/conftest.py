@@ -24,18 +24,19 @@ def default_config_text() -> str:
 SPLIT_GROUPS = {
     "test_chain.py::test_one_photo_posterior_with_cli_defaults": "test_chain.py::one_photo",
     "test_extract_render.py::test_bright_render_standard_errors_are_honest": "test_extract_render.py::bright",
+    "test_workflow.py::test_interrupted_chain_is_continued": "test_workflow.py::chain",
     # the bench's render part reads the render tests' session fixture below: the same worker
     "test_centerline.py::test_bench_extract_keys_small": "test_extract_render.py",
 }
 
-# The groups go out in this order, the slowest first (longest-first is what keeps two workers
+# The groups go out in this order, the slowest first (longest first is what keeps two workers
 # finishing together; CI log of 2026-12-18, fresh clone, quiet machine: test_chain's fit fixture
-# 117-151 s, its one-photo posterior 129-136 s, the sweep fixture 82-104 s, the bright render 93 s,
-# test_report's inputs 68-79 s, test_stratified's batch kernel 73 s when it was compiled there,
-# test_centerline's bench 68 s); every other file follows in collection order. The sort is stable.
+# 117-151 s, its one-photo posterior 129-136 s, the sweep fixture 82-104 s, the bright render 93 s;
+# test_sample's calibration ~90 s since it was halved); every other group follows in collection
+# order. The sort is stable: a group keeps its tests' order.
 SLOW_GROUPS_FIRST = ("test_chain.py", "test_chain.py::one_photo", "test_workflow.py", "test_extract_render.py::bright",
-                     "test_extract_render.py", "test_report.py", "test_sample.py", "test_centerline.py",
-                     "test_stratified.py")
+                     "test_extract_render.py", "test_sample.py", "test_workflow.py::chain", "test_report.py",
+                     "test_centerline.py", "test_stratified.py")
 
 
 def _group(item) -> str:
