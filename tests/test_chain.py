@@ -55,7 +55,11 @@ def test_one_photo_posterior_with_cli_defaults():
     truth with the truth inside the 95 % interval; speed is reported by the bench, not tested."""
     from pipeline.workflow import bench
 
-    r = bench.bench_one_photo()
+    # one process: the seeded chain is the pool's chain (test_sample's test_pool_gives_the_serial_chain;
+    # here the same 3600 steps, tau and D median either way), and beside another pytest-xdist worker a
+    # pool of os.cpu_count() = 2 only competes for the cores: 99 s wall, 79 s CPU with it against
+    # 57 s, 55 s without (load 4-6, 2026-12-22)
+    r = bench.bench_one_photo(workers=1)
     assert r["map_converged"] and r["posterior_converged"]
     assert r["posterior_steps"] > 50 * r["tau_max"]
     assert r["d_rel_error"] < 0.01 and r["d_ci95_contains_truth"]
