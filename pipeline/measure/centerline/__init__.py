@@ -42,7 +42,8 @@ user's ``extract.keep`` / ``extract.drop`` regions), :mod:`.path` (5), :mod:`.pr
 :mod:`.refine` (6);
 :mod:`.extract` runs them in order, :mod:`.output` writes the CSV, sidecar and overlay and is the
 ``rrte extract`` command, :mod:`.settings` holds the config section, :mod:`.result` the returned
-types, :mod:`.bench` is ``rrte bench extract``.
+types, :mod:`.bench` is ``rrte bench extract``, :mod:`.offsets` measures the signed offset of a
+centerline from a true curve (a bias of the centre, issue 17).
 """
 
 from .settings import EXTRACT_DEFAULTS, extract_config  # noqa: F401

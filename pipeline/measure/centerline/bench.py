@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 
 from .extract import extract
+from .offsets import signed_offsets
 from .output import extract_file
 from .result import Centerline
 from .ridges import _arc
@@ -176,7 +177,8 @@ def compare_to_render_truth(cl: Centerline, truth: dict, overlap_px: float, matc
     ``overlap_px`` of another branch, that has a valid point within ``match_px``;
     ``max_false_segment_px``: longest run of valid points farther than ``match_px`` from the truth
     (arc length, runs broken by gaps over 2 px); ``normalised_residual_std``: sd of the signed
-    residuals over ``sigma_perp``; ``outside_image``: points outside the image.
+    residuals over ``sigma_perp``; ``mean_signed_offset_px``: their mean (a bias of the centre
+    along the normals, :mod:`.offsets`); ``outside_image``: points outside the image.
     """
     from scipy.spatial import cKDTree
 
@@ -185,15 +187,7 @@ def compare_to_render_truth(cl: Centerline, truth: dict, overlap_px: float, matc
     m = cl.valid
     xy = np.column_stack([cl.x[m], cl.y[m]])
     nrm = np.column_stack([cl.nx[m], cl.ny[m]])
-    d = np.full(len(xy), np.inf)
-    res = np.full(len(xy), np.nan)
-    for pc in pieces:
-        dd, ss = sb.distance_to_polyline(xy, pc)
-        st = _arc(pc)
-        foot = np.column_stack([np.interp(ss, st, pc[:, 0]), np.interp(ss, st, pc[:, 1])])
-        better = dd < d
-        d[better] = dd[better]
-        res[better] = np.einsum("ij,ij->i", xy[better] - foot[better], nrm[better])
+    res, d = signed_offsets(xy, nrm, pieces)
     ok = d <= match_px
     run, worst = 0.0, 0.0
     for i in range(len(xy)):
@@ -219,7 +213,8 @@ def compare_to_render_truth(cl: Centerline, truth: dict, overlap_px: float, matc
     return {"rms_px": float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("nan"),
             "completeness": covered / total if total > 0 else 0.0, "max_false_segment_px": worst,
             "normalised_residual_std": float(np.std(z)) if len(z) > 2 else float("nan"),
-            "true_length_px": total, "n_valid": int(m.sum()), "n_false": int((~ok).sum())}
+            "true_length_px": total, "n_valid": int(m.sum()), "n_false": int((~ok).sum()),
+            "mean_signed_offset_px": float(np.mean(res[ok])) if ok.any() else float("nan")}
 
 
 def bench_render_case(config_path: str | os.PathLike, workdir: str | os.PathLike, width: int = 800,

@@ -1,0 +1,66 @@
+"""The signed offset of the extraction from the true beam on the default experiment's photo (issue 17).
+
+data_synthetic/lab_series/photo_0.jpg (12 h, the sharpest profile of the series: the beam widens
+from sigma 0.8 px to 2.9 px on its second descent) is extracted with the experiment's config, as
+the workflow does. The truth is the render's central ray seen by the render's camera
+(photo_0.yaml), here through the fit's forward model at the true parameters: it agrees with the
+renderer's own truth projection (pipeline.render.truth) to 0.003 px RMS, 0.02 px at most (measured
+for issue 17, at 257, 1025 and 4097 profile nodes alike), far below the offsets tested.
+
+The bound on a stretch's mean offset comes from the centerline's own standard errors
+(:func:`pipeline.measure.centerline.offsets.offset_summary`: ``median(sigma_perp) / sqrt(length /
+10 px)``), three of them: an offset beyond it is a bias the likelihood counts as evidence. Before
+issue 17 nothing compared the sign of the offsets: the RMS checks passed while the widening stretch
+sat +0.09 px off the central ray and moved the series fit's D by +0.16 % (with the exact camera,
+the other photos' points replaced by the truth plus white noise).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import config
+from pipeline.infer import forward
+from pipeline.measure import centerline as C
+from pipeline.measure.centerline.offsets import offset_summary, signed_offsets
+
+DATA = Path(__file__).resolve().parents[1] / "data_synthetic" / "lab_series"
+#: fitted widths (px) of the narrow beam and of its widening stretch; the beam starts at ~0.8 px
+NARROW_PX, WIDE_PX = 1.3, 1.8
+
+
+@pytest.fixture(scope="module")
+def photo0(tmp_path_factory):
+    exp = DATA / "experiment.yaml"
+    cl = C.extract_file(DATA / "photo_0.jpg", config.load(exp), tmp_path_factory.mktemp("bias") / "p0.csv",
+                        config_source=str(exp))
+    truth = forward.ForwardModel(config.load(DATA / "photo_0.yaml"))({}, 0)  # true medium, render camera
+    m = cl.valid
+    off, dist = signed_offsets(np.column_stack([cl.x[m], cl.y[m]]), np.column_stack([cl.nx[m], cl.ny[m]]), [truth])
+    # the valid points are on the true beam (no other branch in this photo); the last one or two,
+    # where the beam leaves the image, may lie ~1 px off: left out as the bench's match_px does
+    on = dist < 1.0
+    assert on.mean() > 0.99
+    return {"s": cl.s[m][on], "off": off[on], "sigma": cl.sigma_perp[m][on], "width": cl.width[m][on]}
+
+
+def test_narrow_beam_centre_is_unbiased(photo0):
+    narrow = photo0["width"] < NARROW_PX
+    r = offset_summary(photo0["s"][narrow], photo0["off"][narrow], photo0["sigma"][narrow])
+    # measured: 770 points (770 px of arc), mean +0.010 px, bound 3 x 0.0082 px
+    assert r["n"] > 600
+    assert abs(r["mean_px"]) < 3.0 * r["se_px"], r
+
+
+@pytest.mark.xfail(strict=True, reason="issue 17, open: on photo 0's widening stretch (fitted width 1.8-2.9 px, "
+                                       "~90 px) the rendered beam is skewed; its peak (which the Gaussian profile "
+                                       "and the intensity centroid within 3 sigma both find, to 0.01 px) lies "
+                                       "+0.087 px off the central ray that the forward model predicts (bound "
+                                       "3 x 0.023 px); docs/reliability.md")
+def test_widening_beam_centre_is_the_central_ray(photo0):
+    wide = photo0["width"] >= WIDE_PX
+    r = offset_summary(photo0["s"][wide], photo0["off"][wide], photo0["sigma"][wide])
+    assert r["n"] > 50
+    assert abs(r["mean_px"]) < 3.0 * r["se_px"], r
+
