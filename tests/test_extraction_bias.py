@@ -64,3 +64,25 @@ def test_widening_beam_centre_is_the_central_ray(photo0):
     assert r["n"] > 50
     assert abs(r["mean_px"]) < 3.0 * r["se_px"], r
 
+
+def test_widening_is_seen_from_the_widths_alone(photo0):
+    from pipeline.measure.centerline.offsets import widening
+    from pipeline.workflow.report import PhotoCenterline, widening_warnings
+
+    s = np.arange(600.0)
+    assert widening(s, np.full(600, 0.8)) is None
+    spike = np.full(600, 0.8)
+    spike[300:305] = 5.0  # five odd fits are not a widening beam
+    assert widening(s, spike) is None
+    grow = np.where(s < 450, 0.8, 0.8 + (s - 450) / 150 * 1.6)  # 0.8 -> 2.4 px over the last 150 px
+    w = widening(s, grow)
+    assert w["narrow_px"] == pytest.approx(0.8) and w["length_px"] == pytest.approx(75, abs=3)  # s >= 525: twice 0.8 px
+    # lab_series photo 0 widens 0.7 -> 2.9 px: the report names it (the offset there: the xfail above)
+    pc = PhotoCenterline(path=Path("p0.csv"), s=photo0["s"], points=np.zeros((len(photo0["s"]), 2)),
+                         sigma=np.ones((len(photo0["s"]), 2)), flagged=np.zeros((0, 2)), sidecar=None,
+                         sidecar_path=None, width=photo0["width"])
+    text = widening_warnings([pc])
+    assert len(text) == 1 and text[0].startswith("photo 0: the beam widens")
+    assert widening_warnings([PhotoCenterline(path=Path("p.csv"), s=s, points=np.zeros((600, 2)), sigma=np.ones((600, 2)),
+                                              flagged=np.zeros((0, 2)), sidecar=None, sidecar_path=None,
+                                              width=np.full(600, 0.8))]) == []

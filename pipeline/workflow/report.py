@@ -166,6 +166,7 @@ class PhotoCenterline:
     sidecar: dict | None
     sidecar_path: Path | None
     candidates: list[dict] = field(default_factory=list)
+    width: np.ndarray | None = None  # fitted profile width of the valid points, px (rrte extract's CSV)
 
 
 def _sidecar_path(csv_path: Path) -> Path | None:
@@ -244,7 +245,7 @@ def read_centerline(path: str | Path, coordinates: str = "seen") -> PhotoCenterl
     fl = xy[~valid]
     return PhotoCenterline(path=path, s=s[valid], points=xy[valid], sigma=sg[valid],
                            flagged=fl[np.isfinite(fl).all(1)], sidecar=sidecar, sidecar_path=side_path,
-                           candidates=cands)
+                           candidates=cands, width=cols["width_px"][valid] if "width_px" in names else None)
 
 
 def load_fit(path: str | Path, names: Sequence[str]) -> dict:
@@ -1117,6 +1118,9 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
         fit_rows.append(("residual correlation", resid["text"]))
         if resid["detected"]:
             warnings.append(resid["text"])
+    for text in widening_warnings(cls):
+        fit_rows.append(("widening beam", text))
+        warnings.append(text)
 
     # --- reproduction
     reproductions = []
@@ -1171,6 +1175,24 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                       figures=figures, warnings=warnings, sampler_rows=sampler_rows, fit_rows=fit_rows,
                       sampler_info=sampler_info, elapsed_s=time.perf_counter() - t_start,
                       residual_correlation=resid)
+
+
+def widening_warnings(centerlines: Sequence[PhotoCenterline]) -> list[str]:
+    """A sentence per photo whose beam widens (:func:`pipeline.measure.centerline.offsets.widening`):
+    an error of the centre that is not in the posterior (issue 17)."""
+    from ..measure.centerline.offsets import widening
+
+    out = []
+    for k, c in enumerate(centerlines):
+        w = widening(c.s, c.width) if c.width is not None else None
+        if w is None:
+            continue
+        out.append(f"photo {k}: the beam widens from {w['narrow_px']:.2f} to {w['wide_px']:.2f} px (profile sigma) "
+                   f"over {w['length_px']:.0f} px of arc (between s = {w['s_range_px'][0]:.0f} and {w['s_range_px'][1]:.0f} px); "
+                   "there the extracted centre (the skewed profile's peak) can lie ~0.1 px off the central ray the "
+                   "forward model predicts, an error the posterior does not hold (on data_synthetic/lab_series "
+                   "photo 0: +0.087 px, which moves D by +0.16 %; docs/reliability.md).")
+    return out
 
 
 def _residual_correlation(photos: Sequence[PhotoResult], fitd: Mapping[str, Any], theta_map: Mapping[str, float],

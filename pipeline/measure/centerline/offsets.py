@@ -89,3 +89,49 @@ def offset_summary(s: np.ndarray, offset: np.ndarray, sigma: np.ndarray, corr_px
     return {"n": int(ok.sum()), "length_px": length, "mean_px": mean, "sd_px": float(offset[ok].std()),
             "median_sigma_px": float(np.median(sigma[ok])), "se_px": float(se), "z": mean / se}
 
+
+#: a beam counts as widening where its (locally median) fitted width is at least this many times its
+#: narrowest, over at least WIDENING_MIN_PX of arc: lab_series photo 0 widens 0.8 -> 2.9 px over
+#: ~190 px (flagged; there the centre lies +0.087 px off the central ray), photos 1 and 2 at most
+#: 1.95 and 1.66 times (not flagged; their offsets do not move D: docs/reliability.md)
+WIDENING_RATIO = 2.0
+WIDENING_MIN_PX = 30.0
+
+
+def widening(s: np.ndarray, width: np.ndarray, ratio: float = WIDENING_RATIO,
+             min_px: float = WIDENING_MIN_PX) -> dict | None:
+    """The stretch where a beam is ``ratio`` times wider than its narrowest, if it is long enough.
+
+    On such a stretch the beam is skewed across its width and the extracted centre (the profile's
+    peak) is not the central ray the forward model predicts (issue 17, docs/reliability.md); no
+    truth is needed to see the stretch, only the fitted widths.
+
+    Parameters
+    ----------
+    s : ndarray, shape (N,)
+        Arc length of the valid points, px.
+    width : ndarray, shape (N,)
+        Their fitted profile widths (the CSV's ``width_px``, a Gaussian sigma), px.
+
+    Returns
+    -------
+    dict or None
+        ``narrow_px`` (5th percentile of the running-median width), ``wide_px`` (its maximum),
+        ``length_px`` (arc over ``ratio * narrow_px``), ``s_range_px``; None when that arc is
+        shorter than ``min_px`` or there are too few points.
+    """
+    from scipy.ndimage import median_filter
+
+    s, width = np.asarray(s, float), np.asarray(width, float)
+    ok = np.isfinite(width) & (width > 0) & np.isfinite(s)
+    if ok.sum() < 21:
+        return None
+    w = median_filter(width[ok], size=21, mode="nearest")  # a single odd fit is not a widening beam
+    narrow = float(np.percentile(w, 5))
+    wide = w >= ratio * narrow
+    length = float(wide.sum() * np.median(np.diff(s[ok])))
+    if length < min_px:
+        return None
+    sw = s[ok][wide]
+    return {"narrow_px": narrow, "wide_px": float(w.max()), "length_px": length,
+            "s_range_px": [float(sw.min()), float(sw.max())]}
