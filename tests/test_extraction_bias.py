@@ -54,10 +54,10 @@ def test_narrow_beam_centre_is_unbiased(photo0):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 17, open: on photo 0's widening stretch (fitted width 1.8-2.9 px, "
-                                       "~90 px) the rendered beam is skewed; its peak (which the Gaussian profile "
-                                       "and the intensity centroid within 3 sigma both find, to 0.01 px) lies "
-                                       "+0.087 px off the central ray that the forward model predicts (bound "
-                                       "3 x 0.023 px); docs/reliability.md")
+                                       "~90 px) the light of the rendered beam (the Gaussian centre and the "
+                                       "intensity centroid within 3 sigma agree to 0.01 px) lies +0.087 px off the "
+                                       "central ray that the forward model predicts (bound 3 x 0.023 px), for a "
+                                       "reason not found; docs/reliability.md")
 def test_widening_beam_centre_is_the_central_ray(photo0):
     wide = photo0["width"] >= WIDE_PX
     r = offset_summary(photo0["s"][wide], photo0["off"][wide], photo0["sigma"][wide])
