@@ -12,7 +12,9 @@ The bound on a stretch's mean offset comes from the centerline's own standard er
 10 px)``), three of them: an offset beyond it is a bias the likelihood counts as evidence. Before
 issue 17 nothing compared the sign of the offsets: the RMS checks passed while the widening stretch
 sat +0.09 px off the central ray and moved the series fit's D by +0.16 % (with the exact camera,
-the other photos' points replaced by the truth plus white noise).
+the other photos' points replaced by the truth plus white noise). The offset is the beam's own
+(the renderer's clean image has it too): the forward model's central ray is not where a widening
+beam's image is centred, so the second test fails until the forward model predicts that centre.
 """
 
 from pathlib import Path
@@ -54,10 +56,10 @@ def test_narrow_beam_centre_is_unbiased(photo0):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 17, open: on photo 0's widening stretch (fitted width 1.8-2.9 px, "
-                                       "~90 px) the light of the rendered beam (the Gaussian centre and the "
-                                       "intensity centroid within 3 sigma agree to 0.01 px) lies +0.087 px off the "
-                                       "central ray that the forward model predicts (bound 3 x 0.023 px), for a "
-                                       "reason not found; docs/reliability.md")
+                                       "~90 px) the beam's image lies +0.087 px off the central ray that the "
+                                       "forward model predicts (bound 3 x 0.023 px); the renderer's clean image "
+                                       "is centred +0.074 px off it too, so the extraction is right and the "
+                                       "forward model's central ray is not the beam's centre; docs/reliability.md")
 def test_widening_beam_centre_is_the_central_ray(photo0):
     wide = photo0["width"] >= WIDE_PX
     r = offset_summary(photo0["s"][wide], photo0["off"][wide], photo0["sigma"][wide])

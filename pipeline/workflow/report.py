@@ -1189,7 +1189,7 @@ def widening_warnings(centerlines: Sequence[PhotoCenterline]) -> list[str]:
             continue
         out.append(f"photo {k}: the beam widens from {w['narrow_px']:.2f} to {w['wide_px']:.2f} px (profile sigma) "
                    f"over {w['length_px']:.0f} px of arc (between s = {w['s_range_px'][0]:.0f} and {w['s_range_px'][1]:.0f} px); "
-                   "there the extracted centre can lie ~0.1 px off the central ray the "
+                   "there the beam's image, and so the extracted centre, can lie ~0.1 px off the central ray the "
                    "forward model predicts, an error the posterior does not hold (on data_synthetic/lab_series "
                    "photo 0: +0.087 px, which moves D by +0.16 %; docs/reliability.md).")
     return out

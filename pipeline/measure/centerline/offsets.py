@@ -102,9 +102,10 @@ def widening(s: np.ndarray, width: np.ndarray, ratio: float = WIDENING_RATIO,
              min_px: float = WIDENING_MIN_PX) -> dict | None:
     """The stretch where a beam is ``ratio`` times wider than its narrowest, if it is long enough.
 
-    On such a stretch of data_synthetic/lab_series photo 0 the extracted centre lies +0.087 px off
-    the central ray the forward model predicts, for a reason not found (issue 17,
-    docs/reliability.md); no truth is needed to see the stretch, only the fitted widths.
+    On such a stretch of data_synthetic/lab_series photo 0 the beam's image (extracted: +0.087 px;
+    the renderer's clean image: +0.074 px) is not centred on the central ray the forward model
+    predicts (issue 17, docs/reliability.md); no truth is needed to see the stretch, only the
+    fitted widths.
 
     Parameters
     ----------
