@@ -123,24 +123,26 @@ def deposit_along(path: tr.Path, scene: Scene, flux: float, spacing: float, offs
     seg = np.flatnonzero(in_liquid(scene, mid) & (np.diff(s) > 0))
     if len(seg) == 0:
         return Photons.concat([])
-    # sample arc lengths on the global grid (k + offset) * spacing so that sub-rays line up
-    pos, dirs, pw = [], [], []
-    for i in seg:
-        s0, s1 = s[i], s[i + 1]
-        k0, k1 = math.ceil(s0 / spacing - offset), math.floor(s1 / spacing - offset)
-        if k1 < k0:
-            continue
-        sk = (np.arange(k0, k1 + 1) + offset) * spacing
-        ds = s1 - s0
-        u = (sk - s0) / ds
-        pos.append(hermite(P[i], P[i + 1], D[i] * ds, D[i + 1] * ds, u))
-        dd = D[i] * (1 - u)[:, None] + D[i + 1] * u[:, None]
-        dirs.append(dd / np.linalg.norm(dd, axis=1, keepdims=True))
-        tau = path.optical_depth[i] + (path.optical_depth[i + 1] - path.optical_depth[i]) * u
-        pw.append(sigma_s * flux * path.weight[i + 1] * np.exp(-tau) * spacing)
-    if not pos:
+    # sample arc lengths on the global grid (k + offset) * spacing so that sub-rays line up; all
+    # segments at once (a loop over them cost ~80 % of a photon build: ~6000 segments per sub-ray)
+    s0, s1 = s[seg], s[seg + 1]
+    k0 = np.ceil(s0 / spacing - offset).astype(np.int64)
+    k1 = np.floor(s1 / spacing - offset).astype(np.int64)
+    cnt = np.maximum(k1 - k0 + 1, 0)
+    if not cnt.sum():
         return Photons.concat([])
-    return Photons(np.concatenate(pos), np.concatenate(dirs), np.concatenate(pw))
+    j = np.repeat(np.arange(len(seg)), cnt)  # the segment of each photon
+    first = np.repeat(np.cumsum(cnt) - cnt, cnt)
+    sk = (k0[j] + (np.arange(len(j)) - first) + offset) * spacing
+    i = seg[j]
+    ds = s[i + 1] - s[i]
+    u = (sk - s[i]) / ds
+    pos = hermite(P[i], P[i + 1], D[i] * ds[:, None], D[i + 1] * ds[:, None], u)
+    dd = D[i] * (1 - u)[:, None] + D[i + 1] * u[:, None]
+    dirs = dd / np.linalg.norm(dd, axis=1, keepdims=True)
+    tau = path.optical_depth[i] + (path.optical_depth[i + 1] - path.optical_depth[i]) * u
+    pw = sigma_s * flux * path.weight[i + 1] * np.exp(-tau) * spacing
+    return Photons(pos, dirs, pw)
 
 
 def first_scatter_photons(cfg: dict, scene: Scene, settings: tr.TraceSettings, sub_rays: int,
