@@ -14,7 +14,8 @@ issue 17 nothing compared the sign of the offsets: the RMS checks passed while t
 sat +0.09 px off the central ray and moved the series fit's D by +0.16 % (with the exact camera,
 the other photos' points replaced by the truth plus white noise). The offset is the beam's own
 (the renderer's clean image has it too): the forward model's central ray is not where a widening
-beam's image is centred, so the second test fails until the forward model predicts that centre.
+beam's image is centred. rrte fit predicts that centre's offset at the MAP and corrects the points
+(pipeline.infer.image_offset); the second test checks the corrected points on the widening stretch.
 """
 
 from pathlib import Path
@@ -44,7 +45,8 @@ def photo0(tmp_path_factory):
     # where the beam leaves the image, may lie ~1 px off: left out as the bench's match_px does
     on = dist < 1.0
     assert on.mean() > 0.99
-    return {"s": cl.s[m][on], "off": off[on], "sigma": cl.sigma_perp[m][on], "width": cl.width[m][on]}
+    return {"s": cl.s[m][on], "off": off[on], "sigma": cl.sigma_perp[m][on], "width": cl.width[m][on],
+            "xy": np.column_stack([cl.x[m], cl.y[m]])[on], "normal": np.column_stack([cl.nx[m], cl.ny[m]])[on]}
 
 
 def test_narrow_beam_centre_is_unbiased(photo0):
@@ -55,16 +57,24 @@ def test_narrow_beam_centre_is_unbiased(photo0):
     assert abs(r["mean_px"]) < 3.0 * r["se_px"], r
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17, open: on photo 0's widening stretch (fitted width 1.8-2.9 px, "
-                                       "~90 px) the beam's image lies +0.087 px off the central ray that the "
-                                       "forward model predicts (bound 3 x 0.023 px); the renderer's clean image "
-                                       "is centred +0.074 px off it too, so the extraction is right and the "
-                                       "forward model's central ray is not the beam's centre; docs/reliability.md")
-def test_widening_beam_centre_is_the_central_ray(photo0):
+def test_corrected_widening_beam_centre_is_the_central_ray(photo0):
+    """The extraction less the image offset the renderer predicts (pipeline.infer.image_offset, at
+    the true parameters and the render camera: the forward model's own inputs) is centred on the
+    central ray on the widening stretch, where the uncorrected extraction is not."""
+    from pipeline.infer.image_offset import predict_offsets
+
     wide = photo0["width"] >= WIDE_PX
-    r = offset_summary(photo0["s"][wide], photo0["off"][wide], photo0["sigma"][wide])
-    assert r["n"] > 50
-    assert abs(r["mean_px"]) < 3.0 * r["se_px"], r
+    raw = offset_summary(photo0["s"][wide], photo0["off"][wide], photo0["sigma"][wide])
+    assert raw["n"] > 50
+    # measured: +0.087 px, bound 3 x 0.023 px: the uncorrected stretch fails the bound below
+    assert raw["mean_px"] > 3.0 * raw["se_px"], raw
+    geom = {k: photo0[k][wide] for k in ("s", "width", "normal")}
+    geom["seen"] = photo0["xy"][wide]
+    pred = predict_offsets(config.load(DATA / "photo_0.yaml"), {}, 0, geom)
+    assert np.isfinite(pred).mean() > 0.95
+    ok = np.isfinite(pred)
+    r = offset_summary(photo0["s"][wide][ok], photo0["off"][wide][ok] - pred[ok], photo0["sigma"][wide][ok])
+    assert abs(r["mean_px"]) < 3.0 * r["se_px"], (r, float(np.mean(pred[ok])))
 
 
 def test_widening_is_seen_from_the_widths_alone(photo0):
@@ -79,7 +89,7 @@ def test_widening_is_seen_from_the_widths_alone(photo0):
     grow = np.where(s < 450, 0.8, 0.8 + (s - 450) / 150 * 1.6)  # 0.8 -> 2.4 px over the last 150 px
     w = widening(s, grow)
     assert w["narrow_px"] == pytest.approx(0.8) and w["length_px"] == pytest.approx(75, abs=3)  # s >= 525: twice 0.8 px
-    # lab_series photo 0 widens 0.7 -> 2.9 px: the report names it (the offset there: the xfail above)
+    # lab_series photo 0 widens 0.7 -> 2.9 px: the report names it (the offset there: the test above)
     pc = PhotoCenterline(path=Path("p0.csv"), s=photo0["s"], points=np.zeros((len(photo0["s"]), 2)),
                          sigma=np.ones((len(photo0["s"]), 2)), flagged=np.zeros((0, 2)), sidecar=None,
                          sidecar_path=None, width=photo0["width"])

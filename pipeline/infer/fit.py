@@ -1082,11 +1082,20 @@ def optimizer_kwargs(fs: dict, args: argparse.Namespace | None = None) -> dict:
     return kw
 
 
+def _fit_command_fit(cfg: dict, fs: dict, params: ParameterSet, like: Likelihood,
+                     args: argparse.Namespace) -> FitResult:
+    """The MAP fit of ``rrte fit``; with ``fit.image_offsets`` (default) corrected for the offset of
+    the beam image's centre from the central ray and fitted again (:mod:`pipeline.infer.image_offset`)."""
+    from .image_offset import map_fit
+
+    return map_fit(cfg, fs, params, like, args.centerlines, optimizer_kwargs(fs, args))
+
+
 def command(args: argparse.Namespace) -> int:
     """``rrte fit``: MAP fit of one or several centerlines; writes fit JSON; 0 if converged, else 1."""
     check_writable(args.output)
     cfg, fs, params, like = build_problem(args.centerlines, args.config)
-    res = fit_with_correlation(like, params, **optimizer_kwargs(fs, args))
+    res = _fit_command_fit(cfg, fs, params, like, args)
     times = photo_times(cfg)
     res.identified = identified_from_fit(np.asarray(res.theta), params, times,
                                          identified_laplace_sd(res, params, like, times))

@@ -24,6 +24,7 @@ import json
 import math
 import multiprocessing
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -400,7 +401,8 @@ def command(args: argparse.Namespace) -> int:
 
 
 def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> int:
-    from .fit import build_problem, fit_with_correlation, optimizer_kwargs
+    from . import image_offset
+    from .fit import build_problem, optimizer_kwargs
     from .identified import identified_summary, photo_times, sampler_parameters
     from .likelihood import LogPosterior
 
@@ -424,8 +426,9 @@ def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> 
             like.sigma_scale = fitted["sigma_scale"]
         start = params.from_dict(fit["estimates"])
         sd, cov = fit.get("laplace_sd"), fit.get("laplace_cov")
+        _apply_image_offsets(fit, fs, cfg, like, args)
     else:
-        res = fit_with_correlation(like, params, **optimizer_kwargs(fs))
+        res = image_offset.map_fit(cfg, fs, params, like, args.centerlines, optimizer_kwargs(fs))
         if not res.converged:
             raise InputError(f"{args.config}: the MAP fit did not converge ({res.reason}); cannot start the sampler.")
         start, sd, cov = np.asarray(res.theta), res.laplace_sd, res.laplace_cov
@@ -458,6 +461,20 @@ def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> 
     state = "converged" if post.summary["converged"] else "NOT converged"
     print(f"rrte sample: {state} ({post.summary['reason']}) -> {out}, {summary_path}")
     return 0 if post.summary["converged"] else 1
+
+
+def _apply_image_offsets(fit: dict, fs: dict, cfg: dict, like, args: argparse.Namespace) -> None:
+    """The fit's image-offset correction (fit.json ``extra.image_offsets``) applied to the data, so
+    that the chain samples the likelihood the fit maximised (:mod:`pipeline.infer.image_offset`)."""
+    from . import image_offset
+
+    rec = (fit.get("extra") or {}).get("image_offsets")
+    if rec:
+        image_offset.apply_record(rec, like.datasets, args.centerlines, cfg, fs["likelihood"]["coordinates"],
+                                  source=str(args.fit))
+    elif image_offset.enabled(fs):
+        print(f"rrte sample: {args.fit} has no image offsets (a fit without fit.image_offsets); "
+              "the data are sampled uncorrected", file=sys.stderr)
 
 
 def _read_fit(path: str, names: list[str]) -> dict:

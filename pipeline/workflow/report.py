@@ -858,6 +858,11 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     coords = fs["likelihood"]["coordinates"]
     cls = [read_centerline(p, coords) for p in centerlines]
     fm = build_forward_model(cfg)
+    offsets_rec = (fitd.get("extra") or {}).get("image_offsets")
+    if offsets_rec:  # the residuals of the data the fit fitted: less the beam image's offset (issue 17)
+        from ..infer.image_offset import apply_record
+
+        apply_record(offsets_rec, cls, centerlines, cfg, coords, source=str(fit))
     if len(fm.times) < len(cls):
         raise InputError(f"{config}: fit.times lists {len(fm.times)} time(s) for {len(cls)} photos.")
     # the chain is in the coordinates rrte sample moved in (pipeline.infer.identified)

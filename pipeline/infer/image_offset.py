@@ -1,0 +1,313 @@
+"""Where the beam's IMAGE is centred, relative to the central ray the forward model projects (issue 17).
+
+The forward model (:mod:`pipeline.infer.forward`) predicts the image of the laser's central ray.
+The extraction measures the centre of a Gaussian fitted across the beam's image. Where the beam is
+narrow the two agree; where it widens (a diverging beam refracted by the gradient, lab_series photo 0:
+fitted width 1.8-2.9 px) the light is not spread symmetrically about the central ray and the image's
+centre lies up to ~0.1 px off it, which moved the series fit's D by +0.5 % (docs/reliability.md).
+
+This module renders, at a fit's MAP, the clean (noise-free) beam radiance across the beam at each
+centerline point -- only the pixels sampled along the point's normal, through the renderer's own
+photon map and camera-ray kernel, not a full image -- fits the extractor's model (a Gaussian plus a
+linear background, over the extractor's window of ``extract.profile_halfwidth_sigma`` widths) to
+it, and returns the fitted centre's signed offset from the MAP central ray along the normal. The
+fit subtracts it from the points (:func:`corrected_points`) and fits again; sample and report read
+the offsets from fit.json and apply the same correction. The prediction is only as good as the
+renderer's beam model (``render.sub_rays``, ``render.kernel_radius``, ``laser.beam_radius`` and
+``laser.divergence`` of the config): docs/physics.md.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import cv2
+import numpy as np
+from scipy.optimize import curve_fit
+
+from ..errors import InputError
+
+#: the profile is sampled every STEP_U px along the normal
+STEP_U = 0.25
+#: every EVERY-th point is rendered; the offsets between are interpolated in arc length (they vary
+#: over tens of px: the widening stretch is ~90 px long)
+EVERY = 2
+
+
+def photo_camera(fm, theta: Mapping[str, float], k: int):
+    """Photo k's camera as the fit saw it at ``theta`` (seen pixels, with distortion).
+
+    The pose of photo k (``camera.pose: markers``) moved by the camera nuisance parameters
+    (intrinsics, lens axes, pose axes) exactly as :meth:`ForwardModel._camera` moves them; the
+    camera-centre offsets ``camera_dx``/``camera_dz`` are left to
+    :func:`pipeline.workflow.report.render_config`, which adds them.
+    """
+    from ..optics import camera as cammod
+
+    values = fm._values(theta, k)
+    R, C, K, lens = fm._camera(k, values)
+    base = fm.cams[fm._pose(k)]
+    dist = base.dist.copy()
+    # the lens moves are added to the coefficients in LENS order (k1, k2, p1, p2, k3 first)
+    delta = np.asarray(lens[0], float) - np.asarray(fm._lens[0], float)
+    m = min(len(dist), len(delta))
+    dist[:m] += delta[:m]
+    Kmat = np.array([[K[0], 0.0, K[2]], [0.0, K[1], K[3]], [0.0, 0.0, 1.0]])
+    rvec = cv2.Rodrigues(np.ascontiguousarray(R))[0].ravel()
+    return cammod.Camera(Kmat, dist, rvec, -np.asarray(R) @ np.asarray(C), base.width, base.height)
+
+
+def clean_beam_radiance(cfg_k: dict, cam, pixels: np.ndarray) -> np.ndarray:
+    """The renderer's noise-free single-scattering beam radiance at ``pixels`` (N, 2) of ``cam``.
+
+    The photons of the config's laser (``render.sub_rays``, ``render.photon_spacing``,
+    ``render.seed``) gathered with ``render.kernel_radius`` along each pixel's camera ray: the beam
+    channel of :func:`pipeline.render.render.render` at those pixel centres.
+    """
+    from ..optics import scene as sc
+    from ..optics import tracer as tr
+    from ..physics import medium as md
+    from ..render import photons as ph
+    from ..render import render as R
+
+    r = cfg_k["render"]
+    liquid = md.liquid_from_config(cfg_k)
+    scene = sc.tank_scene(cfg_k, liquid=liquid, extra_points=np.array([cam.center]))
+    photons, _ = ph.first_scatter_photons(cfg_k, scene, tr.settings_from_config(cfg_k), r["sub_rays"],
+                                          r["photon_spacing"], seed=r["seed"])
+    grid = ph.PhotonGrid.build(photons, r["kernel_radius"])
+    boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
+    o, d = cam.pixel_rays(np.asarray(pixels, float))
+    res = np.zeros((len(pixels), 2))
+    st = np.zeros(len(pixels), np.int64)
+    R._render_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab, off, sigt,
+                     R._camera_settings().options(True), boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), 1.0,
+                     grid.origin, grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
+                     r["kernel_radius"], liquid.hg_g, R._background_params(cfg_k), *R._marker_params(cfg_k), res, st)
+    return res[:, 0]
+
+
+def _gauss_lin(u, A, mu, sg, b0, b1):
+    return A * np.exp(-0.5 * ((u - mu) / sg) ** 2) + b0 + b1 * u
+
+
+def gaussian_centre(u: np.ndarray, p: np.ndarray, width: float, halfwidth_sigma: float) -> float:
+    """Centre of the extractor's model (Gaussian + linear background) fitted to profile ``p(u)``
+    over ``|u| <= halfwidth_sigma * width`` (the extractor's window); NaN if the fit fails."""
+    sg = max(float(width), 0.5)
+    m = np.abs(u) <= halfwidth_sigma * sg
+    if m.sum() < 6 or not np.any(p[m] > 0):
+        return math.nan
+    try:
+        pr, _ = curve_fit(_gauss_lin, u[m], p[m], p0=[float(p[m].max()), 0.0, sg, 0.0, 0.0], maxfev=4000)
+    except (RuntimeError, ValueError):
+        return math.nan
+    return float(pr[1]) if abs(pr[1]) < sg and pr[2] > 0 else math.nan
+
+
+def centerline_geometry(path: str | Path) -> dict[str, np.ndarray]:
+    """Seen and undistorted points, normals, widths and arc length of a centerline CSV's
+    measurement rows: the rows :func:`pipeline.infer.fit.read_centerline_csv` keeps, in its order."""
+    from .fit import FLAG_INVALID
+
+    c = np.genfromtxt(path, delimiter=",", names=True, comments="#")
+    need = ("s_px", "x_px", "y_px", "x_undist_px", "y_undist_px", "normal_x", "normal_y", "width_px", "flags")
+    missing = [n for n in need if n not in (c.dtype.names or ())]
+    if missing:
+        raise InputError(f"{path}: fit.image_offsets needs column '{missing[0]}' (rrte extract writes it); "
+                         "or set fit.image_offsets: false.")
+    c = np.atleast_1d(c)
+    fl = c["flags"]
+    keep = ~(np.isfinite(fl) & ((np.nan_to_num(fl).astype(np.int64) & FLAG_INVALID) != 0))
+    c = c[keep]
+    nrm = np.column_stack((c["normal_x"], c["normal_y"]))
+    return {"s": c["s_px"], "seen": np.column_stack((c["x_px"], c["y_px"])),
+            "undist": np.column_stack((c["x_undist_px"], c["y_undist_px"])),
+            "normal": nrm / np.linalg.norm(nrm, axis=1, keepdims=True), "width": c["width_px"]}
+
+
+def predict_offsets(cfg: dict, theta: Mapping[str, float], k: int, geom: Mapping[str, np.ndarray],
+                    fm_seen=None, every: int = EVERY) -> np.ndarray:
+    """The predicted offset (px, along the normal, seen pixels) of the beam image's Gaussian centre
+    from the central ray, at each point of ``geom`` (:func:`centerline_geometry`) of photo k.
+
+    Parameters
+    ----------
+    cfg : dict
+        The experiment config as the fit used it (after :func:`pipeline.infer.fit.camera_setup`).
+    theta : mapping
+        The fit's MAP values (fixed parameters included).
+    k : int
+        The photo.
+    geom : mapping
+        The photo's centerline points, normals and widths.
+    fm_seen : ForwardModel, optional
+        The forward model in seen coordinates (built from ``cfg`` if not given).
+    every : int
+        Render every ``every``-th point; the rest interpolated in arc length.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+        NaN where neither a profile fit nor an interpolation gives one.
+    """
+    from ..measure.centerline.guide import _pieces
+    from ..measure.centerline.offsets import signed_offsets
+    from ..workflow.report import render_config
+    from .forward import ForwardModel
+
+    if fm_seen is None:
+        fm_seen = ForwardModel(cfg, coordinates="seen")
+    cam = photo_camera(fm_seen, theta, k)
+    r = cfg["render"]
+    cfg_k = render_config(cfg, theta, k, float(fm_seen.times[k]), cam, sub_rays=int(r["sub_rays"]))
+    for key in ("kernel_radius", "photon_spacing", "seed"):  # render_config keeps the rest of the section
+        cfg_k["render"][key] = r[key]
+    from ..optics.camera import camera_from_config
+
+    cam_k = camera_from_config(cfg_k["camera"])  # with camera_dx/dz: the camera the renderer uses
+    xy, nrm, width, s = geom["seen"], geom["normal"], geom["width"], geom["s"]
+    n = len(xy)
+    sel = np.unique(np.r_[np.arange(0, n, max(1, int(every))), n - 1]) if n else np.zeros(0, int)
+    hw = float((cfg.get("extract") or {}).get("profile_halfwidth_sigma", 3.5))
+    half = hw * max(float(np.max(width[sel])) if len(sel) else 1.0, 0.5) + 1.0
+    u = np.arange(-half, half + 1e-9, STEP_U)
+    pix = (xy[sel, None, :] + u[None, :, None] * nrm[sel, None, :]).reshape(-1, 2)
+    P = clean_beam_radiance(cfg_k, cam_k, pix).reshape(len(sel), len(u))
+    cen = np.array([gaussian_centre(u, P[i], width[j], hw) for i, j in enumerate(sel)])
+    curve = np.asarray(fm_seen(theta, k), float)
+    q = xy[sel] + np.nan_to_num(cen)[:, None] * nrm[sel]
+    off_sel, dist = signed_offsets(q, nrm[sel], _pieces(curve))
+    off_sel[~np.isfinite(cen) | (dist > 3.0)] = np.nan  # a point off the MAP beam has no prediction
+    ok = np.isfinite(off_sel)
+    if not ok.any():
+        return np.full(n, np.nan)
+    out = np.interp(s, s[sel][ok], off_sel[ok])
+    out[(s < s[sel][ok][0]) | (s > s[sel][ok][-1])] = np.nan
+    return out
+
+
+def corrected_points(geom: Mapping[str, np.ndarray], offset: np.ndarray, coordinates: str, cam) -> np.ndarray:
+    """The centerline's points less the predicted image offset along the normal, in the likelihood's
+    ``coordinates``: seen pixels directly; undistorted pixels by undistorting the corrected seen
+    point with the extraction's camera ``cam`` (the CSV's undistorted point moved by the same map)."""
+    off = np.nan_to_num(np.asarray(offset, float))
+    seen = geom["seen"] - off[:, None] * geom["normal"]
+    if coordinates == "seen":
+        return seen
+    return geom["undist"] + cam.undistort_pixels(seen) - cam.undistort_pixels(geom["seen"])
+
+
+def summary(offsets: Sequence[np.ndarray]) -> list[dict[str, Any]]:
+    """Mean, largest |offset| and count of predicted points per photo (px)."""
+    out = []
+    for o in offsets:
+        o = np.asarray(o, float)
+        ok = np.isfinite(o)
+        out.append({"n": int(ok.sum()), "mean_px": float(np.mean(o[ok])) if ok.any() else None,
+                    "max_abs_px": float(np.max(np.abs(o[ok]))) if ok.any() else None})
+    return out
+
+
+def record(offsets: Sequence[np.ndarray], geoms: Sequence[Mapping[str, np.ndarray]], theta: Mapping[str, float],
+           seconds: float, rounds: list[dict]) -> dict[str, Any]:
+    """fit.json's ``extra.image_offsets``: per photo the arc length and offset of each point (px,
+    rounded to 1e-5 px), their summary, the theta they were computed at, the time and each round's D."""
+    photos = []
+    for o, g, sm in zip(offsets, geoms, summary(offsets)):
+        photos.append({"s_px": [round(float(v), 4) for v in g["s"]],
+                       "offset_px": [None if not math.isfinite(v) else round(float(v), 5) for v in o], **sm})
+    return {"enabled": True, "theta": {k: float(v) for k, v in theta.items()}, "seconds": round(seconds, 2),
+            "rounds": rounds, "photos": photos}
+
+
+def apply_record(rec: Mapping[str, Any], datasets: Sequence, csv_paths: Sequence[str | Path], cfg: dict,
+                 coordinates: str, source: str = "fit.json") -> None:
+    """Correct the likelihood's ``datasets`` (in place) with the offsets a fit recorded.
+
+    Raises
+    ------
+    InputError
+        If the record does not match the centerlines (another photo count or other points).
+    """
+    from .forward import camera_poses
+
+    photos = rec.get("photos") or []
+    if len(photos) != len(datasets):
+        raise InputError(f"{source}: image_offsets has {len(photos)} photo(s) but {len(datasets)} centerlines were given; "
+                         "fit these centerlines again.")
+    cams = camera_poses(cfg)
+    for k, (d, p, ph) in enumerate(zip(datasets, csv_paths, photos)):
+        g = centerline_geometry(p)
+        s_rec = np.asarray(ph["s_px"], float)
+        if len(s_rec) != len(g["s"]) or np.max(np.abs(s_rec - g["s"]), initial=0.0) > 1e-3:
+            raise InputError(f"{source}: image_offsets of photo {k} were computed for other points than {p}; "
+                             "fit these centerlines again.")
+        off = np.array([np.nan if v is None else v for v in ph["offset_px"]], float)
+        d.points = np.ascontiguousarray(corrected_points(g, off, coordinates, cams[k if len(cams) > 1 else 0]))
+
+
+def refit_kwargs(kw: Mapping[str, Any], x0: np.ndarray | None) -> dict[str, Any]:
+    """Optimiser settings of a round: the first fit's own; a refit of corrected data polishes from
+    the previous MAP (``x0``, one local start, no global stage): the correction moves the MAP by about
+    one standard deviation, and the first fit's starts already answered where the global mode is."""
+    if x0 is None:
+        return dict(kw)
+    return dict(kw, x0=np.asarray(x0, float), global_maxeval=0, n_starts=1)
+
+
+def _round(r: int, res, seconds: float) -> dict[str, Any]:
+    """One round's MAP and Laplace standard deviations (fit.json ``image_offsets.rounds``)."""
+    return {"round": r, "converged": bool(res.converged), "estimates": dict(res.estimates or {}),
+            "laplace_sd": dict(res.laplace_sd or {}), "offsets_seconds": round(seconds, 2)}
+
+
+def fit_with_image_offsets(fit_once: Callable[..., Any], cfg: dict, fs: dict, params, like,
+                           csv_paths: Sequence[str | Path], rounds: int = 1):
+    """``rrte fit`` with the image-offset correction: fit, offsets at the MAP, corrected data, refit
+    (``rounds`` times). ``fit_once(x0=None)`` fits the likelihood's current data (from ``x0``, the
+    previous MAP in internal coordinates, when given: :func:`refit_kwargs`). Returns the last fit's result with ``extra["image_offsets"]`` (:func:`record`)."""
+    from .forward import ForwardModel, camera_poses
+
+    coords = fs["likelihood"]["coordinates"]
+    geoms = [centerline_geometry(p) for p in csv_paths]
+    cams = camera_poses(cfg)
+    fm_seen = ForwardModel(cfg, coordinates="seen")
+    fixed = {p.name: float(p.fixed) for p in params.parameters if p.fixed is not None}
+    res = fit_once()
+    hist = [_round(0, res, 0.0)]
+    seconds, offsets, theta = 0.0, [], {}
+    for r in range(int(rounds)):
+        if not res.converged:
+            break
+        theta = {**fixed, **{k: float(v) for k, v in (res.estimates or {}).items() if v is not None}}
+        t0 = time.perf_counter()
+        offsets = [predict_offsets(cfg, theta, k, g, fm_seen) for k, g in enumerate(geoms)]
+        seconds += time.perf_counter() - t0
+        for k, (d, g, o) in enumerate(zip(like.datasets, geoms, offsets)):
+            d.points = np.ascontiguousarray(corrected_points(g, o, coords, cams[k if len(cams) > 1 else 0]))
+        res = fit_once(np.asarray(res.theta))
+        hist.append(_round(r + 1, res, seconds))
+    if offsets:
+        res.extra["image_offsets"] = record(offsets, geoms, theta, seconds, hist)
+    return res
+
+
+def map_fit(cfg: dict, fs: dict, params, like, csv_paths: Sequence[str | Path], kw: Mapping[str, Any]):
+    """The MAP fit of ``rrte fit`` (and of ``rrte sample`` without ``--fit``): with
+    ``fit.image_offsets`` :func:`fit_with_image_offsets`, else one :func:`~pipeline.infer.fit.fit_with_correlation`."""
+    from .fit import fit_with_correlation
+
+    if not enabled(fs):
+        return fit_with_correlation(like, params, **kw)
+    return fit_with_image_offsets(lambda x0=None: fit_with_correlation(like, params, **refit_kwargs(kw, x0)),
+                                  cfg, fs, params, like, csv_paths, fs.get("image_offset_rounds", 1))
+
+
+def enabled(fs: Mapping[str, Any]) -> bool:
+    """Whether ``fit.image_offsets`` is on (default: on)."""
+    return bool(fs.get("image_offsets", True))
+
