@@ -33,14 +33,57 @@ def experiment(tmp_path_factory):
     return d
 
 
+def _fitted(d, image):
+    """rrte extract + rrte fit of one image of the experiment (once per module): (exit code, fit JSON)."""
+    out = d / f"{image}.fit.json"
+    if not out.exists():
+        _rrte("extract", image, "-c", "exp.yaml", "-o", f"{image}.csv", cwd=d)
+        r = subprocess.run([sys.executable, "-m", "pipeline.cli", "fit", f"{image}.csv", "-c", "exp.yaml", "-o",
+                            out.name], cwd=d, capture_output=True, text=True)
+        (d / f"{image}.fit.rc").write_text(str(r.returncode))
+    return int((d / f"{image}.fit.rc").read_text()), json.loads(out.read_text())
+
+
+def test_fit_records_image_offsets_and_sample_applies_them(experiment):
+    """rrte fit (fit.image_offsets on by default) writes the predicted image offsets per point;
+    rrte sample --fit reads them: the corrected data are the CSV's points less offset x normal, and
+    a fit whose offsets belong to other points is refused with a message, not a traceback."""
+    import numpy as np
+
+    from pipeline.infer import fit as fitmod
+    from pipeline.infer import image_offset
+
+    d = experiment
+    rc, fit = _fitted(d, "photo.jpg")
+    assert rc == 0
+    rec = fit["extra"]["image_offsets"]
+    geom = image_offset.centerline_geometry(d / "photo.jpg.csv")
+    (ph,) = rec["photos"]
+    off = np.array([np.nan if v is None else v for v in ph["offset_px"]], float)
+    assert len(off) == len(geom["s"]) and np.isfinite(off).mean() > 0.95
+    assert ph["max_abs_px"] == pytest.approx(np.nanmax(np.abs(off)), abs=1e-5) and ph["max_abs_px"] < 0.5
+    assert [r["round"] for r in rec["rounds"]] == [0, 1] and rec["seconds"] > 0
+    # what sample applies: the CSV's points moved along the normal by -offset, in the fit's coordinates
+    cfg, fs, params, like = fitmod.build_problem([d / "photo.jpg.csv"], d / "exp.yaml")
+    raw = like.datasets[0].points.copy()
+    image_offset.apply_record(rec, like.datasets, [d / "photo.jpg.csv"], cfg, fs["likelihood"]["coordinates"])
+    moved = np.einsum("ij,ij->i", like.datasets[0].points - raw, geom["normal"])
+    ok = np.isfinite(off)
+    assert np.allclose(moved[ok], -off[ok], atol=2e-3)  # undistorted coordinates: the map's local scale
+    bad = dict(fit, extra=dict(fit["extra"], image_offsets=dict(rec, photos=[dict(ph, s_px=ph["s_px"][:-1])])))
+    (d / "bad.fit.json").write_text(json.dumps(bad))
+    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "sample", "photo.jpg.csv", "-c", "exp.yaml", "-o",
+                        "bad.h5", "--fit", "bad.fit.json", "--max-steps", "10", "--no-progress"],
+                       cwd=d, capture_output=True, text=True)
+    assert r.returncode == 2 and "image_offsets of photo 0 were computed for other points" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr
+
+
 @pytest.mark.parametrize("image", ["img.exr", "photo.jpg"])
 def test_D_recovered_within_one_percent(experiment, image):
     d = experiment
-    _rrte("extract", image, "-c", "exp.yaml", "-o", f"{image}.csv", cwd=d)
-    r = subprocess.run([sys.executable, "-m", "pipeline.cli", "fit", f"{image}.csv", "-c", "exp.yaml", "-o",
-                        f"{image}.fit.json"], cwd=d, capture_output=True, text=True)
-    fit = json.loads((d / f"{image}.fit.json").read_text())
-    assert r.returncode == 0 and fit["converged"], fit.get("reason")
+    rc, fit = _fitted(d, image)
+    assert rc == 0 and fit["converged"], fit.get("reason")
     D = fit["estimates"]["D"]
     assert abs(D / TRUE_D - 1) < 0.01
     # and the truth lies inside the (Laplace) 95 % interval of ln D
