@@ -95,6 +95,9 @@ def test_widening_is_seen_from_the_widths_alone(photo0):
                          sidecar_path=None, width=photo0["width"])
     text = widening_warnings([pc])
     assert len(text) == 1 and text[0].startswith("photo 0: the beam widens")
+    # with the fit's image-offset correction the sentence says so (and what it relies on)
+    fixed = widening_warnings([pc], corrected=True)
+    assert len(fixed) == 1 and "fit.image_offsets" in fixed[0] and "beam model" in fixed[0]
     assert widening_warnings([PhotoCenterline(path=Path("p.csv"), s=s, points=np.zeros((600, 2)), sigma=np.ones((600, 2)),
                                               flagged=np.zeros((0, 2)), sidecar=None, sidecar_path=None,
                                               width=np.full(600, 0.8))]) == []

@@ -1123,7 +1123,11 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
         fit_rows.append(("residual correlation", resid["text"]))
         if resid["detected"]:
             warnings.append(resid["text"])
-    for text in widening_warnings(cls):
+    if offsets_rec:
+        fit_rows.append(("image offsets", "; ".join(
+            f"photo {k}: mean {p['mean_px']:+.3f} px, largest {p['max_abs_px']:.3f} px"
+            for k, p in enumerate(offsets_rec["photos"]) if p.get("n")) + " (subtracted from the points; fit.image_offsets)"))
+    for text in widening_warnings(cls, corrected=bool(offsets_rec)):
         fit_rows.append(("widening beam", text))
         warnings.append(text)
 
@@ -1182,9 +1186,10 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                       residual_correlation=resid)
 
 
-def widening_warnings(centerlines: Sequence[PhotoCenterline]) -> list[str]:
+def widening_warnings(centerlines: Sequence[PhotoCenterline], corrected: bool = False) -> list[str]:
     """A sentence per photo whose beam widens (:func:`pipeline.measure.centerline.offsets.widening`):
-    an error of the centre that is not in the posterior (issue 17)."""
+    an error of the centre that is not in the posterior (issue 17), unless the fit ``corrected`` it
+    (fit.image_offsets): then the sentence says the correction relies on the beam model."""
     from ..measure.centerline.offsets import widening
 
     out = []
@@ -1195,8 +1200,11 @@ def widening_warnings(centerlines: Sequence[PhotoCenterline]) -> list[str]:
         out.append(f"photo {k}: the beam widens from {w['narrow_px']:.2f} to {w['wide_px']:.2f} px (profile sigma) "
                    f"over {w['length_px']:.0f} px of arc (between s = {w['s_range_px'][0]:.0f} and {w['s_range_px'][1]:.0f} px); "
                    "there the beam's image, and so the extracted centre, can lie ~0.1 px off the central ray the "
-                   "forward model predicts, an error the posterior does not hold (on data_synthetic/lab_series "
-                   "photo 0: +0.087 px, which moves D by +0.16 %; docs/reliability.md).")
+                   + ("forward model predicts; the fit corrected the points by the offset the renderer predicts "
+                      "(fit.image_offsets), which is only as good as the config's beam model (docs/physics.md)."
+                      if corrected else
+                      "forward model predicts, an error the posterior does not hold (on data_synthetic/lab_series "
+                      "photo 0: +0.087 px, which moves D by +0.16 %; docs/reliability.md)."))
     return out
 
 
