@@ -314,6 +314,7 @@ def map_fit(cfg: dict, fs: dict, params, like, csv_paths: Sequence[str | Path], 
 
 
 def enabled(fs: Mapping[str, Any]) -> bool:
-    """Whether ``fit.image_offsets`` is on (default: on)."""
-    return bool(fs.get("image_offsets", True))
+    """Whether ``fit.image_offsets`` is on (default: on). Never with ``fit.profile: spline``: the
+    renderer's medium is the physical profile, so it cannot render a fitted free-form one."""
+    return bool(fs.get("image_offsets", True)) and fs.get("profile", "physical") != "spline"
 
