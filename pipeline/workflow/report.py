@@ -161,6 +161,7 @@ class PhotoCenterline:
     sidecar: dict | None
     sidecar_path: Path | None
     candidates: list[dict] = field(default_factory=list)
+    width: np.ndarray | None = None  # fitted profile width of the valid points, px (rrte extract's CSV)
 
 
 def _sidecar_path(csv_path: Path) -> Path | None:
@@ -239,7 +240,7 @@ def read_centerline(path: str | Path, coordinates: str = "seen") -> PhotoCenterl
     fl = xy[~valid]
     return PhotoCenterline(path=path, s=s[valid], points=xy[valid], sigma=sg[valid],
                            flagged=fl[np.isfinite(fl).all(1)], sidecar=sidecar, sidecar_path=side_path,
-                           candidates=cands)
+                           candidates=cands, width=cols["width_px"][valid] if "width_px" in names else None)
 
 
 def load_fit(path: str | Path, names: Sequence[str]) -> dict:
@@ -889,6 +890,11 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
     coords = fs["likelihood"]["coordinates"]
     cls = [read_centerline(p, coords) for p in centerlines]
     fm = build_forward_model(cfg)
+    offsets_rec = (fitd.get("extra") or {}).get("image_offsets")
+    if offsets_rec:  # the residuals of the data the fit fitted: less the beam image's offset (issue 17)
+        from ..infer.image_offset import apply_record
+
+        apply_record(offsets_rec, cls, centerlines, cfg, coords, source=str(fit))
     if len(fm.times) < len(cls):
         raise InputError(f"{config}: fit.times lists {len(fm.times)} time(s) for {len(cls)} photos.")
     # the chain is in the coordinates rrte sample moved in (pipeline.infer.identified)
@@ -1161,6 +1167,13 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
         fit_rows.append(("residual correlation", resid["text"]))
         if resid["detected"]:
             warnings.append(resid["text"])
+    if offsets_rec:
+        fit_rows.append(("image offsets", "; ".join(
+            f"photo {k}: mean {p['mean_px']:+.3f} px, largest {p['max_abs_px']:.3f} px"
+            for k, p in enumerate(offsets_rec["photos"]) if p.get("n")) + " (subtracted from the points; fit.image_offsets)"))
+    for text in widening_warnings(cls, corrected=bool(offsets_rec)):
+        fit_rows.append(("widening beam", text))
+        warnings.append(text)
 
     # --- reproduction
     reproductions = []
@@ -1215,6 +1228,28 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                       figures=figures, warnings=warnings, sampler_rows=sampler_rows, fit_rows=fit_rows,
                       sampler_info=sampler_info, elapsed_s=time.perf_counter() - t_start,
                       residual_correlation=resid, index_table=n_table.record(), index_table_line=n_table.header_line())
+
+
+def widening_warnings(centerlines: Sequence[PhotoCenterline], corrected: bool = False) -> list[str]:
+    """A sentence per photo whose beam widens (:func:`pipeline.measure.centerline.offsets.widening`):
+    an error of the centre that is not in the posterior (issue 17), unless the fit ``corrected`` it
+    (fit.image_offsets): then the sentence says the correction relies on the beam model."""
+    from ..measure.centerline.offsets import widening
+
+    out = []
+    for k, c in enumerate(centerlines):
+        w = widening(c.s, c.width) if c.width is not None else None
+        if w is None:
+            continue
+        out.append(f"photo {k}: the beam widens from {w['narrow_px']:.2f} to {w['wide_px']:.2f} px (profile sigma) "
+                   f"over {w['length_px']:.0f} px of arc (between s = {w['s_range_px'][0]:.0f} and {w['s_range_px'][1]:.0f} px); "
+                   "there the beam's image, and so the extracted centre, can lie ~0.1 px off the central ray the "
+                   + ("forward model predicts; the fit corrected the points by the offset the renderer predicts "
+                      "(fit.image_offsets), which is only as good as the config's beam model (docs/physics.md)."
+                      if corrected else
+                      "forward model predicts, an error the posterior does not hold (on data_synthetic/lab_series "
+                      "photo 0: +0.087 px, which moves D by +0.16 %; docs/reliability.md)."))
+    return out
 
 
 def _residual_correlation(photos: Sequence[PhotoResult], fitd: Mapping[str, Any], theta_map: Mapping[str, float],
