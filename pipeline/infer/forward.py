@@ -574,6 +574,23 @@ class ForwardModel:
         R = cv2.Rodrigues(pose[:3])[0]
         return np.ascontiguousarray(R), -R.T @ pose[3:], K, lens
 
+    def camera_at(self, theta: Mapping[str, float], k: int) -> cammod.Camera:
+        """Photo k's camera as the fit sees it at ``theta``: its pose (``camera.pose: markers``: per
+        photo or shared) moved by the camera nuisance parameters (intrinsics, lens axes, pose axes)
+        as :meth:`_camera` moves them, with the camera's own distortion. The camera-centre offsets
+        ``camera_dx``/``camera_dz`` are not applied (:func:`pipeline.workflow.report.render_config`
+        adds them for a render)."""
+        R, C, K, lens = self._camera(k, self._values(theta, k))
+        base = self.cams[self._pose(k)]
+        dist = base.dist.copy()
+        # the lens moves are added to the coefficients in LENS order (k1, k2, p1, p2, k3 first)
+        delta = np.asarray(lens[0], float) - np.asarray(self._lens[0], float)
+        m = min(len(dist), len(delta))
+        dist[:m] += delta[:m]
+        Kmat = np.array([[K[0], 0.0, K[2]], [0.0, K[1], K[3]], [0.0, 0.0, 1.0]])
+        rvec = cv2.Rodrigues(np.ascontiguousarray(R))[0].ravel()
+        return cammod.Camera(Kmat, dist, rvec, -np.asarray(R) @ np.asarray(C), base.width, base.height)
+
     def _value(self, theta: Mapping[str, float], name: str, k: int, default: float) -> float:
         key = f"{name}_{k}"
         if key in theta:

@@ -25,7 +25,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-import cv2
 import numpy as np
 from scipy.optimize import curve_fit
 
@@ -38,29 +37,6 @@ STEP_U = 0.25
 EVERY = 2
 
 
-def photo_camera(fm, theta: Mapping[str, float], k: int):
-    """Photo k's camera as the fit saw it at ``theta`` (seen pixels, with distortion).
-
-    The pose of photo k (``camera.pose: markers``) moved by the camera nuisance parameters
-    (intrinsics, lens axes, pose axes) exactly as :meth:`ForwardModel._camera` moves them; the
-    camera-centre offsets ``camera_dx``/``camera_dz`` are left to
-    :func:`pipeline.workflow.report.render_config`, which adds them.
-    """
-    from ..optics import camera as cammod
-
-    values = fm._values(theta, k)
-    R, C, K, lens = fm._camera(k, values)
-    base = fm.cams[fm._pose(k)]
-    dist = base.dist.copy()
-    # the lens moves are added to the coefficients in LENS order (k1, k2, p1, p2, k3 first)
-    delta = np.asarray(lens[0], float) - np.asarray(fm._lens[0], float)
-    m = min(len(dist), len(delta))
-    dist[:m] += delta[:m]
-    Kmat = np.array([[K[0], 0.0, K[2]], [0.0, K[1], K[3]], [0.0, 0.0, 1.0]])
-    rvec = cv2.Rodrigues(np.ascontiguousarray(R))[0].ravel()
-    return cammod.Camera(Kmat, dist, rvec, -np.asarray(R) @ np.asarray(C), base.width, base.height)
-
-
 def clean_beam_radiance(cfg_k: dict, cam, pixels: np.ndarray) -> np.ndarray:
     """The renderer's noise-free single-scattering beam radiance at ``pixels`` (N, 2) of ``cam``.
 
@@ -69,26 +45,11 @@ def clean_beam_radiance(cfg_k: dict, cam, pixels: np.ndarray) -> np.ndarray:
     channel of :func:`pipeline.render.render.render` at those pixel centres.
     """
     from ..optics import scene as sc
-    from ..optics import tracer as tr
     from ..physics import medium as md
-    from ..render import photons as ph
     from ..render import render as R
 
-    r = cfg_k["render"]
-    liquid = md.liquid_from_config(cfg_k)
-    scene = sc.tank_scene(cfg_k, liquid=liquid, extra_points=np.array([cam.center]))
-    photons, _ = ph.first_scatter_photons(cfg_k, scene, tr.settings_from_config(cfg_k), r["sub_rays"],
-                                          r["photon_spacing"], seed=r["seed"])
-    grid = ph.PhotonGrid.build(photons, r["kernel_radius"])
-    boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
-    o, d = cam.pixel_rays(np.asarray(pixels, float))
-    res = np.zeros((len(pixels), 2))
-    st = np.zeros(len(pixels), np.int64)
-    R._render_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab, off, sigt,
-                     R._camera_settings().options(True), boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), 1.0,
-                     grid.origin, grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
-                     r["kernel_radius"], liquid.hg_g, R._background_params(cfg_k), *R._marker_params(cfg_k), res, st)
-    return res[:, 0]
+    scene = sc.tank_scene(cfg_k, liquid=md.liquid_from_config(cfg_k), extra_points=np.array([cam.center]))
+    return R.radiance_at_pixels(cfg_k, scene, cam, pixels)[:, 0]
 
 
 def _gauss_lin(u, A, mu, sg, b0, b1):
@@ -162,7 +123,7 @@ def predict_offsets(cfg: dict, theta: Mapping[str, float], k: int, geom: Mapping
 
     if fm_seen is None:
         fm_seen = ForwardModel(cfg, coordinates="seen")
-    cam = photo_camera(fm_seen, theta, k)
+    cam = fm_seen.camera_at(theta, k)
     r = cfg["render"]
     cfg_k = render_config(cfg, theta, k, float(fm_seen.times[k]), cam, sub_rays=int(r["sub_rays"]))
     for key in ("kernel_radius", "photon_spacing", "seed"):  # render_config keeps the rest of the section

@@ -206,6 +206,37 @@ def _shade(origin, direction, boxes, box_med, kinds, pars, tab, off, sigt, opts,
     return steps
 
 
+def beam_photon_grid(cfg: dict, scene: sc.Scene) -> ph.PhotonGrid:
+    """The laser's first-scattering photon map (``render.sub_rays``, ``photon_spacing``, ``seed``),
+    binned for gathers of ``render.kernel_radius``."""
+    r = cfg["render"]
+    photons, _ = ph.first_scatter_photons(cfg, scene, tr.settings_from_config(cfg), r["sub_rays"],
+                                          r["photon_spacing"], seed=r["seed"])
+    return ph.PhotonGrid.build(photons, r["kernel_radius"])
+
+
+def gather_arguments(cfg: dict, scene: sc.Scene, cam: cammod.Camera, pixels: np.ndarray,
+                     grid: ph.PhotonGrid) -> tuple:
+    """The arguments of :func:`_render_kernel` for one camera ray through each of ``pixels`` (N, 2);
+    its output, (N, 2) beam and background radiance, is the second last (``args[-2]``)."""
+    liquid = scene.media[scene.box_medium[sc.LIQUID]]
+    boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
+    o, d = cam.pixel_rays(np.asarray(pixels, float))
+    return (np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab, off, sigt,
+            _camera_settings().options(True), boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), 1.0, grid.origin,
+            grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
+            cfg["render"]["kernel_radius"], liquid.hg_g, _background_params(cfg), *_marker_params(cfg),
+            np.zeros((len(o), 2)), np.zeros(len(o), np.int64))
+
+
+def radiance_at_pixels(cfg: dict, scene: sc.Scene, cam: cammod.Camera, pixels: np.ndarray) -> np.ndarray:
+    """Noise-free single-scattering radiance (N, 2: beam, background) of one camera ray through each
+    of ``pixels``: the image :func:`render` would give at those pixel centres, without the rest."""
+    args = gather_arguments(cfg, scene, cam, pixels, beam_photon_grid(cfg, scene))
+    _render_kernel(*args)
+    return args[-2]
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box,
                    tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex,
@@ -709,17 +740,9 @@ def bench_render(config_path: str | None = None) -> dict:
     pick = np.linspace(0, len(rows) - 1, 300).astype(int)
     pix = np.column_stack([cols[pick], rows[pick]]).astype(float)
     liquid = scene.media[scene.box_medium[sc.LIQUID]]
-    photons, _ = ph.first_scatter_photons(cfg, scene, tr.settings_from_config(cfg), cfg["render"]["sub_rays"],
-                                          cfg["render"]["photon_spacing"], seed=cfg["render"]["seed"])
-    grid = ph.PhotonGrid.build(photons, cfg["render"]["kernel_radius"])
-    boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
-    o, d = cam.pixel_rays(pix)
-    res = np.zeros((len(pix), 2))
-    st = np.zeros(len(pix), np.int64)
-    args = (np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab, off, sigt,
-            _camera_settings().options(True), boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), 1.0, grid.origin,
-            grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
-            cfg["render"]["kernel_radius"], liquid.hg_g, _background_params(cfg), *_marker_params(cfg), res, st)
+    grid = beam_photon_grid(cfg, scene)
+    args = gather_arguments(cfg, scene, cam, pix, grid)
+    res = args[-2]
     t0 = time.perf_counter()
     _render_kernel(*args)
     t_ours = time.perf_counter() - t0
