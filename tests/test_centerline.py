@@ -263,3 +263,31 @@ def test_predicted_points_across_bounces(photos):
     # ~80 strongly correlated points (one side fit each): a loose check that the errors are not
     # understated by much more than the sampling spread of such a small set
     assert np.std(z) <= 2.0
+
+
+def test_bottom_glass_jump_bound_uses_the_configs_index_table():
+    """The longest jump through the bottom glass (a beam at grazing incidence: sin theta_g =
+    n_liquid / n_glass) is bounded with the largest index of the config's medium.index_table, not
+    sucrose's 1.46: a denser solute's beam re-enters the liquid farther on."""
+    import math
+
+    from pipeline.measure.centerline.path import _N_LIQUID_MAX, _max_bottom_jump, predict_beam_geometry
+    tank = {"bottom_thickness": 0.005, "glass_index": 1.5168}
+    sucrose = _max_bottom_jump(tank, {"model": "series"})
+    assert sucrose == _max_bottom_jump(tank)
+    s = _N_LIQUID_MAX / 1.5168
+    assert sucrose == pytest.approx(0.01 * s / math.sqrt(1 - s * s))
+    table = {"points": [[0.0, 1.333], [0.3, 1.40], [0.6, 1.49]], "source": "test: a dense solute",
+             "temperature_C": 20, "wavelength_nm": 589}
+    dense = _max_bottom_jump(tank, {"model": "series", "index_table": table})
+    s = 1.49 / 1.5168
+    assert dense == pytest.approx(0.01 * s / math.sqrt(1 - s * s))
+    assert dense > 1.4 * sucrose  # 52 mm instead of 36 mm
+    # and the image-space bound that extract_file hands the linking
+    from pipeline import config as config_mod
+    cfg = config_mod.load(config_mod.DEFAULT_CONFIG)
+    assert predict_beam_geometry(cfg)["bottom_jump_px"] == pytest.approx(
+        predict_beam_geometry(cfg)["px_per_m"] * sucrose, rel=1e-12)
+    cfg["medium"] = {**cfg["medium"], "index_table": table}
+    geo = predict_beam_geometry(cfg)  # (its pixel scale moves a little too: the camera looks through the liquid)
+    assert geo["bottom_jump_px"] == pytest.approx(geo["px_per_m"] * dense, rel=1e-12)

@@ -117,18 +117,29 @@ def predict_beam_geometry(config: dict, camera: Camera | None = None, n_edge: in
             px_per_m = float(np.median(steps)) / ds
     region = region[np.all(np.isfinite(region), axis=1)]
     return {"entry_px": px[0], "entry_dir": v / nv, "region": region if len(region) >= 3 else None,
-            "px_per_m": px_per_m, "bottom_jump_px": None if px_per_m is None else px_per_m * _max_bottom_jump(tank)}
+            "px_per_m": px_per_m, "bottom_jump_px": None if px_per_m is None else px_per_m * _max_bottom_jump(tank, config.get("medium"))}
 
 
-#: Highest refractive index of a sucrose solution (saturated, ~67 % w/w at 20 C: 1.457).
+#: Highest refractive index of a sucrose solution (saturated, ~67 % w/w at 20 C: 1.457), the bound
+#: when the config gives no index table of its own.
 _N_LIQUID_MAX = 1.46
 
 
-def _max_bottom_jump(tank: dict) -> float:
+def _max_liquid_index(medium: dict | None) -> float:
+    """The largest index the liquid can have: the largest of the config's ``medium.index_table``
+    (another solute, e.g. a brine or glycerol, reaches other indices than sucrose's), else
+    :data:`_N_LIQUID_MAX`."""
+    if not isinstance(medium, dict) or medium.get("index_table") is None:
+        return _N_LIQUID_MAX
+    from ...physics import index_table
+    return float(np.max(index_table.from_medium(medium).n))
+
+
+def _max_bottom_jump(tank: dict, medium: dict | None = None) -> float:
     """Longest jump (m) of a beam through the bottom glass: refracted into it, totally reflected at
     its underside, back into the liquid 2 t tan(theta_g) on, theta_g from the normal; at grazing
-    incidence sin(theta_g) = n_liquid / n_glass, at most _N_LIQUID_MAX / n_glass."""
-    s = min(_N_LIQUID_MAX / float(tank.get("glass_index", 1.5168)), 0.99)
+    incidence sin(theta_g) = n_liquid / n_glass, at most :func:`_max_liquid_index` / n_glass."""
+    s = min(_max_liquid_index(medium) / float(tank.get("glass_index", 1.5168)), 0.99)
     return 2.0 * float(tank.get("bottom_thickness", 0.005)) * s / math.sqrt(1.0 - s * s)
 
 
