@@ -265,26 +265,74 @@ def test_guide_with_the_marker_pose(tmp_path):
 
 
 # ----------------------------------------------------------------------------- the beam a sharp layer splits
-# tests/data/split_scene (make_split_scene.py): the central ray dives into the layer and bounces,
-# most of the beam's width goes on straight along the layer's top (issue 16 item 3)
+# tests/data/split_scene (make_split_scene.py): most of the beam's width goes on straight along the
+# layer's top; the part that bends dives, bounces and rises twice, spreading into streaks at each turn.
+# Its truth is the beam's image (the ridge of the render's own sub-rays that bend with the central
+# ray, its brightest streak after each turn: pipeline.measure.centerline.fan), not the central ray.
 @pytest.fixture(scope="module")
 def split_truth_guided(tmp_path_factory):
     from pipeline.measure.centerline.bench import split_scene_case
     return split_scene_case(tmp_path_factory.mktemp("split"), guide="truth")
 
 
-def test_split_scene_a_narrow_fit_guide_picks_the_central_rays_branch(split_truth_guided):
-    # from the image alone (measured: completeness 0.0, 582 points > 3 px, max 77 px) the
-    # extraction follows the straight part; a fit guide at the truth keeps the diving branch:
-    # most points within 3 px of the central ray
+def test_split_scene_a_fit_guide_follows_the_bent_part_past_its_first_bounce(split_truth_guided):
+    # from the image alone the extraction follows the straight part; a fit guide at the truth
+    # predicts the bent part's image (the fan) and keeps it. With the central ray's curve as the
+    # guide (before the fan) completeness was 0.003 (the ridge ~2 px off it) and the beam ended at
+    # x ~ 416 px, after the first bounce; measured with the fan: 0.934, 13 of 601 points > 3 px
     r = split_truth_guided
     assert r["centerline"].info["guide"] == "fit MAP" and r["centerline"].info["guide_rejected_segments"] > 0
-    assert r["median_px"] < 3.0 and r["points_over_3px"] < 0.25 * r["n_valid"], r["points_over_3px"]
+    assert r["completeness"] > 0.85
+    assert r["median_px"] < 0.5 and r["points_over_3px"] < 0.05 * r["n_valid"], r["points_over_3px"]
+    cl = r["centerline"]
+    x = cl.x[cl.valid]
+    # both bounces: valid points on all four legs (dive, rise, dive, rise) of the visible truth
+    for leg in r["truth"]["visible"]:
+        lo, hi = leg[:, 0].min(), leg[:, 0].max()
+        assert np.sum((x >= lo) & (x <= hi)) > 0.5 * (hi - lo), (lo, hi)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16 item 3, not done: the ridge of the bent part of the beam lies "
-                   "~2 px off the central ray (a fan of rays across the beam's width is not modelled) and the "
-                   "extraction stops after the first bounce (docs/extraction.md)")
+@pytest.mark.xfail(strict=True, reason="issue 16 item 3, not all met: with the fan guide completeness 0.934 "
+                   "(bar 0.95), 13 points > 3 px (at the bottom between the second dive and rise, where the "
+                   "beam's streaks run along the bottom, and at the second dive's start), rms 0.33 px (bar 0.1: "
+                   "streaks of the bent part crossing the beam pull the measured centre ~1 px; docs/extraction.md)")
 def test_split_scene_meets_the_real_scene_bars_with_a_fit_guide(split_truth_guided):
     assert split_truth_guided["completeness"] >= 0.95
     assert split_truth_guided["points_over_3px"] == 0
+
+
+def test_fan_predicts_where_the_bent_part_of_a_split_beam_is_bright():
+    """The guide's curve is the beam's image from a fan of sub-rays (pipeline.measure.centerline.fan),
+    not the central ray's: on the split scene the photo is brighter along the fan's ridge than
+    along the central ray (which lies ~2 px beside the bent part's streak on the first dive and
+    ~40 px beside it on the second); on a smooth profile (the real scene) the ridge is the central
+    ray's curve to a few hundredths of a pixel."""
+    from pipeline import config
+    from pipeline.imageio import read_image
+    from pipeline.infer.forward import build_forward_model
+    from pipeline.measure.centerline.fan import beam_image
+    from pipeline.measure.centerline.bench import SPLIT_SCENE
+
+    def along(img, pts):
+        import cv2
+        g = np.ascontiguousarray(img[:, :, 1], np.float32)
+        return cv2.remap(g, pts[:, 0].astype(np.float32).reshape(1, -1), pts[:, 1].astype(np.float32).reshape(1, -1),
+                         cv2.INTER_LINEAR).ravel()
+
+    cfg = config.load(SPLIT_SCENE / "scene.yaml")
+    fm = build_forward_model(cfg)
+    ridge, _, _ = beam_image(fm, {}, 0, cfg)
+    central = fm({})
+    img, _ = read_image(SPLIT_SCENE / "photo.jpg")
+    for lo, hi in ((5.0, 115.0), (170.0, 320.0), (400.0, 530.0), (590.0, 760.0)):  # the dives and rises
+        r = ridge[(ridge[:, 0] >= lo) & (ridge[:, 0] <= hi)]
+        c = central[(central[:, 0] >= lo) & (central[:, 0] <= hi)]
+        assert len(r) > 50
+        assert np.median(along(img, r)) > 1.2 * np.median(along(img, c)), (lo, hi)
+    # the central ray leaves the bright streak after its first turn
+    assert np.median(distance_to_polyline(ridge[(ridge[:, 0] > 400) & (ridge[:, 0] < 530)], central)[0]) > 10.0
+    cfg = config.load(SCENE / "scene.yaml")
+    fm = build_forward_model(cfg)
+    ridge, _, _ = beam_image(fm, {}, 0, cfg)
+    d = distance_to_polyline(ridge[(ridge[:, 0] > 0) & (ridge[:, 0] < 800)], fm({}))[0]
+    assert np.median(d) < 0.02 and np.percentile(d, 95) < 0.05

@@ -139,8 +139,8 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
             out["completeness_" + key] = rs["completeness"]
             out["points_over_1px_" + key] = rs["points_over_1px"]
             out["rms_px_" + key] = rs["rms_px"]
-    # the beam split by a sharp layer: how much of the central ray's beam is followed, from the
-    # image alone and with the prior's guide (no bar yet: docs/extraction.md says how far it falls short)
+    # the beam split by a sharp layer: how much of its bent part's image is followed, from the
+    # image alone, with the prior's and the truth's guide (docs/extraction.md says how far it falls short)
     if include_split and (SPLIT_SCENE / "photo.jpg").is_file():
         import tempfile
         for key, guide in (("split_scene", None), ("split_scene_prior_guide", "prior"),
@@ -343,9 +343,11 @@ def real_scene_case(workdir: str | os.PathLike, scene_dir: str | os.PathLike = R
 
 
 def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None = None) -> dict[str, Any]:
-    """Extract the split-beam test photo (tests/data/split_scene) and compare it with the render's
-    central ray: :func:`real_scene_case`'s figures plus ``points_over_3px``, ``median_px`` and
-    ``max_px`` (valid points farther than 3 px from it, the median and largest distance).
+    """Extract the split-beam test photo (tests/data/split_scene) and compare it with the beam's
+    image (its truth's ``pieces``: the ridge of the render's sub-rays that bend with the central
+    ray, :mod:`.fan`; completeness over ``visible``, the stretches clear of the straight part):
+    :func:`real_scene_case`'s figures plus ``points_over_3px``, ``median_px`` and ``max_px``
+    (valid points farther than 3 px from it, the median and largest distance).
 
     ``guide`` is passed to ``extract_file`` ("prior", a fit JSON), or "truth": a fit guide at the
     scene's own D, sigma0 and h0 with a narrow spread (2 % in D, 5 um in sigma0 and h0), the best a

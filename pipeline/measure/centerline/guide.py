@@ -3,8 +3,9 @@ envelope before any fit) decides which segments belong to the beam, and the user
 ``extract.keep`` / ``extract.drop`` regions override both.
 
 A :class:`Guide` is a predicted centerline with an allowed distance along it: a tube.  From a fit
-(``rrte extract --guide fit.json``) the tube is the MAP curve of
-:func:`pipeline.infer.forward.build_forward_model` with the spread of the curves drawn from the
+(``rrte extract --guide fit.json``) the tube is the beam's image at the MAP: the ridge of a fan of
+sub-rays across the laser's width traced by :func:`pipeline.infer.forward.build_forward_model`
+(:mod:`.fan`; on a smooth profile it is the central ray's curve to ~0.03 px) with the spread of the curves drawn from the
 fit's Laplace covariance; from the prior (:func:`guide_from_prior`) it is the curve at the config's
 values with the spread of curves drawn from ``fit.parameters``' priors.  The allowed distance at
 each point is ``extract.guide_min_px + extract.guide_sigmas * sd`` with ``sd`` the RMS distance of
@@ -30,14 +31,13 @@ from .ridges import _arc
 @dataclass
 class Guide:
     """A predicted beam: ``curve`` (M, 2) px in beam order, the RMS spread ``sd`` (M,) px of the
-    drawn curves about it, ``source`` (for messages: "fit MAP", "prior") and ``photo`` (which
+    drawn curves about it, ``source`` (for messages: "fit MAP", "prior"), ``photo`` (which
     photo's time the prediction is for, :func:`photo_setup`)."""
 
     curve: np.ndarray
     sd: np.ndarray
     source: str
     photo: str = ""
-
     def tolerance(self, cfg: dict) -> np.ndarray:
         """Allowed distance (px) from the curve at each of its points."""
         return float(cfg["guide_min_px"]) + float(cfg["guide_sigmas"]) * self.sd
@@ -151,7 +151,9 @@ def _with_pose_draws(cfg: dict, thetas: list[dict], seed: int) -> list[dict]:
                          for th in thetas[1:]]
 
 
-def _curves(config: dict, thetas: list[dict], photo: int) -> list[np.ndarray]:
+def _curves(config: dict, thetas: list[dict], photo: int) -> tuple[object, list[np.ndarray]]:
+    """The forward model of ``config`` and its central-ray curves at ``thetas`` for this photo (a
+    draw the model does not accept is left out)."""
     from ...infer.forward import build_forward_model
     fm = build_forward_model(config)
     if not 0 <= photo < len(fm.times):
@@ -162,7 +164,32 @@ def _curves(config: dict, thetas: list[dict], photo: int) -> list[np.ndarray]:
             out.append(np.asarray(fm(th, photo), float))
         except InputError:
             continue  # a draw outside what the model accepts (e.g. a laser outside the scene)
-    return out
+    return fm, out
+
+
+def _beam_guide(fm, config: dict, theta: dict, photo: int, curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The guide's curve and spread: the beam's image predicted from a fan of sub-rays across the
+    laser's width (:func:`pipeline.measure.centerline.fan.beam_image`: on a sharp profile the
+    bent part of the beam is not where its central ray is), with the spread of the drawn central
+    curves about the reference one, carried over along the beam's direction.  The central ray's
+    curve where the fan cannot be made (a laser without width)."""
+    from . import fan
+    ref = curves[0]
+    sd = _spread(ref, curves[1:])
+    try:
+        img = fan.beam_image(fm, theta, photo, config)
+    except (InputError, ValueError):  # a sub-ray the model does not accept: the central ray's curve
+        img = None
+    if img is None or int(np.sum(img[2])) < 2:
+        return ref, sd
+    # where the bent part of a split beam runs into the part that went on, or its streaks cross
+    # at a turn, the image cannot tell which is the beam: no tube there (a gap of the curve, as
+    # the bottom glass's jump is)
+    pts = img[0][img[2]]
+    axis = (ref[-1] - ref[0]) / np.hypot(*(ref[-1] - ref[0]))
+    u = ref @ axis
+    order = np.argsort(u)
+    return pts, np.interp(pts @ axis, u[order], sd[order])
 
 
 def guide_from_fit(config: dict, fit_path: str | os.PathLike, photo: int | None = None, n_draws: int = 24,
@@ -198,10 +225,10 @@ def guide_from_fit(config: dict, fit_path: str | os.PathLike, photo: int | None 
                 x = np.clip(x0 + L @ z, params.lower, params.upper)
                 thetas.append({**fixed, **params.to_dict(x)})
     cfg, k, note = photo_setup(config, photo, capture_time, pose)
-    curves = _curves(cfg, _with_pose_draws(cfg, thetas, seed), k)
+    fm, curves = _curves(cfg, _with_pose_draws(cfg, thetas, seed), k)
     if not curves or len(curves[0]) < 2:
         raise InputError(f"{path}: the fit's MAP curve does not reach the image.")
-    return Guide(curves[0], _spread(curves[0], curves[1:]), "fit MAP", note)
+    return Guide(*_beam_guide(fm, cfg, thetas[0], k, curves), "fit MAP", note)
 
 
 def guide_from_prior(config: dict, photo: int | None = None, n_draws: int = 24, seed: int = 0,
@@ -220,12 +247,12 @@ def guide_from_prior(config: dict, photo: int | None = None, n_draws: int = 24, 
         fixed = {p.name: float(p.fixed) for p in params.parameters if p.fixed is not None}
         thetas = [dict(fixed)] + [{**fixed, **params.to_dict(x)}
                                   for x in params.sample_prior(n_draws, np.random.default_rng(seed))]
-        curves = _curves(cfg, _with_pose_draws(cfg, thetas, seed), k)
+        fm, curves = _curves(cfg, _with_pose_draws(cfg, thetas, seed), k)
     except (InputError, KeyError, TypeError, ValueError):
         return None
     if not curves or len(curves[0]) < 2:
         return None
-    return Guide(curves[0], _spread(curves[0], curves[1:]), "prior", note)
+    return Guide(*_beam_guide(fm, cfg, thetas[0], k, curves), "prior", note)
 
 
 def _longest_run(ok: np.ndarray) -> tuple[int, int]:
