@@ -79,6 +79,39 @@ def test_fit_records_image_offsets_and_sample_applies_them(experiment):
     assert "Traceback" not in r.stderr
 
 
+def test_report_residual_correlation_is_of_the_corrected_points(experiment):
+    """rrte report's residual correlation whitens the residuals the fit fitted: the CSV's points less
+    the image offsets fit.json records (issue 17; of the raw CSV points it read x1.67 on lab_series
+    where the fitted residuals give x0.96)."""
+    import types
+
+    import numpy as np
+
+    from pipeline.infer import fit as fitmod
+    from pipeline.infer import image_offset
+    from pipeline.infer.residuals import residual_correlation
+    from pipeline.workflow import report
+
+    d = experiment
+    rc, fit = _fitted(d, "photo.jpg")
+    assert rc == 0
+    cfg, fs, params, like = fitmod.build_problem([d / "photo.jpg.csv"], d / "exp.yaml")
+    theta = params.to_dict(np.asarray(fit["theta"], float))
+    photos = [types.SimpleNamespace(centerline=types.SimpleNamespace(path=d / "photo.jpg.csv"),
+                                    map_curve=np.asarray(like.forward(theta, 0)))]
+    coords, n_fit = fs["likelihood"]["coordinates"], len(params.names)
+
+    def kappa():
+        trip = [(*like.residuals(theta, 0)[:2], like.datasets[0].s)]
+        return residual_correlation(trip, fit["extra"]["likelihood"], n_fitted=n_fit)["kappa"]
+
+    raw = kappa()
+    image_offset.apply_record(fit["extra"]["image_offsets"], like.datasets, [d / "photo.jpg.csv"], cfg, coords)
+    corrected = kappa()
+    got = report._residual_correlation(photos, fit, theta, params.names, [], coords, like.window, cfg)
+    assert got["kappa"] == pytest.approx(corrected, rel=1e-9) and corrected != pytest.approx(raw, rel=1e-6)
+
+
 @pytest.mark.parametrize("image", ["img.exr", "photo.jpg"])
 def test_D_recovered_within_one_percent(experiment, image):
     d = experiment

@@ -1162,7 +1162,7 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
                                                       f"{100 * share['width_share']:.0f} % of the interval width "
                                                       f"({len(share['parameters'])} camera parameters)"))
 
-    resid = _residual_correlation(photos, fitd, theta_map, names, table, coords, window)
+    resid = _residual_correlation(photos, fitd, theta_map, names, table, coords, window, cfg)
     if resid is not None:
         fit_rows.append(("residual correlation", resid["text"]))
         if resid["detected"]:
@@ -1254,9 +1254,12 @@ def widening_warnings(centerlines: Sequence[PhotoCenterline], corrected: bool = 
 
 def _residual_correlation(photos: Sequence[PhotoResult], fitd: Mapping[str, Any], theta_map: Mapping[str, float],
                           names: Sequence[str], table: Sequence[dict], coords: str,
-                          window: Sequence[float]) -> dict | None:
-    """:func:`pipeline.infer.residuals.residual_correlation` of the MAP residuals, with its sentence."""
+                          window: Sequence[float], cfg: dict | None = None) -> dict | None:
+    """:func:`pipeline.infer.residuals.residual_correlation` of the MAP residuals, with its sentence:
+    of the points the fit fitted, i.e. less the image offsets it recorded (``cfg``: the experiment
+    config, for the extraction camera of undistorted coordinates)."""
     from ..infer.fit import read_centerline_csv
+    from ..infer.image_offset import apply_record
     from ..infer.residuals import NOISE_PARAMETERS, residual_correlation, widened
 
     settings = (fitd.get("extra") or {}).get("likelihood")
@@ -1265,6 +1268,11 @@ def _residual_correlation(photos: Sequence[PhotoResult], fitd: Mapping[str, Any]
     # whitened with the standard errors the likelihood used: the fit reads an extraction CSV's
     # sigma_perp_px as both sx and sy, the report's error bars use sigma_x/sigma_y
     fit_cls = [read_centerline_csv(ph.centerline.path, coords) for ph in photos]
+    rec = (fitd.get("extra") or {}).get("image_offsets")
+    if rec and cfg is not None:
+        # the corrected points: the CSV's were 0.02-0.9 px off them, a slow structure that read
+        # as kappa 1.67 +- 0.19 on lab_series where the fitted residuals give 0.96 +- 0.11
+        apply_record(rec, fit_cls, [ph.centerline.path for ph in photos], cfg, coords)
     triples = [(*_residuals(c.points, c.s, c.sigma, ph.map_curve, window), c.s) for c, ph in zip(fit_cls, photos)]
     try:
         out = residual_correlation(triples, settings,
