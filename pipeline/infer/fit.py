@@ -482,8 +482,9 @@ def _noise_step(d: np.ndarray, d_prev: np.ndarray | None, damping: np.ndarray) -
 def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any) -> FitResult:
     """MAP fit that first estimates the noise settings (correlation length, error scale) it lacks.
 
-    When the likelihood has no fixed ``corr_length_px`` (with ``correlation`` 'ar1' or 'thin') or
-    no fixed ``sigma_scale``, and the parameter set does not fit them, a first fit treats the points
+    When the likelihood has no fixed ``corr_length_px`` (with ``correlation`` 'ar1' or 'thin'), no
+    fixed ``sigma_scale`` or no fixed ``long_sd_px`` (the slow component, Gaussian noise), and the
+    parameter set does not fit them, a first fit (without the slow component) treats the points
     as independent with the reported errors (still a consistent estimator of the curve), the
     missing settings are estimated from its residuals by maximum likelihood
     (:meth:`~pipeline.infer.likelihood.Likelihood.estimate_noise`), and a second fit, started from the
@@ -502,10 +503,13 @@ def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any
         likelihood.correlation = "none"
         if "sigma_scale" in need:
             likelihood.sigma_scale = [1.0] * len(likelihood.datasets)
+        long_sd = likelihood.long_sd_px
+        if "long_sd_px" in need:
+            likelihood.long_sd_px = [0.0] * len(likelihood.datasets)
         try:
             first = fit_map(LogPosterior(params, likelihood), params, **kw)
         finally:
-            likelihood.correlation, likelihood.sigma_scale = corr, scale
+            likelihood.correlation, likelihood.sigma_scale, likelihood.long_sd_px = corr, scale, long_sd
         if math.isfinite(first.objective):
             likelihood.estimate_noise(first.last_point)
         else:
@@ -513,6 +517,8 @@ def fit_with_correlation(likelihood: Likelihood, params: ParameterSet, **kw: Any
                 likelihood.corr_length_px = [0.0] * len(likelihood.datasets)
             if "sigma_scale" in need:
                 likelihood.sigma_scale = [1.0] * len(likelihood.datasets)
+            if "long_sd_px" in need:
+                likelihood.long_sd_px = [0.0] * len(likelihood.datasets)
         # The noise settings only reweight the residuals, so the optimum moves by a fraction of its
         # error bar: the later fits polish from the first one's optimum, whose global stage and
         # multi-start agreement already answered the question of the global mode. The settings are
@@ -1069,7 +1075,8 @@ def build_problem(csv_paths: Sequence[str | Path], config_path: str | Path,
     like = Likelihood(datasets, forward, noise=lk["noise"], nu=lk["nu"], correlation=lk["correlation"],
                       corr_length_px=lk["corr_length_px"], sigma_scale=lk["sigma_scale"], window_back_px=lk["window_back_px"],
                       window_factor=lk["window_factor"], window_fwd_px=lk["window_fwd_px"],
-                      first_window=lk["first_window"])
+                      first_window=lk["first_window"],
+                      long_sd_px=lk["long_sd_px"] if lk["noise"] == "gaussian" else 0.0, long_knot_px=lk["long_knot_px"])
     return cfg, fs, params, like
 
 

@@ -242,7 +242,7 @@ def fit_with_image_offsets(fit_once: Callable[..., Any], cfg: dict, fs: dict, pa
     # the noise settings as configured: each round estimates them again on its own (corrected) data,
     # as a fresh rrte fit of corrected centerlines would (kept from round 0 they were the uncorrected
     # data's: D +0.41 % instead of +0.25 % on lab_series)
-    noise0 = (copy.deepcopy(like.corr_length_px), copy.deepcopy(like.sigma_scale))
+    noise0 = (copy.deepcopy(like.corr_length_px), copy.deepcopy(like.sigma_scale), copy.deepcopy(like.long_sd_px))
     res = fit_once()
     hist = [_round(0, res, 0.0)]
     seconds, offsets, theta = 0.0, [], {}
@@ -255,7 +255,7 @@ def fit_with_image_offsets(fit_once: Callable[..., Any], cfg: dict, fs: dict, pa
         seconds += time.perf_counter() - t0
         for k, (d, g, o) in enumerate(zip(like.datasets, geoms, offsets)):
             d.points = np.ascontiguousarray(corrected_points(g, o, coords, cams[k if len(cams) > 1 else 0]))
-        like.corr_length_px, like.sigma_scale = copy.deepcopy(noise0[0]), copy.deepcopy(noise0[1])
+        like.corr_length_px, like.sigma_scale, like.long_sd_px = (copy.deepcopy(v) for v in noise0)
         res = fit_once(np.asarray(res.theta))
         hist.append(_round(r + 1, res, seconds))
     if offsets:

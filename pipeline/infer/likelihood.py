@@ -54,6 +54,12 @@ the camera noise smoothed by the extraction, both agree (1.9 and 2.1 px; ``k`` 1
 plug-in under ``plugin``. The coverage test (tests/test_sample.py) and ``bench_infer`` compare the
 options on AR(1)-correlated synthetic data; ``'ar1'`` is the default because its intervals are
 the honest ones there.
+
+Errors slower than ``lambda`` (tens to hundreds of px) can be added as a random B-spline curve
+along the arc length whose amplitude ``long_sd_px`` is marginalised exactly
+(:mod:`pipeline.infer.long_range`; Gaussian noise only); ``long_sd_px: null`` estimates it with
+``lambda`` and ``k``. It is off by default: on lab_series the estimate is 0.0001-0.02 px against
+~0.07 px of AR(1) noise (docs/reliability.md).
 """
 
 from __future__ import annotations
@@ -67,6 +73,7 @@ from numba import njit
 from scipy import special
 
 from ..errors import InputError
+from . import long_range
 
 ForwardModel = Callable[[Mapping[str, float], int], np.ndarray]
 
@@ -331,12 +338,18 @@ class Likelihood:
         estimated later if None and not a parameter.
     window_back_px, window_factor, window_fwd_px, first_window : float
         The tracking window; ``first_window`` is a fraction of the predicted length.
+    long_sd_px : float or sequence of float, optional
+        Amplitude ``tau`` (px) of each dataset's slow residual component
+        (:mod:`pipeline.infer.long_range`; 0: none); estimated later if None (Gaussian noise only).
+    long_knot_px : float
+        Knot spacing of that component's B-spline basis (px).
     """
 
     def __init__(self, datasets: Sequence[CenterlineData], forward: ForwardModel, *, noise: str = "gaussian",
                  nu: float = 4.0, correlation: str = "ar1", corr_length_px: float | Sequence[float] | None = None,
                  sigma_scale: float | Sequence[float] | None = 1.0, window_back_px: float = 20.0, window_factor: float = 1.5, window_fwd_px: float = 20.0,
-                 first_window: float = 0.25):
+                 first_window: float = 0.25, long_sd_px: float | Sequence[float] | None = 0.0,
+                 long_knot_px: float = long_range.KNOT_PX):
         if noise not in NOISE:
             raise InputError(f"fit.likelihood.noise = {noise!r} must be one of {', '.join(NOISE)}.")
         if correlation not in CORRELATION:
@@ -355,6 +368,17 @@ class Likelihood:
         if self.sigma_scale is not None and not all(k > 0 for k in self.sigma_scale):
             raise InputError(f"fit.likelihood.sigma_scale = {sigma_scale} must be > 0.")
         self.window = (float(window_back_px), float(window_factor), float(window_fwd_px), float(first_window))
+        self.long_sd_px = self._per_dataset(long_sd_px, "long_sd_px")
+        if self.long_sd_px is not None and not all(t >= 0 for t in self.long_sd_px):
+            raise InputError(f"fit.likelihood.long_sd_px = {long_sd_px} must be >= 0.")
+        if noise != "gaussian" and self.long_sd_px is not None and any(t > 0 for t in self.long_sd_px):
+            raise InputError("fit.likelihood.long_sd_px: the slow residual component needs noise: gaussian "
+                             "(set long_sd_px: 0 with student_t).")
+        if not long_knot_px > 0:
+            raise InputError(f"fit.likelihood.long_knot_px = {long_knot_px} must be > 0.")
+        self.long_knot_px = float(long_knot_px)
+        self._basis: dict[int, np.ndarray] = {}
+        self._phi: dict[int, tuple[float, int, np.ndarray]] = {}
         self._log_norm = student_log_norm(self.nu)
         self._spacing = [float(np.median(np.diff(d.s))) for d in self.datasets]
 
@@ -395,15 +419,37 @@ class Likelihood:
             raise RuntimeError("sigma_scale not set: call estimate_noise first or make sigma_scale a parameter")
         return self.sigma_scale[index]
 
+    def _long(self, index: int) -> float:
+        if self.noise != "gaussian":
+            return 0.0
+        if self.long_sd_px is None:
+            raise RuntimeError("long_sd_px not set: call estimate_noise first")
+        return self.long_sd_px[index]
+
+    def long_basis(self, index: int) -> np.ndarray:
+        """The slow component's basis on dataset ``index``'s observed arc length (cached)."""
+        if index not in self._basis:
+            self._basis[index] = long_range.basis(self.datasets[index].s, self.long_knot_px)
+        return self._basis[index]
+
     def _noise_loglike(self, r: np.ndarray, v: np.ndarray, s: np.ndarray, lam: float, index: int,
-                       thin: bool = True) -> float:
+                       thin: bool = True, tau: float | None = None) -> float:
+        tau = self._long(index) if tau is None else tau
+        B = self.long_basis(index) if tau > 0 else None
         if thin and self.correlation == "thin":
             k = thinning_step(lam, self._spacing[index])
             r, v, s = r[::k], v[::k], s[::k]
+            B = None if B is None else B[::k]
             lam = 0.0
-        if self.noise == "gaussian":
-            return float(ar1_gaussian_loglike(r, v, s, lam))
-        return float(ar1_student_loglike(r, v, s, lam, self.nu, self._log_norm))
+        if self.noise != "gaussian":
+            return float(ar1_student_loglike(r, v, s, lam, self.nu, self._log_norm))
+        ll = float(ar1_gaussian_loglike(r, v, s, lam))
+        if B is None:
+            return ll
+        got = self._phi.get(index)
+        if got is None or got[0] != lam or got[1] != len(s):
+            got = self._phi[index] = (lam, len(s), long_range.ar1_phi(s, lam))
+        return ll + long_range.loglike_correction(r, v, got[2], B, tau)
 
     def loglike_one(self, theta: Mapping[str, float], index: int) -> float:
         """Log-likelihood of dataset ``index``."""
@@ -432,6 +478,8 @@ class Likelihood:
             out.append("corr_length_px")
         if self.sigma_scale is None and "sigma_scale" not in names:
             out.append("sigma_scale")
+        if self.long_sd_px is None and self.noise == "gaussian" and "long_sd_px" not in names:
+            out.append("long_sd_px")
         return tuple(out)
 
     def estimate_noise(self, theta: Mapping[str, float]) -> dict[str, list[float]]:
@@ -441,61 +489,78 @@ class Likelihood:
         at ``theta`` (jointly: module docstring), starting from the lag-1 estimate of the correlation
         length and ``k = 1``. A fixed or fitted one is held at its value.
 
+        The slow component's amplitude ``long_sd_px`` (:mod:`pipeline.infer.long_range`), when not
+        fixed, is estimated jointly with them (from 0.02 px; floor
+        :data:`~pipeline.infer.long_range.TAU_FLOOR_PX`).
+
         Returns
         -------
         dict
-            ``{'corr_length_px': [...], 'sigma_scale': [...]}``, one value per dataset (px, 1).
+            ``{'corr_length_px': [...], 'sigma_scale': [...], 'long_sd_px': [...]}``, one value per
+            dataset (px, 1, px).
         """
         from scipy import optimize
 
         lam_known = self.correlation == "none" or "corr_length_px" in theta or self.corr_length_px is not None
         k_known = "sigma_scale" in theta or self.sigma_scale is not None
+        tau_known = self.noise != "gaussian" or self.long_sd_px is not None
         s_extra = float(theta.get("s_extra_px", 0.0))
-        lams, ks = [], []
+        lams, ks, taus = [], [], []
         for i, d in enumerate(self.datasets):
             lam = self._corr(theta, i) if lam_known else 0.0
             k = self._scale(theta, i) if k_known else 1.0
+            tau = self._long(i) if tau_known else 0.02
             r, sig, _ = self.residuals(theta, i)
             if not np.all(np.isfinite(r)):
                 lams.append(lam)
                 ks.append(k)
+                taus.append(tau if tau_known else 0.0)
                 continue
             if not lam_known:
                 lam = estimate_correlation_length(r, sig**2 + s_extra**2, d.s)
             # the correlation length lies between a hundredth of a point spacing (independent points)
             # and half the beam; the error scale within a factor 1000 either way
-            lo = np.array([math.log(0.01 * self._spacing[i]), math.log(1e-3)])
-            hi = np.array([math.log(0.5 * max(d.s[-1] - d.s[0], self._spacing[i])), math.log(1e3)])
-            free = np.array([not lam_known, not k_known])
+            # the slow component's amplitude from its floor to 10 px
+            lo = np.array([math.log(0.01 * self._spacing[i]), math.log(1e-3), math.log(long_range.TAU_FLOOR_PX)])
+            hi = np.array([math.log(0.5 * max(d.s[-1] - d.s[0], self._spacing[i])), math.log(1e3), math.log(10.0)])
+            free = np.array([not lam_known, not k_known, not tau_known])
             if free.any():
-                x0 = np.clip([math.log(max(lam, 1e-300)), math.log(k)], lo, hi)
+                x0 = np.clip([math.log(max(lam, 1e-300)), math.log(k), math.log(max(tau, 1e-300))], lo, hi)
 
-                def settings(x, lam=lam, k=k, x0=x0):
+                def settings(x, lam=lam, k=k, tau=tau, x0=x0):
                     y = x0.copy()
                     y[free] = x
-                    return (math.exp(y[0]) if free[0] else lam), (math.exp(y[1]) if free[1] else k)
+                    return ((math.exp(y[0]) if free[0] else lam), (math.exp(y[1]) if free[1] else k),
+                            (math.exp(y[2]) if free[2] else tau))
 
                 def nll(x, r=r, sig=sig, s=d.s, i=i):
-                    lam_x, k_x = settings(x)
+                    lam_x, k_x, tau_x = settings(x)
                     # thinning's likelihood is a step function of lambda: estimate on the full AR(1) one
-                    return -self._noise_loglike(r, (k_x * sig) ** 2 + s_extra * s_extra, s, lam_x, i, thin=False)
+                    return -self._noise_loglike(r, (k_x * sig) ** 2 + s_extra * s_extra, s, lam_x, i, thin=False,
+                                                tau=tau_x)
 
                 best = optimize.minimize(nll, x0[free], method="Nelder-Mead", bounds=list(zip(lo[free], hi[free])),
-                                         options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 2000})
-                lam, k = settings(best.x)
+                                         options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 3000})
+                lam, k, tau = settings(best.x)
+                if not tau_known and tau <= 1.01 * long_range.TAU_FLOOR_PX:
+                    tau = long_range.TAU_FLOOR_PX  # at the floor: a fixed point, not a wandering one
             lams.append(lam)
             ks.append(k)
+            taus.append(tau)
         if not lam_known:
             self.corr_length_px = lams
         if not k_known:
             self.sigma_scale = ks
-        return {"corr_length_px": lams, "sigma_scale": ks}
+        if not tau_known:
+            self.long_sd_px = taus
+        return {"corr_length_px": lams, "sigma_scale": ks, "long_sd_px": taus}
 
     def settings(self) -> dict:
         """JSON-ready description of the likelihood options."""
         back, factor, fwd, first = self.window
         return {"noise": self.noise, "nu": self.nu, "correlation": self.correlation,
-                "corr_length_px": self.corr_length_px, "sigma_scale": self.sigma_scale, "window_back_px": back, "window_factor": factor,
+                "corr_length_px": self.corr_length_px, "sigma_scale": self.sigma_scale,
+                "long_sd_px": self.long_sd_px, "long_knot_px": self.long_knot_px, "window_back_px": back, "window_factor": factor,
                 "window_fwd_px": fwd, "first_window": first,
                 "n_points": [len(d) for d in self.datasets], "datasets": [d.name for d in self.datasets]}
 

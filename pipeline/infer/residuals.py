@@ -29,7 +29,11 @@ standard error ``kappa^2 sqrt(2 / (B - p))``; correlation is *detected* when ``k
 by more than two of those (computed at ``kappa = 1``).
 
 This is a diagnostic, not a change of the posterior: ``rrte report`` states ``kappa`` and D's 95 %
-interval widened by it (:func:`widened`), it does not widen the posterior itself.
+interval widened by it (:func:`widened`), it does not widen the posterior itself. When the fit's
+noise model has a slow component (``long_sd_px`` > 0, :mod:`pipeline.infer.long_range`), the
+residuals are whitened with the full covariance instead (AR(1) plus the slow B-spline curve): then
+``kappa`` measures the correlation that even that model leaves, and it is about 1 when the slow
+component has taken up what the AR(1) misses.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .likelihood import _ou_phi
+from . import long_range
 
 #: default block length of the batch means (px): the slow extraction errors seen on the lab series
 #: (issue 17) are correlated at 20-50 px lags; a block must span them, and a beam of ~1500 px still
@@ -73,16 +77,10 @@ def innovations(r: np.ndarray, sigma: np.ndarray, s: np.ndarray, corr_length: fl
     q : ndarray, shape (N,)
         Their conditional variance factors ``1 - phi_i^2`` (1 for the first point).
     """
-    r = np.asarray(r, float)
-    s = np.ascontiguousarray(s, dtype=float)
-    e = r / np.sqrt((sigma_scale * np.asarray(sigma, float)) ** 2 + s_extra * s_extra)
-    # the likelihood's own transition coefficient, coincident points included
-    phi = np.array([0.0] + [_ou_phi(s, float(corr_length), i) for i in range(1, len(s))])
-    q = 1.0 - phi * phi
-    u = np.empty_like(e)
-    u[0] = e[0]
-    u[1:] = (e[1:] - phi[1:] * e[:-1]) / np.sqrt(q[1:])
-    return u, q
+    v = (sigma_scale * np.asarray(sigma, float)) ** 2 + s_extra * s_extra
+    # the likelihood's own transition coefficients, coincident points included
+    phi = long_range.ar1_phi(s, float(corr_length))
+    return long_range.whiten(r, v, phi), 1.0 - phi * phi
 
 
 def block_sums(u: np.ndarray, s: np.ndarray, block_px: float) -> np.ndarray:
@@ -172,11 +170,20 @@ def residual_correlation(photos: Sequence[tuple[np.ndarray, np.ndarray, np.ndarr
     if settings.get("correlation") == "none":
         lam = [0.0] * n
     ks = per_photo("sigma_scale", 1.0)
+    taus = per_photo("long_sd_px", 0.0)
+    knot = float(settings.get("long_knot_px") or long_range.KNOT_PX)
     innov = []
     for k, (r, sig, s) in enumerate(photos):
         ok = np.isfinite(r) & np.isfinite(sig)
-        u, _ = innovations(np.asarray(r)[ok], np.asarray(sig)[ok], np.asarray(s)[ok], lam[k], ks[k], s_extra)
-        innov.append((u, np.asarray(s)[ok]))
+        s_ok = np.asarray(s)[ok]
+        if taus[k] > 0:
+            B = long_range.basis(np.asarray(s, float), knot)[ok]  # the fit's basis: on all its points
+            v = (ks[k] * np.asarray(sig)[ok]) ** 2 + s_extra * s_extra
+            u = long_range.full_whiten(np.asarray(r)[ok], v, s_ok, lam[k], B, taus[k])
+        else:
+            u, _ = innovations(np.asarray(r)[ok], np.asarray(sig)[ok], s_ok, lam[k], ks[k], s_extra)
+        innov.append((u, s_ok))
     out = inflation(innov, block_px, n_fitted)
     out["corr_length_px"] = lam
+    out["long_sd_px"] = taus
     return out

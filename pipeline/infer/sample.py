@@ -425,6 +425,8 @@ def _sample_command(args: argparse.Namespace, out: Path, summary_path: Path) -> 
             like.corr_length_px = fitted["corr_length_px"]
         if fitted.get("sigma_scale") is not None and like.sigma_scale is None:
             like.sigma_scale = fitted["sigma_scale"]
+        if fitted.get("long_sd_px") is not None and like.long_sd_px is None:
+            like.long_sd_px = fitted["long_sd_px"]
         start = params.from_dict(fit["estimates"])
         sd, cov = fit.get("laplace_sd"), fit.get("laplace_cov")
         _apply_image_offsets(fit, fs, cfg, like, args)
