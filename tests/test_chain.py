@@ -89,7 +89,7 @@ def test_report_residual_correlation_is_of_the_corrected_points(experiment):
 
     from pipeline.infer import fit as fitmod
     from pipeline.infer import image_offset
-    from pipeline.infer.residuals import residual_correlation
+    from pipeline.infer.residuals import NOISE_PARAMETERS, residual_correlation
     from pipeline.workflow import report
 
     d = experiment
@@ -99,17 +99,20 @@ def test_report_residual_correlation_is_of_the_corrected_points(experiment):
     theta = params.to_dict(np.asarray(fit["theta"], float))
     photos = [types.SimpleNamespace(centerline=types.SimpleNamespace(path=d / "photo.jpg.csv"),
                                     map_curve=np.asarray(like.forward(theta, 0)))]
-    coords, n_fit = fs["likelihood"]["coordinates"], len(params.names)
+    coords = fs["likelihood"]["coordinates"]
+    n_fit = sum(n not in NOISE_PARAMETERS for n in params.names)  # s_extra_px is the noise's
 
     def kappa():
         trip = [(*like.residuals(theta, 0)[:2], like.datasets[0].s)]
-        return residual_correlation(trip, fit["extra"]["likelihood"], n_fitted=n_fit)["kappa"]
+        return residual_correlation(trip, fit["extra"]["likelihood"], s_extra=theta.get("s_extra_px", 0.0),
+                                    n_fitted=n_fit)["kappa"]
 
     raw = kappa()
     image_offset.apply_record(fit["extra"]["image_offsets"], like.datasets, [d / "photo.jpg.csv"], cfg, coords)
     corrected = kappa()
     got = report._residual_correlation(photos, fit, theta, params.names, [], coords, like.window, cfg)
-    assert got["kappa"] == pytest.approx(corrected, rel=1e-9) and corrected != pytest.approx(raw, rel=1e-6)
+    assert got["kappa"] == pytest.approx(corrected, rel=1e-9)
+    assert abs(corrected - raw) > 0.05  # the photo's offsets are not negligible (1.21 raw, 0.89 corrected)
 
 
 @pytest.mark.parametrize("image", ["img.exr", "photo.jpg"])
