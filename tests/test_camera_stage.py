@@ -58,8 +58,9 @@ def test_sub_pixel_samples_integrate_edges_better_than_random_points(filt):
     assert np.array_equal(px.sample_offsets(1, filt), np.zeros((1, 2)))  # one ray: the centre
 
 
-def test_the_image_does_not_depend_on_the_number_of_threads():
-    cfg = _small_board(supersample=3)
+@pytest.mark.parametrize("camera_rays", ["rk4", "exact"])
+def test_the_image_does_not_depend_on_the_number_of_threads(camera_rays):
+    cfg = _small_board(supersample=3, camera_rays=camera_rays)
     n0 = numba.get_num_threads()
     try:
         numba.set_num_threads(1)
@@ -70,7 +71,7 @@ def test_the_image_does_not_depend_on_the_number_of_threads():
         numba.set_num_threads(n0)
     assert np.array_equal(one["rgb"], many["rgb"])
     assert np.array_equal(one["raymap"], many["raymap"], equal_nan=True)
-    assert many["stats"]["rays_per_px"] == 9
+    assert many["stats"]["rays_per_px"] == 9 and many["stats"]["camera_tracer"] == camera_rays
 
 
 def test_edge_pixels_get_the_full_samples_and_flat_ones_their_centre():
@@ -100,23 +101,24 @@ def test_edge_pixels_get_the_full_samples_and_flat_ones_their_centre():
 def test_raymap_is_where_the_centre_ray_meets_the_planes():
     from pipeline.optics import tracer as tr
     from pipeline.render import truth
-    cfg = _small_board(supersample=2)
+    cfg = _small_board(supersample=2, camera_rays="exact")
     res = render.render(cfg, progress=False, want_map=True)
     m, cam, scene = res["raymap"], res["camera"], res["scene"]
     plane_y = cfg["render"]["background"]["plane_y"]
     beam_y = cfg["laser"]["position"][1]
+    # the map's rays are the exact solver's (a z-only tank); RK4 at 0.1 mm steps is the reference
+    assert res["stats"]["camera_tracer"] == "exact"
+    fine = tr.TraceSettings(method="rk4", step=1e-4, max_length=5.0, max_events=32, max_points=200_000)
     for r, c in [(5, 10), (30, 48), (55, 80)]:
         o, d = cam.pixel_rays(np.array([[c, r]], float))
-        p = tr.trace(scene, o[0], d[0], render._camera_settings())
-        hit = truth.ray_plane_point(scene, o[0], d[0], np.array([0, plane_y, 0]), np.array([0, 1.0, 0]),
-                                    render._camera_settings())
-        assert np.allclose(m[r, c, :3], hit, atol=1e-12, rtol=0)
+        p = tr.trace(scene, o[0], d[0], fine)
+        hit = truth.ray_plane_point(scene, o[0], d[0], np.array([0, plane_y, 0]), np.array([0, 1.0, 0]), fine)
+        assert np.allclose(m[r, c, :3], hit, atol=1e-9, rtol=0)
         j = np.searchsorted(p.points[:, 1], plane_y)
-        assert p.s[j - 1] <= m[r, c, 3] <= p.s[j]
+        assert abs(np.interp(plane_y, p.points[j - 1:j + 1, 1], p.s[j - 1:j + 1]) - m[r, c, 3]) < 1e-9
         if np.isfinite(m[r, c, 4]):
-            bp = truth.ray_plane_point(scene, o[0], d[0], np.array([0, beam_y, 0]), np.array([0, 1.0, 0]),
-                                       render._camera_settings())
-            assert np.allclose(m[r, c, 4:7], bp, atol=1e-12, rtol=0)
+            bp = truth.ray_plane_point(scene, o[0], d[0], np.array([0, beam_y, 0]), np.array([0, 1.0, 0]), fine)
+            assert np.allclose(m[r, c, 4:7], bp, atol=1e-9, rtol=0)
     # the rows below the liquid surface see the beam plane, the others do not
     assert np.isfinite(m[-1, :, 4]).all() and not np.isfinite(m[0, :, 4]).any()
 

@@ -37,6 +37,7 @@ from ..errors import InputError
 from ..optics import camera as cammod
 from ..optics import scene as sc
 from ..optics import tracer as tr
+from ..optics.stratified import polyline as spl
 from ..physics import medium as md
 from . import photons as ph
 from . import pixels as px
@@ -114,15 +115,26 @@ R_BEAM, R_BG, R_BGX, R_BGS, R_BPX, R_BPS, N_RES = 0, 1, 2, 5, 6, 9, 10
 
 
 @njit(cache=True, error_model="numpy")
-def _shade(origin, direction, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box, tank_box, n2cam,
-           grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex, beam_y,
+def _shade(origin, direction, boxes, box_med, kinds, pars, tab, off, sigt, opts, exact, liquid_box, tank_box,
+           n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex, beam_y,
            P, D, s, o, w, ta, tp, ev, rng, A, B, M, res):
-    """Trace one camera ray and fill ``res`` (``R_*``); return its integration steps."""
+    """Trace one camera ray and fill ``res`` (``R_*``); return its integration steps (quadrature
+    panels with ``exact``: the stratified solver's polyline, :mod:`pipeline.optics.stratified.polyline`)."""
     lm = box_med[0]
     lkind, lpar, ltab = kinds[lm], pars[lm], tab[off[lm]:off[lm + 1]]
     sig_l = sigt[lm]
-    st, npts, nev, reg, steps = tr.trace_one(origin, direction, -1, 1.0, 0.0, 0.0, 0.0, boxes, box_med, kinds,
-                                             pars, tab, off, sigt, opts, rng, P, D, s, o, w, ta, tp, ev)
+    if exact:
+        # the polyline gets points every step only in the photon grid's slab (the chords the
+        # gather reads; the test below skips the others) and one on the beam plane
+        band_lo, band_hi = 1.0, 0.0
+        if gpos.shape[0] > 0:
+            band_lo, band_hi = grid_o[1] - 2 * radius, grid_o[1] + cell * gshape[1] + 2 * radius
+        npts, steps = spl.camera_polyline(boxes, box_med, kinds, pars, tab, off, sigt, origin, direction,
+                                          opts[tr.O_SMAX], int(opts[tr.O_MAXEV]), opts[tr.O_FRACS], opts[tr.O_H],
+                                          band_lo, band_hi, beam_y, P, D, s, o, w, ta, tp)
+    else:
+        st, npts, nev, reg, steps = tr.trace_one(origin, direction, -1, 1.0, 0.0, 0.0, 0.0, boxes, box_med,
+                                                 kinds, pars, tab, off, sigt, opts, rng, P, D, s, o, w, ta, tp, ev)
     for q in range(2, N_RES):
         res[q] = np.nan
     beam = 0.0
@@ -223,8 +235,9 @@ def gather_arguments(cfg: dict, scene: sc.Scene, cam: cammod.Camera, pixels: np.
     boxes, box_med, kinds, pars, tab, off, sigt = scene.packed()
     o, d = cam.pixel_rays(np.asarray(pixels, float))
     return (np.ascontiguousarray(o), np.ascontiguousarray(d), boxes, box_med, kinds, pars, tab, off, sigt,
-            _camera_settings().options(True), boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), 1.0, grid.origin,
-            grid.cell, grid.shape, grid.start, grid.position, grid.direction, grid.power,
+            _camera_settings().options(True), exact_camera_rays(cfg, kinds), boxes[sc.LIQUID].copy(),
+            boxes[sc.GLASS].copy(), 1.0, grid.origin, grid.cell, grid.shape, grid.start, grid.position,
+            grid.direction, grid.power,
             cfg["render"]["kernel_radius"], liquid.hg_g, _background_params(cfg), *_marker_params(cfg),
             np.zeros((len(o), 2)), np.zeros(len(o), np.int64))
 
@@ -238,7 +251,7 @@ def radiance_at_pixels(cfg: dict, scene: sc.Scene, cam: cammod.Camera, pixels: n
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box,
+def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, opts, exact, liquid_box,
                    tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex,
                    out, out_steps):
     """Given camera rays (beam and background radiance into ``out``), for the gather bench."""
@@ -254,7 +267,7 @@ def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, o
         rng = np.zeros(1, np.uint64)
         A, B, M, res = np.empty(3), np.empty(3), np.empty(3), np.empty(N_RES)
         for i in range(c * chunk, min(n, (c + 1) * chunk)):
-            out_steps[i] = _shade(origins[i], dirs[i], boxes, box_med, kinds, pars, tab, off, sigt, opts,
+            out_steps[i] = _shade(origins[i], dirs[i], boxes, box_med, kinds, pars, tab, off, sigt, opts, exact,
                                   liquid_box, tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow,
                                   radius, g, bg, mk, mtex, np.nan, P, D, s, o, w, ta, tp, ev, rng, A, B, M, res)
             out[i, 0] = res[R_BEAM]
@@ -263,7 +276,7 @@ def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, o
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def _camera_kernel(row0, row1, W, tile, order, kmap, filt, seed, center, lens, lk, tilt, Rm,
-                   boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box, tank_box, n2cam,
+                   boxes, box_med, kinds, pars, tab, off, sigt, opts, exact, liquid_box, tank_box, n2cam,
                    grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex, beam_y,
                    want_map, out, out_map, out_steps):
     """Rows [row0, row1) of the image, tile by tile on every core.
@@ -297,7 +310,7 @@ def _camera_kernel(row0, row1, W, tile, order, kmap, filt, seed, center, lens, l
                 for j in range(k * k):
                     du, dv = px.sample_offset(j, k, seed, r * W + c, filt)
                     px.pixel_direction(c + du, r + dv, lens, lk, tilt, Rm, d)
-                    nsteps += _shade(center, d, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box,
+                    nsteps += _shade(center, d, boxes, box_med, kinds, pars, tab, off, sigt, opts, exact, liquid_box,
                                      tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g,
                                      bg, mk, mtex, beam_y, P, D, s, o, w, ta, tp, ev, rng, A, B, M, res)
                     acc0 += res[R_BEAM]
@@ -307,9 +320,9 @@ def _camera_kernel(row0, row1, W, tile, order, kmap, filt, seed, center, lens, l
                 if want_map:
                     if k > 1:  # the map is the pixel centre's ray
                         px.pixel_direction(float(c), float(r), lens, lk, tilt, Rm, d)
-                        nsteps += _shade(center, d, boxes, box_med, kinds, pars, tab, off, sigt, opts, liquid_box,
-                                         tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius,
-                                         g, bg, mk, mtex, beam_y, P, D, s, o, w, ta, tp, ev, rng, A, B, M, res)
+                        nsteps += _shade(center, d, boxes, box_med, kinds, pars, tab, off, sigt, opts, exact,
+                                         liquid_box, tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow,
+                                         radius, g, bg, mk, mtex, beam_y, P, D, s, o, w, ta, tp, ev, rng, A, B, M, res)
                     for q in range(8):
                         out_map[r - row0, c, q] = res[R_BGX + q]
         out_steps[it] = nsteps
@@ -347,10 +360,16 @@ def laser_rgb(wavelength: float) -> np.ndarray:
 
 
 def _camera_settings() -> tr.TraceSettings:
-    # RK4 at 2 mm: the camera rays' curvature in the gradient is <~ 10 /m, so the position error
-    # is < 1e-9 m, four orders below a pixel's footprint (~30 um)
+    # RK4 at 2 mm: within ~3e-7 m of the exact ray (render.camera_rays: exact) at the board of
+    # configs/checkerboard.yaml (tests/test_camera_rays.py allows 2e-6), far below a pixel there
     return tr.TraceSettings(method="rk4", step=2e-3, max_length=5.0, max_events=32, max_points=_CAMERA_POINTS,
                             policy="dominant")
+
+
+def exact_camera_rays(cfg: dict, kinds: np.ndarray) -> bool:
+    """Whether the camera rays are traced by the exact stratified solver (``render.camera_rays``:
+    exact, and every medium of the scene, packed ``kinds``, depends on z only) rather than RK4."""
+    return cfg["render"].get("camera_rays", "rk4") == "exact" and spl.is_z_only(kinds)
 
 
 def _check_scene(cfg: dict, cam: cammod.Camera, scene: sc.Scene) -> None:
@@ -437,6 +456,7 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
     reg = scene.region_of(cam.center)
     n2cam = float(scene.media[scene.box_medium[reg]].index(cam.center[None])[0] ** 2)
     lens, lk, tilt, Rm = px.lens_params(cam)
+    exact = exact_camera_rays(cfg, kinds)
     k, ke = r["supersample"], r["edge_supersample"] or r["supersample"]
     out = np.zeros((H, W, 2))
     rmap = np.full((H, W, 8), np.nan) if want_map else np.zeros((1, 1, 8))
@@ -455,7 +475,7 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
             order = np.random.default_rng(nt).permutation(nt)  # fixed: it only balances the threads
             st = np.zeros(nt, np.int64)
             _camera_kernel(r0, r1, W, _TILE, order, kmap[r0:r1], px.FILTERS[r["pixel_filter"]], r["seed"], cam.center,
-                           lens, lk, tilt, Rm, boxes, box_med, kinds, pars, tab, off, sigt, opts,
+                           lens, lk, tilt, Rm, boxes, box_med, kinds, pars, tab, off, sigt, opts, exact,
                            boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), n2cam, grid.origin, grid.cell, grid.shape,
                            grid.start, grid.position, grid.direction, grid.power, r["kernel_radius"], hg_g, bg, mk,
                            mtex, float(cfg["laser"]["position"][1]), with_map, image[r0:r1],
@@ -481,7 +501,8 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
     stats = dict(seconds_camera=wall, cpu_seconds_camera=cpu, camera_cpu_over_wall=cpu / wall if wall > 0 else 0.0,
                  camera_threads=nb.get_num_threads(), camera_rays=rays + map_rays, rays_per_px=rays / (H * W),
                  edge_pixel_fraction=float(np.mean(kmap == ke)) if passes == 2 else 0.0,
-                 camera_ray_steps=steps, camera_ray_steps_per_s=steps / wall if wall > 0 else 0.0)
+                 camera_ray_steps=steps, camera_ray_steps_per_s=steps / wall if wall > 0 else 0.0,
+                 camera_tracer="exact" if exact else "rk4")
     return dict(out=out, map=rmap if want_map else None, stats=stats)
 
 
