@@ -4,8 +4,9 @@ its exact ray map.
 The scene of issue 14: a 0.5 x 0.1 m tank with 12 cm of liquid (the 24 h sucrose profile of
 ``configs/checkerboard.yaml``, and plain water), a checkerboard with hard edges 2 mm behind the
 back glass, no laser, no scattering, seen at 1600 x 1000 px with fx = 2200 px. Each image is
-rendered with ``rays_per_px`` stratified-jittered camera rays per pixel
-(:mod:`pipeline.render.pixels`); OpenCV's ``cornerSubPix`` locates the board's corners in it, and
+rendered with ``rays_per_px`` stratified-jittered camera rays per pixel and ``edge_rays_per_px``
+in the pixels near an edge, drawn from ``pixel_filter`` (:mod:`pipeline.render.pixels`; the
+bench's choice, ``BENCH_*``, is a user's for corner detection); OpenCV's ``cornerSubPix`` locates the board's corners in it, and
 each is compared with where the exact ray map (the pixel centres' camera rays, traced by the same
 tracer; ``rrte simulate --raymap``) says that corner is seen. Only corners seen through the
 liquid, away from its surface and the glass edges, are counted.
@@ -135,16 +136,29 @@ def run_scene(cfg: dict) -> dict:
                 threads=st["camera_threads"], rays_per_px=st["rays_per_px"],
                 corner_rms_px_vs_raymap=float(np.sqrt(np.mean(err**2))) if len(err) else None,
                 corner_max_px_vs_raymap=float(err.max()) if len(err) else None, corners=int(len(err)),
+                edge_pixel_fraction=st["edge_pixel_fraction"],
                 seconds_raymap=t_map, width=cfg["camera"]["width"], height=cfg["camera"]["height"])
 
 
-def bench_bos(width: int = 1600, height: int = 1000, rays_per_px: int = 16) -> dict:
+#: the bench's anti-aliasing, a user's choice for corner detection on hard edges, chosen by
+#: measurement (docs/renderer.md): the Gaussian filter, whose corner error falls with the rays
+#: (the box filter's does not), one ray in flat pixels and BENCH_EDGE_RAYS in edge pixels
+BENCH_FILTER, BENCH_RAYS, BENCH_EDGE_RAYS = "gaussian", 1, 64
+
+
+def bench_bos(width: int = 1600, height: int = 1000, rays_per_px: int = BENCH_RAYS,
+              edge_rays_per_px: int | None = BENCH_EDGE_RAYS, pixel_filter: str = BENCH_FILTER) -> dict:
     """The BOS bench's JSON figures (module docstring): the sucrose scene, and ``water``."""
-    small = bos_config(width=160, height=100, rays_per_px=rays_per_px)
+    kw = dict(width=width, height=height, rays_per_px=rays_per_px, edge_rays_per_px=edge_rays_per_px,
+              pixel_filter=pixel_filter)
+    small = bos_config(**{**kw, "width": 160, "height": 100})
     render.render(small, progress=False, want_map=True)  # compile the kernels outside the timings
     load0 = os.getloadavg()
-    out = run_scene(bos_config(width=width, height=height, rays_per_px=rays_per_px))
-    out["water"] = run_scene(bos_config(water=True, width=width, height=height, rays_per_px=rays_per_px))
+    out = run_scene(bos_config(**kw))
+    out["water"] = run_scene(bos_config(water=True, **kw))
     out["load_average_1min"] = [load0[0], os.getloadavg()[0]]
     out["cpu_count"] = os.cpu_count()
+    out["pixel_filter"] = pixel_filter
+    out["edge_rays_per_px"] = edge_rays_per_px
+    out["camera_rays"] = out["water"]["camera_rays"] = small["render"]["camera_rays"]
     return out
