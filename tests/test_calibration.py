@@ -133,3 +133,47 @@ def test_markers_not_found():
         pose_from_markers(np.full((1000, 1600), 200, np.uint8), cam, markers_from_config({"items": MARKERS}))
     with pytest.raises(InputError, match="at least one marker"):
         markers_from_config({"items": []})
+
+
+def test_synthetic_views_put_each_plane_point_where_cv2_projectPoints_does():
+    # The calibration views' renderer (render_plane) against OpenCV's conventions: a plane whose
+    # texture is a linear ramp of its own coordinate a (then b), seen through a lens with k1, k2,
+    # p1, p2 and an off-centre principal point, and read back at the pixels cv2.projectPoints
+    # gives (pixel (col, row)'s centre at (col, row), bilinear): the value read must be the a (b)
+    # of the projected point. A pixel-centre convention off by half a pixel, a tangential term
+    # with the wrong sign or a principal point applied differently moves it by >= 0.1 px; the
+    # render itself (2 x 2 samples a pixel, remap's 1/32-texel weights) is good to ~0.005 px.
+    import cv2
+
+    from pipeline.optics.camera import Camera
+    from pipeline.workflow.synthetic_beam import PlaneTexture, render_plane
+
+    K = np.array([[800.0, 0.0, 331.7], [0.0, 800.0, 191.2], [0.0, 0.0, 1.0]])
+    dist = np.array([-0.11, 0.035, 1.5e-3, -1.2e-3, 0.0])
+    cam = look_at([0.05, -0.4, 0.03], [0.06, 0.0, 0.035], fx=800.0, width=640, height=400)
+    cam = Camera(K, dist, cv2.Rodrigues(cv2.Rodrigues(np.array([0.02, -0.03, 0.01]))[0] @ cam.R)[0],
+                 cam.tvec, 640, 400)
+    n, ppm = 1400, 4000.0  # 0.35 m square texture, ~2.2 texels a pixel
+    ramp = ((np.arange(n) + 0.5) / n).astype(np.float32)
+    origin = np.array([-0.12, 0.0, 0.2])
+    u, v = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, -1.0])
+    img_a = render_plane(cam, PlaneTexture(np.tile(ramp, (n, 1)), ppm, origin, u, v), background=0.0)
+    img_b = render_plane(cam, PlaneTexture(np.tile(ramp[:, None], (1, n)), ppm, origin, u, v), background=0.0)
+    rng = np.random.default_rng(3)
+    ab = rng.uniform(0.03, 0.32, (400, 2))
+    X = origin + ab[:, :1] * u + ab[:, 1:] * v
+    pix = cam.project(X)
+    inside = np.all((pix > 2) & (pix < np.array([637, 397])), axis=1)
+    assert inside.sum() > 200
+    pix, ab = pix[inside], ab[inside]
+    maps = pix.astype(np.float32).reshape(-1, 1, 2)
+    got = np.column_stack([cv2.remap(im, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR).ravel() for im in (img_a, img_b)])
+    # texture value t <-> plane coordinate t * n / ppm; the error in pixels through the local
+    # Jacobian of the projection (finite differences of cv2.projectPoints)
+    err = got * n / ppm - ab
+    h = 1e-6
+    Ja = (cam.project(X[inside] + h * u) - pix) / h
+    Jb = (cam.project(X[inside] + h * v) - pix) / h
+    err_px = Ja * err[:, :1] + Jb * err[:, 1:]
+    assert np.abs(err_px.mean(axis=0)).max() < 0.01, err_px.mean(axis=0)  # measured 0.0003 px
+    assert np.abs(err_px).max() < 0.05, np.abs(err_px).max()
