@@ -80,6 +80,31 @@ def test_refined_corners_are_exact_on_sharp_and_blurred_edges_at_any_sub_pixel_p
         assert np.abs(found - truth).max() < (1e-3 if trial % 2 else 1e-6), (trial, found - truth)
 
 
+def test_refinement_converges_from_aruco_corners_pixels_off():
+    """ArUco's corners of a small marker in a JPEG can be 1-2.5 px off (seen in the camera SBC: a
+    24 px marker, 2.55 px): the edge-line passes repeat until they settle and land near the
+    square, where two passes and a guard against moving farther than the profile's reach kept
+    ArUco's corners (measured there: the camera centre 6.2 -> 1.9 mm off)."""
+    import cv2
+    rng = np.random.default_rng(7)
+    c = np.arange(60)
+    overlap = lambda a, b: np.clip(np.minimum(c + 0.5, b) - np.maximum(c - 0.5, a), 0, 1)  # noqa: E731
+    errs = []
+    for trial in range(8):
+        x0, y0 = 18 + rng.uniform(0, 1), 17 + rng.uniform(0, 1)
+        x1, y1 = x0 + 24 + rng.uniform(0, 1), y0 + 24 + rng.uniform(0, 1)
+        lin = cv2.GaussianBlur((0.4 - 0.36 * np.outer(overlap(y0, y1), overlap(x0, x1))).astype(np.float32), (0, 0), 0.8)
+        truth = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+        start = np.round(truth + rng.choice([-1, 1], truth.shape) * rng.uniform(2.3, 2.9, truth.shape))
+        errs.append(np.abs(markers.refine_marker_corners(lin, start) - truth))
+    errs = np.array(errs)
+    # a 24 px marker's profiles reach 2.7 px either side of the edge, and the passes can settle
+    # a few tenths off where the window's whole-pixel ends mix the blur into the levels (from
+    # half a pixel off: 0.05 px rms, 0.14 max); the start was >= 2.3 px off
+    assert errs.max() < 0.5, errs.max()
+    assert np.sqrt(np.mean(errs ** 2)) < 0.2, np.sqrt(np.mean(errs ** 2))
+
+
 def test_pose_covariance_is_the_scatter_of_repeated_solutions():
     cam = look_at([0.21, -1.0, 0.075], [0.2, 0.05, 0.07], up=[0.03, 0, 1], fx=2400.0, width=880, height=320,
                   dist=[-0.08, 0.02, 0, 0, 0])

@@ -35,6 +35,9 @@ from ..optics.camera import Camera, distort_normalised
 #: Floor of the corner scatter assumed for the pose covariance, px: with a handful of markers the
 #: reprojection residuals can come out smaller than the corners' real error by chance.
 MIN_CORNER_SIGMA_PX = 0.05
+#: Edge-line passes of :func:`refine_marker_corners` at most, and the move (px) below which they settled
+REFINE_PASSES = 6
+REFINE_SETTLED_PX = 0.05
 
 
 def aruco_dictionary(name: str):
@@ -157,13 +160,19 @@ def refine_marker_corners(lin: np.ndarray, corners: np.ndarray, camera: Camera |
     reach = float(np.clip(side / 9.0, 1.0, 6.0))
     # the dark and bright levels are read at the ends of each profile, which must be centred on the
     # edge: from ArUco's corners (~0.5 px inside) the bright end still sees the blur and the
-    # crossing comes out inside; a second pass from the first pass's corners is centred
+    # crossing comes out inside; a pass from the previous pass's corners is centred. Passes are
+    # repeated until they settle: ArUco's corners of a small marker in a JPEG can be 1-2.5 px off
+    # (its sub-pixel refinement leaves them on whole pixels), and the passes converge from there
+    # (a 24 px marker of the camera SBC: 2.55 px -> 0.85 -> 0.15 px off the truth)
     c = c0
-    for _ in range(2):
-        c = _corners_from_edges(lin, c, camera, reach)
+    for _ in range(REFINE_PASSES):
+        prev, c = c, _corners_from_edges(lin, c, camera, reach)
         if c is None:
             return c0
-    if np.abs(c - c0).max() > reach:
+        if np.abs(c - prev).max() < REFINE_SETTLED_PX:
+            break
+    # refinement that did not settle, or ran far from ArUco's square, found some other edge
+    if np.abs(c - prev).max() >= REFINE_SETTLED_PX or np.abs(c - c0).max() > 2.0 * reach:
         return c0
     return c
 
