@@ -34,3 +34,37 @@ def test_draw_calibration_and_marker_pose_within_reported_errors(tmp_path):
                                    {"rvec": pose.rvec, "tvec": pose.tvec, "covariance": pose.covariance})
     assert err["pose_mahalanobis"] < chi2.ppf(0.999, 6), err
     assert err["centre_error_mm"] < 2.0, err
+
+
+def test_pose_error_inherited_from_the_calibration_is_inside_the_fits_pose_covariance(tmp_path):
+    # The pose solved with the calibrated intrinsics inherits their error (fx 0.1 % off moves the
+    # camera ~0.6 mm along its axis): far outside the pose's own covariance, which holds the
+    # intrinsics fixed, but inside it once the calibration's covariance is carried through
+    # re-solving the pose from the same corners, as the fit's camera_lens_* parameters move it.
+    import numpy as np
+
+    from pipeline.infer.fit import _moved_lens
+    from pipeline.measure.calibration import read_covariance
+    from pipeline.measure.markers import solve_pnp
+
+    seed = 5
+    _, cam = camera_sbc.draw_truth(seed)
+    cal = camera_sbc.calibrate_views(cam, tmp_path, seed=seed)
+    true_cam = Camera(cam["K"], cam["dist"], cam["rvec"], cam["tvec"], camera_sbc.WIDTH, camera_sbc.HEIGHT)
+    items = [{**m, "size": camera_sbc.MARKERS["size"]} for m in camera_sbc.MARKERS["items"]]
+    img = marker_plane_scene(true_cam, items, plane_y=-0.005, ppm=4000.0, seed=seed) / 255.0
+    cal_cam = Camera(cal["K"], cal["dist"], np.zeros(3), np.zeros(3), camera_sbc.WIDTH, camera_sbc.HEIGHT)
+    pose = solve_marker_pose(img, cal_cam, markers_from_config(camera_sbc.MARKERS))
+    names, cov = read_covariance(tmp_path / "camera.yaml")
+    lam, V = np.linalg.eigh(cov)
+    coupling = []
+    for j in np.argsort(lam)[::-1]:
+        e = np.zeros(9)
+        e[[("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3").index(n) for n in names]] = V[:, j] * np.sqrt(lam[j])
+        r2, t2, *_ = solve_pnp(pose.object_points, pose.image_points, _moved_lens(cal_cam, e))
+        coupling.append(np.r_[r2 - pose.rvec, t2 - pose.tvec])
+    err = camera_sbc.camera_errors(cam, cal, pose.to_dict(), np.array(coupling).T)
+    assert err["pose_mahalanobis_fixed_intrinsics"] > chi2.ppf(0.999, 6), err
+    assert err["pose_mahalanobis"] < chi2.ppf(0.999, 6), err
+    # the camera centre's error against the standard deviation the same covariance gives it
+    assert err["centre_error_mm"] < 3.0 * err["centre_sd_mm"], err

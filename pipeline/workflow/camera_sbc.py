@@ -68,8 +68,11 @@ PRIORS = {
 #: a 1.5 mm beam (1/e^2 radius) is ~1 px sigma at this scale, as the default scene's beam is at 1280 px
 LASER_WAIST = 1.5e-3
 #: the render: few sub-rays and photons (the extraction sees a smooth beam all the same); the
-#: markers' paper reflects a tenth of the beam's peak radiance, as in a photo exposed for the beam
-RENDER = {"sub_rays": 16, "photon_spacing": 4e-4, "kernel_radius": 1e-3,
+#: markers' paper reflects a tenth of the beam's peak radiance, as in a photo exposed for the beam.
+#: 4 x 4 rays in the pixels near an edge, which a sensor integrates over: with one ray at each
+#: pixel's centre the markers' edges are aliased and their corners come out 0.42 px rms off
+#: (draws 0 and 1: the camera centre 2.2 and 7.3 mm off); with 4 x 4, 0.10-0.13 px (0.9-2.4 mm)
+RENDER = {"sub_rays": 16, "photon_spacing": 4e-4, "kernel_radius": 1e-3, "edge_supersample": 4,
           "background": {"type": "checkerboard", "plane_y": 0.3, "origin": [5.0, 5.0], "square": 0.001,
                          "squares": [1, 1], "white": 0.003, "black": 0.0003, "wall": 0.0003,
                          "edge_softness": 0.3}}
@@ -178,23 +181,42 @@ def calibrate_views(cam: dict[str, Any], folder: Path, seed: int, n_views: int =
     return {"K": got.K, "dist": got.dist, "rms_px": rms, "std": read_standard_errors(out)}
 
 
-def camera_errors(cam: dict[str, Any], cal: dict[str, Any], pose: dict[str, Any]) -> dict[str, float]:
+def camera_errors(cam: dict[str, Any], cal: dict[str, Any], pose: dict[str, Any],
+                  coupling: np.ndarray | None = None) -> dict[str, float]:
     """What the camera measurement got wrong, in units of its own reported errors.
 
     ``z_fx``, ``z_cx``, ``z_cy``, ``z_k1``: calibrated minus true over the calibration's standard
-    error; ``pose_mahalanobis``: the marker pose's error (rvec, tvec) in its covariance (a chi^2
-    with 6 degrees of freedom when the covariance is honest; it holds the intrinsics fixed);
-    ``centre_error_mm``: the solved camera centre's distance from the true one.
+    error; ``pose_mahalanobis``: the marker pose's error (rvec, tvec) in the covariance the fit
+    gives it, the pose's own (the corners' scatter, intrinsics held fixed) plus the calibration's
+    carried through re-solving the pose (``coupling``: the pose's change per unit of each
+    ``camera_lens_*`` axis, :func:`pipeline.infer.fit.attach_camera_poses`), a chi^2 with 6
+    degrees of freedom when both are honest; ``pose_mahalanobis_fixed_intrinsics``: in the pose's
+    own covariance alone (the intrinsics' errors, which the pose inherits, then count as pose
+    error); ``centre_error_mm``: the solved camera centre's distance from the true one, and
+    ``centre_sd_mm``: its standard deviation from the same covariance (the root of the trace).
     """
     K, Kc, sd = cam["K"], cal["K"], cal["std"]
     out = {"z_fx": (Kc[0, 0] - K[0, 0]) / sd["fx"], "z_cx": (Kc[0, 2] - K[0, 2]) / sd["cx"],
            "z_cy": (Kc[1, 2] - K[1, 2]) / sd["cy"],
            "z_k1": (cal["dist"][0] - cam["dist"][0]) / sd["k1"] if "k1" in sd else math.nan}
+    for i, name in ((2, "p1"), (3, "p2")):
+        out[f"z_{name}"] = (cal["dist"][i] - cam["dist"][i]) / sd[name] if name in sd else math.nan
     e = np.r_[np.asarray(pose["rvec"]) - cam["rvec"], np.asarray(pose["tvec"]) - cam["tvec"]]
-    cov = np.asarray(pose["covariance"], float)
+    own = np.asarray(pose["covariance"], float)
+    A = np.zeros((6, 0)) if coupling is None else np.asarray(coupling, float)
+    cov = own + A @ A.T
     out["pose_mahalanobis"] = float(e @ np.linalg.pinv(cov) @ e)
-    out["centre_error_mm"] = 1e3 * float(np.linalg.norm(_centre(pose["rvec"], pose["tvec"])
-                                                        - _centre(cam["rvec"], cam["tvec"])))
+    out["pose_mahalanobis_fixed_intrinsics"] = float(e @ np.linalg.pinv(own) @ e)
+    c0 = _centre(pose["rvec"], pose["tvec"])
+    out["centre_error_mm"] = 1e3 * float(np.linalg.norm(c0 - _centre(cam["rvec"], cam["tvec"])))
+    # the centre's Jacobian in (rvec, tvec) by central differences (C = -R^T t)
+    J = np.zeros((3, 6))
+    p0 = np.r_[pose["rvec"], pose["tvec"]]
+    for j in range(6):
+        h = np.zeros(6)
+        h[j] = 1e-7
+        J[:, j] = (_centre((p0 + h)[:3], (p0 + h)[3:]) - _centre((p0 - h)[:3], (p0 - h)[3:])) / 2e-7
+    out["centre_sd_mm"] = 1e3 * float(math.sqrt(max(np.trace(J @ cov @ J.T), 0.0)))
     return {k: float(v) for k, v in out.items()}
 
 
@@ -339,7 +361,7 @@ def camera_diagnosis(seed: int, folder: str | os.PathLike, sigma_px: float = 0.1
     both = np.linalg.solve(A, -w * J.T @ r)
     cov = np.linalg.inv(A)
     return {
-        "seed": seed, "camera_errors": camera_errors(cam, cal, pose.to_dict()),
+        "seed": seed, "camera_errors": camera_errors(cam, cal, pose.to_dict(), fs["camera_poses"][0].get("coupling")),
         "calibration_std": cal["std"], "distortion_true": cam["dist"].tolist(), "distortion_cal": cal["dist"].tolist(),
         "beam_offset_rms_px": float(np.sqrt(np.mean(r ** 2))),
         "beam_offset_true_tangential_px": offset_tangential,
@@ -351,6 +373,65 @@ def camera_diagnosis(seed: int, folder: str | os.PathLike, sigma_px: float = 0.1
     }
 
 
+def _rrte(*argv: str) -> None:
+    """``rrte ARGV`` in this process, its output swallowed; exit 0 or 1 (a warning) passes."""
+    from .. import cli
+
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
+        code = cli.main(list(argv))
+    if code not in (0, 1):
+        raise RuntimeError(f"rrte {argv[0]} exited with {code}: {err.getvalue().strip()}")
+
+
+def _lnd_summary(folder: Path, csv: Path, config_path: Path, ln_true: float) -> dict[str, Any]:
+    """ln D's posterior in ``folder/chain.h5`` against the truth: mean, sd, z, interval hits."""
+    from ..infer.chain import Chain
+    from ..infer.fit import build_problem
+
+    summary = json.loads((folder / "chain.json").read_text())
+    _, fs, params, like = build_problem([csv], config_path)
+    chain = Chain.open(folder / "chain.h5", summary["nwalkers"], params.ndim).chain
+    flat = chain[summary["burn_in"]::summary["thin"]].reshape(-1, params.ndim)
+    lnd = np.log(params.physical(flat)[:, params.names.index("D")])
+    return {"summary": summary, "fs": fs, "params": params, "like": like, "lnd": lnd,
+            "lnD_mean": float(np.mean(lnd)), "lnD_sd": float(np.std(lnd)),
+            "z": float((np.mean(lnd) - ln_true) / np.std(lnd)), "rank": int(np.sum(lnd < ln_true)),
+            "in68": bool(np.quantile(lnd, 0.16) <= ln_true <= np.quantile(lnd, 0.84)),
+            "in95": bool(np.quantile(lnd, 0.025) <= ln_true <= np.quantile(lnd, 0.975))}
+
+
+def true_camera_control(seed: int, folder: str | os.PathLike, sampler: dict | None = None) -> dict[str, Any]:
+    """The control without camera error: a finished draw's extracted centreline fitted and sampled
+    with the render's own camera (``camera.pose: rvec_tvec``, no camera nuisance parameters), in
+    ``folder/true_camera/``. What stays off here is the render and the forward model disagreeing,
+    not the camera. Returns ln D's posterior against the truth (``z``: mean minus truth over sd)."""
+    d = Path(folder)
+    out = d / "true_camera"
+    out.mkdir(parents=True, exist_ok=True)
+    truth, _ = draw_truth(seed)
+    rcfg = yaml.safe_load((d / "render.yaml").read_text())
+    cfg = fit_config(truth, seed, d / "camera.yaml", sampler)
+    cfg["camera"] = rcfg["camera"]
+    cfg["fit"]["camera_uncertainty"] = False
+    (out / "experiment.yaml").write_text(yaml.safe_dump(cfg))
+    csv = out / "c.csv"
+    if not csv.is_file():
+        side = json.loads((d / "c.json").read_text())
+        side.pop("experiment", None)  # the points are the draw's; the config differs in its camera only
+        (out / "c.json").write_text(json.dumps(side))
+        csv.write_text((d / "c.csv").read_text())
+    if not (out / "fit.json").is_file():
+        _rrte("fit", str(csv), "-c", str(out / "experiment.yaml"), "-o", str(out / "fit.json"))
+    if not (out / "chain.json").is_file():
+        _rrte("sample", str(csv), "-c", str(out / "experiment.yaml"), "--fit", str(out / "fit.json"),
+              "-o", str(out / "chain.h5"), "--workers", "1", "--no-progress")
+    ln_true = math.log(truth["D"])
+    got = _lnd_summary(out, csv, out / "experiment.yaml", ln_true)
+    return {"seed": seed, "D_rel_error": math.expm1(got["lnD_mean"] - ln_true), "lnD_sd": got["lnD_sd"],
+            "z": got["z"], "in68": got["in68"], "in95": got["in95"], "free": got["params"].names,
+            "tau_max": got["summary"]["tau_max"], "n_steps": got["summary"]["n_steps"]}
+
+
 def run_draw(seed: int, folder: str | os.PathLike, sampler: dict | None = None) -> dict[str, Any]:
     """One draw of the calibration, start to end, in ``folder`` (module docstring).
 
@@ -358,11 +439,10 @@ def run_draw(seed: int, folder: str | os.PathLike, sampler: dict | None = None) 
     stage it was in; every stage writes its files atomically); the render's EXR is removed once
     extracted. Returns the draw's record (:func:`draw_record`).
     """
-    from .. import cli
-
     d = Path(folder)
     d.mkdir(parents=True, exist_ok=True)
     truth, cam = draw_truth(seed)
+    rrte = _rrte
     times: dict[str, float] = json.loads((d / "times.json").read_text()) if (d / "times.json").is_file() else {}
 
     def stage(name: str, output: str, fn) -> None:
@@ -372,12 +452,6 @@ def run_draw(seed: int, folder: str | os.PathLike, sampler: dict | None = None) 
         fn()
         times[f"{name}_s"] = time.perf_counter() - t
         (d / "times.json").write_text(json.dumps(times))
-
-    def rrte(*argv: str) -> None:
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()) as err:
-            code = cli.main(list(argv))
-        if code not in (0, 1):
-            raise RuntimeError(f"rrte {argv[0]} exited with {code}: {err.getvalue().strip()}")
 
     stage("calibrate", "camera.yaml", lambda: calibrate_views(cam, d, seed))
     (d / "render.yaml").write_text(yaml.safe_dump(render_config(truth, cam, seed)))
@@ -399,19 +473,13 @@ def draw_record(seed: int, folder: str | os.PathLike) -> dict[str, Any]:
     """A finished draw's figures from its files: the rank of the true D among the posterior
     draws, whether the central 68 / 95 % intervals hold it, the MAP's Laplace z, and what the
     camera measurement got wrong (:func:`camera_errors`, :func:`beam_shift`)."""
-    from ..infer.chain import Chain
-    from ..infer.fit import build_problem
-
     d = Path(folder)
     truth, cam = draw_truth(seed)
     cal = calibrate_views(cam, d, seed)
     pose = json.loads((d / "c.json").read_text())["pose_from_markers"]
-    summary = json.loads((d / "chain.json").read_text())
-    _, fs, params, like = build_problem([d / "c.csv"], d / "experiment.yaml")
-    chain = Chain.open(d / "chain.h5", summary["nwalkers"], params.ndim).chain
-    flat = chain[summary["burn_in"]::summary["thin"]].reshape(-1, params.ndim)
-    lnd = np.log(params.physical(flat)[:, params.names.index("D")])
     ln_true = math.log(truth["D"])
+    post = _lnd_summary(d, d / "c.csv", d / "experiment.yaml", ln_true)
+    summary, fs, params, like, lnd = (post[k] for k in ("summary", "fs", "params", "like", "lnd"))
     fit = json.loads((d / "fit.json").read_text())
     # the MAP +- Laplace interval of ln D beside the posterior's (the fit's covariance is in ln D)
     z_map = ((math.log(fit["estimates"]["D"]) - ln_true) / fit["laplace_sd"]["D"]
@@ -423,15 +491,13 @@ def draw_record(seed: int, folder: str | os.PathLike) -> dict[str, Any]:
         "calibration": {"K": cal["K"].tolist(), "dist": cal["dist"].tolist(), "rms_px": cal["rms_px"],
                         "std": cal["std"]},
         "marker_pose": {k: pose[k] for k in ("rvec", "tvec", "covariance", "reprojection_rms_px", "corner_sigma_px")},
-        "camera_errors": camera_errors(cam, cal, pose),
+        "camera_errors": camera_errors(cam, cal, pose, fs["camera_poses"][0].get("coupling")),
         **beam_shift({"fit": fs}, rcfg, truth, like, params.names),
         "free": params.names, "fit_converged": bool(fit.get("converged")), "fit_reason": fit.get("reason"),
         "fit_estimates": fit.get("estimates"), "laplace_z": z_map,
         "sample_converged": bool(summary["converged"]), "n_steps": summary["n_steps"], "tau_max": summary["tau_max"],
-        "n_samples": len(lnd), "rank": int(np.sum(lnd < ln_true)),
-        "lnD_true": ln_true, "lnD_mean": float(np.mean(lnd)), "lnD_sd": float(np.std(lnd)),
-        "in68": bool(np.quantile(lnd, 0.16) <= ln_true <= np.quantile(lnd, 0.84)),
-        "in95": bool(np.quantile(lnd, 0.025) <= ln_true <= np.quantile(lnd, 0.975)),
+        "n_samples": len(lnd), "rank": post["rank"], "lnD_true": ln_true, "lnD_mean": post["lnD_mean"],
+        "lnD_sd": post["lnD_sd"], "in68": post["in68"], "in95": post["in95"],
     }
 
 
@@ -507,7 +573,8 @@ def summarize(records: list[dict]) -> dict[str, Any]:
     c95 = float(np.mean([r["in95"] for r in ok]))
     bias = np.array([(r["lnD_mean"] - r["lnD_true"]) / r["lnD_sd"] for r in ok])
     ranks = np.array([r["rank"] / r["n_samples"] for r in ok])
-    errs = {k: np.array([r["camera_errors"][k] for r in ok]) for k in ok[0]["camera_errors"]}
+    keys = set.intersection(*(set(r["camera_errors"]) for r in ok))  # records of older runs lack some
+    errs = {k: np.array([r["camera_errors"][k] for r in ok]) for k in sorted(keys)}
     ratio = np.array([r["camera_beam_shift_px"] / r["camera_prior_shift_px"] if r["camera_prior_shift_px"] else np.nan
                       for r in ok])
     out.update({
@@ -524,11 +591,45 @@ def summarize(records: list[dict]) -> dict[str, Any]:
         "camera_sbc_calibration_z_rms": {k[2:]: float(np.sqrt(np.nanmean(v ** 2))) for k, v in errs.items()
                                          if k.startswith("z_")},
         "camera_sbc_pose_mahalanobis_median": float(np.median(errs["pose_mahalanobis"])),
+        "camera_sbc_pose_mahalanobis_fixed_intrinsics_median": float(np.median(errs["pose_mahalanobis_fixed_intrinsics"]))
+        if "pose_mahalanobis_fixed_intrinsics" in errs else math.nan,
         "camera_sbc_centre_error_mm_median": float(np.median(errs["centre_error_mm"])),
+        "camera_sbc_centre_sd_mm_median": float(np.median(errs["centre_sd_mm"])) if "centre_sd_mm" in errs else math.nan,
         "camera_sbc_beam_shift_px_median": float(np.median([r["camera_beam_shift_px"] for r in ok])),
         "camera_sbc_shift_over_prior_median": float(np.nanmedian(ratio)),
     })
     return out
+
+
+def true_camera_controls(seeds: Sequence[int], folder: str | os.PathLike, sampler: dict | None = None) -> dict[str, Any]:
+    """:func:`true_camera_control` of the finished draws among ``seeds`` in ``folder`` (each stored
+    as ``draw_<seed>/true_camera/record.json``), and their summary: ln D's z (mean and RMS; 0 and
+    1 when the render and the forward model agree), the D error and the interval hits."""
+    from ..atomic import write_text
+
+    recs = []
+    for seed in seeds:
+        d = Path(folder) / f"draw_{seed:04d}"
+        if not (d / "chain.json").is_file():
+            continue
+        out = d / "true_camera" / "record.json"
+        if out.is_file():
+            rec = json.loads(out.read_text())
+        else:
+            try:
+                rec = true_camera_control(seed, d, sampler)
+            except Exception as exc:  # noqa: BLE001 -- a failed control is a figure, not a crash
+                rec = {"seed": seed, "error": f"{exc.__class__.__name__}: {exc}"}
+            write_text(out, json.dumps(rec, default=float) + "\n")
+        recs.append(rec)
+    ok = [r for r in recs if "error" not in r]
+    z = np.array([r["z"] for r in ok])
+    return {"true_camera_draws": len(ok), "true_camera_failed": len(recs) - len(ok),
+            "true_camera_z_mean": float(np.mean(z)) if len(z) else math.nan,
+            "true_camera_z_rms": float(np.sqrt(np.mean(z ** 2))) if len(z) else math.nan,
+            "true_camera_coverage_68": float(np.mean([r["in68"] for r in ok])) if ok else math.nan,
+            "true_camera_coverage_95": float(np.mean([r["in95"] for r in ok])) if ok else math.nan,
+            "per_draw": [{k: r.get(k) for k in ("seed", "D_rel_error", "lnD_sd", "z", "in95", "error")} for r in recs]}
 
 
 def bench_camera_sbc(draws: int = 30, folder: str | os.PathLike | None = None, workers: int | None = None,
@@ -553,7 +654,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--retry-failed", action="store_true", help="rerun draws stored as failed")
     ap.add_argument("--first", type=int, default=0, help="first seed (another process runs the ones before)")
     ap.add_argument("--summary-only", action="store_true", help="summarise every draw stored in the folder")
+    ap.add_argument("--true-camera", action="store_true",
+                    help="the control: refit and resample the finished draws with the render's camera")
     a = ap.parse_args(argv)
+    if a.true_camera:
+        print(json.dumps(true_camera_controls(range(a.first, a.draws), a.folder,
+                                              {"max_steps": a.max_steps} if a.max_steps else None), default=float))
+        return 0
     sampler = {"max_steps": a.max_steps} if a.max_steps else None
     t0 = time.perf_counter()
     if not a.summary_only:
