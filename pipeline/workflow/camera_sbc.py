@@ -239,11 +239,15 @@ def _rms_distance(points: np.ndarray, poly: np.ndarray) -> float:
 
 
 def _true_forward(render_cfg: dict, times: Sequence[float]):
-    """The fit's forward model with the true camera (the render's), defaults filled in."""
+    """The fit's forward model with the true camera (the render's), defaults filled in, as a
+    function of theta: the render's config has the laser at its true height already, so theta's
+    ``laser_dz`` is not added again (it was, before: the 'true' beam had the laser shifted twice,
+    which put a spurious 0.1-1 px into ``camera_beam_shift_px``)."""
     from ..infer import forward
 
     tc = {k: v for k, v in render_cfg.items() if k not in ("render", "photo", "markers")}
-    return forward.build_forward_model({**config.validate(tc, "<camera_sbc true camera>"), "fit": {"times": list(times)}})
+    fm = forward.build_forward_model({**config.validate(tc, "<camera_sbc true camera>"), "fit": {"times": list(times)}})
+    return lambda theta, k=0: fm({**theta, "laser_dz": 0.0}, k)
 
 
 def beam_shift(fit_cfg: dict, true_cfg: dict, truth: dict[str, float], like: Any, names: Sequence[str]) -> dict:
@@ -601,6 +605,19 @@ def summarize(records: list[dict]) -> dict[str, Any]:
     return out
 
 
+def rerecord(seeds: Sequence[int], folder: str | os.PathLike) -> None:
+    """Recompute the record (:func:`draw_record`) of each finished draw among ``seeds``, its times
+    kept; the draws' files are not touched."""
+    from ..atomic import write_text
+
+    for seed in seeds:
+        p = Path(folder) / f"draw_{seed:04d}.json"
+        if not p.is_file() or "error" in (old := json.loads(p.read_text())):
+            continue
+        write_text(p, json.dumps({**draw_record(seed, Path(folder) / f"draw_{seed:04d}"), "times": old["times"]},
+                                 default=float) + "\n")
+
+
 def true_camera_controls(seeds: Sequence[int], folder: str | os.PathLike, sampler: dict | None = None) -> dict[str, Any]:
     """:func:`true_camera_control` of the finished draws among ``seeds`` in ``folder`` (each stored
     as ``draw_<seed>/true_camera/record.json``), and their summary: ln D's z (mean and RMS; 0 and
@@ -654,9 +671,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--retry-failed", action="store_true", help="rerun draws stored as failed")
     ap.add_argument("--first", type=int, default=0, help="first seed (another process runs the ones before)")
     ap.add_argument("--summary-only", action="store_true", help="summarise every draw stored in the folder")
+    ap.add_argument("--rerecord", action="store_true",
+                    help="recompute the finished draws' records from their files (after a fix of the record)")
     ap.add_argument("--true-camera", action="store_true",
                     help="the control: refit and resample the finished draws with the render's camera")
     a = ap.parse_args(argv)
+    if a.rerecord:
+        rerecord(range(a.first, a.draws), a.folder)
     if a.true_camera:
         print(json.dumps(true_camera_controls(range(a.first, a.draws), a.folder,
                                               {"max_steps": a.max_steps} if a.max_steps else None), default=float))
