@@ -77,7 +77,12 @@ RENDER = {"sub_rays": 16, "photon_spacing": 4e-4, "kernel_radius": 1e-3, "edge_s
                          "squares": [1, 1], "white": 0.003, "black": 0.0003, "wall": 0.0003,
                          "edge_softness": 0.3}}
 N_VIEWS = 8
-SAMPLER = {"nwalkers": 32, "max_steps": 400, "check_every": 50, "target_tau": 20, "tau_rtol": 0.2}
+#: the fit's evaluation cap: with 4000 the first (uncorrelated) fit of draw 8 stopped at it (3381
+#: evaluations of its local polish) and rrte sample refused the unconverged fit
+MAXEVAL = 10000
+#: 40 walkers: emcee needs twice the free parameters, and a draw's fit can have 18 (D, laser_dz,
+#: s_extra_px, 9 lens axes, 6 pose axes; with 32, draw 7 of the camera SBC was refused)
+SAMPLER = {"nwalkers": 40, "max_steps": 400, "check_every": 50, "target_tau": 20, "tau_rtol": 0.2}
 
 
 # ----------------------------------------------------------------------------- one draw's experiment
@@ -134,7 +139,7 @@ def fit_config(truth: dict[str, float], seed: int, calibration_file: str | os.Pa
     raw["camera"] = {"width": WIDTH, "height": HEIGHT, "calibration_file": str(calibration_file), "pose": "markers"}
     raw["fit"] = {"parameters": json.loads(json.dumps(PRIORS)), "times": [raw["medium"]["time"]],
                   "likelihood": {"correlation": "ar1"}, "camera_uncertainty": True,
-                  "optimizer": {"n_starts": 1, "maxeval": 4000, "seed": seed},
+                  "optimizer": {"n_starts": 1, "maxeval": MAXEVAL, "seed": seed},
                   "sampler": {**SAMPLER, **(sampler or {}), "seed": seed}}
     return raw
 
