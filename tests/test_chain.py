@@ -94,19 +94,28 @@ def test_D_recovered_within_one_percent(experiment, image):
 
 
 def test_one_photo_posterior_with_cli_defaults():
-    """Issue 5 for one photo-like photo (bench infer's one-photo path): the committed render
-    extracted, fitted and sampled with the CLI's default optimizer and sampler settings. The chain
-    must converge on its own criterion (> 50 tau, tau settled), and D must be within 1 % of the
-    truth with the truth inside the 95 % interval; speed is reported by the bench, not tested."""
+    """Issue 5 for one photo-like photo (bench infer's one-photo path, sigma0 free as a user with
+    one photo has it): the committed render extracted, fitted and sampled with the CLI's default
+    optimizer and sampler settings, in the coordinates ``rrte sample`` uses for one photo
+    (ln(D t + sigma0^2/2), sigma0, ...; docs/single_photo.md). The chain must converge on its own
+    criterion (> 50 tau, tau settled); what one photo measures, tau = D t + sigma0^2/2, must be
+    within 1 % of the truth with the truth inside its 95 % interval, and D's 95 % interval (the
+    prior of sigma0 mapped through the ridge) must contain the truth; speed is reported by the
+    bench, not tested."""
     from pipeline.workflow import bench
 
-    # one process: the seeded chain is the pool's chain (test_sample's test_pool_gives_the_serial_chain;
-    # here the same 3600 steps, tau and D median either way), and beside another pytest-xdist worker a
-    # pool of os.cpu_count() = 2 only competes for the cores: 99 s wall, 79 s CPU with it against
-    # 57 s, 55 s without (load 4-6, 2026-12-22)
-    r = bench.bench_one_photo(workers=1)
+    # sigma0 free rather than fixed at its truth (issue 15): the same CLI defaults, and the chain
+    # converges after 2100 steps instead of 3600 (docs/single_photo.md), 41 s CPU for this test
+    # instead of 72 s (2026-12-22, load ~9). With sigma0 known, tau within 1 % would be D within
+    # 1.1 % (D t is 91 % of tau here); D itself is recovered within 1 % by test_D_recovered_within_one_percent.
+    # One process: the seeded chain is the pool's chain (test_sample's test_pool_gives_the_serial_chain),
+    # and beside another pytest-xdist worker a pool of os.cpu_count() = 2 only competes for the cores
+    # (99 s wall, 79 s CPU with it against 57 s, 55 s without, sigma0 fixed, load 4-6, 2026-12-22)
+    r = bench.bench_one_photo(workers=1, sigma0_free=True)
     assert r["map_converged"] and r["posterior_converged"]
+    assert r["sampler_coordinates"] is not None  # sampled along the ridge, as rrte sample does
     assert r["posterior_steps"] > 50 * r["tau_max"]
-    assert r["d_rel_error"] < 0.01 and r["d_ci95_contains_truth"]
+    assert r["identified_rel_error"] < 0.01 and r["identified_q95_contains_truth"], r["identified"]
+    assert r["d_ci95_contains_truth"], (r["d_ci95"], r["d_true"])
     # 32 walkers x > 50 tau: the summary's effective sample size must be at least ~1600
     assert r["n_eff_min"] > 0.9 * r["nwalkers"] * 50
