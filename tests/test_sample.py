@@ -134,7 +134,10 @@ def test_simulation_based_calibration_small():
     # correlation length (18 px, modelled: AR(1) likelihood) known; 12 px point spacing, 8
     # walkers, chains of 20 tau (ESS ~ 150: a 95 % interval's ends scatter by ~0.2 sd, which
     # lowers its coverage by ~0.005, far inside the region). Half the cost per dataset of the
-    # four free parameters and 50 tau, most of it now the MAP fit (5000 evaluations). The region
+    # four free parameters and 50 tau; the MAP fit, which only starts the chains, has 1000
+    # evaluations, not the bench's 5000 (for two free parameters the same MAP: on the first 6
+    # datasets of this seed the same log posterior to 3 digits, the same coverage, D medians within
+    # 1e-3; 1.1 s instead of 1.75 s CPU per dataset, 2026-12-22, load ~10). The region
     # is the binomial one at a 1e-3 false-alarm rate ([0.30, 0.95] for 68 %, [0.75, 1] for 95 %);
     # the check fails with probability 0.92 when the posterior sd is too small by sqrt(6), the
     # upper end of what ignoring correlated neighbours costs, 0.70 by 2, but only 0.23 by
@@ -142,7 +145,8 @@ def test_simulation_based_calibration_small():
     # over ell and h uses the same region: averaging correlated indicators cannot increase the
     # variance of the fraction.
     r = calibration_run(SBC_N, seed=3, fixed={"z0": 0.033, "theta0": 0.0, "s_extra_px": 0.1, "corr_length_px": 18.0},
-                        spacing_px=12.0, max_steps=3000, target_tau=20.0, tau_rtol=0.05, nwalkers=8)
+                        spacing_px=12.0, max_steps=3000, target_tau=20.0, tau_rtol=0.05, nwalkers=8,
+                        map_maxeval=1000)
     for lvl, p in (("68", 0.68), ("95", 0.95)):
         lo, hi = binomial_region(SBC_N, p)
         assert lo <= r["coverage_" + lvl] <= hi, r

@@ -535,14 +535,16 @@ def toy_problem(fixed: Mapping[str, float] | None = None, corr_parameter: bool =
 def calibration_run(n_datasets: int = 100, *, seed: int = 0, correlation: str = "ar1",
                     fixed: Mapping[str, float] | None = None, spacing_px: float = 6.0, max_steps: int = 6000,
                     target_tau: float = 50.0, tau_rtol: float = 0.05, nwalkers: int | None = None,
-                    progress: bool = False) -> dict[str, Any]:
+                    map_maxeval: int = 5000, progress: bool = False) -> dict[str, Any]:
     """Simulation-based calibration on the toy model: coverage of the 68 % and 95 % intervals.
 
     Each dataset draws its truth from the prior (the correlation length too, even when the
     likelihood does not fit it), simulates an AR(1)-correlated centerline, fits the MAP and samples
     the posterior; a parameter is covered when its truth lies inside the central interval.
     ``correlation='ar1'`` fits ``corr_length_px``; ``'thin'`` and ``'none'`` use the two-stage
-    plug-in of :func:`pipeline.infer.fit.fit_with_correlation`.
+    plug-in of :func:`pipeline.infer.fit.fit_with_correlation`. ``map_maxeval`` is the MAP fit's
+    evaluation budget (global stage and each of its 4 local polishes); the MAP only starts the
+    chains, so a problem with few free parameters needs less than the default.
     """
     from .fit import fit_map, fit_with_correlation
     from .likelihood import CenterlineData, Likelihood, LogPosterior
@@ -561,7 +563,7 @@ def calibration_run(n_datasets: int = 100, *, seed: int = 0, correlation: str = 
         obs = simulate_observation(model, truth, rng, spacing_px=spacing_px, corr_length_px=truth["corr_length_px"])
         data = CenterlineData(obs.points, obs.sigma, obs.s, name=f"sbc{k}")
         like = Likelihood([data], model, correlation=correlation)
-        kw = dict(n_starts=4, maxeval=5000, seed=seed + k)
+        kw = dict(n_starts=4, maxeval=map_maxeval, seed=seed + k)
         fit = fit_map(LogPosterior(params, like), params, **kw) if correlation == "ar1" else \
             fit_with_correlation(like, params, **kw)
         n_fit_bad += not fit.converged
