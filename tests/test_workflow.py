@@ -1,6 +1,6 @@
 """The Snakefile, run for real (subprocess snakemake from this venv, in temporary folders):
 
-- a three-point D sweep plus one deliberately bad point, with --keep-going, through the
+- a two-point D sweep plus one deliberately bad point, with --keep-going, through the
   cluster-generic executor and a local submit script when that plugin is installed (else the
   local executor): the good points finish, the summary puts each recovered D beside its truth and
   marks the bad point failed;
@@ -61,6 +61,15 @@ def snakemake(workdir: Path, *args: str, config: dict, timeout: float = HANG_GUA
 #: at 7e-10 when this was written), and every job costs seconds
 TINY = {"camera.width": 320, "camera.height": 200, "camera.fx": 400.0, "render.sub_rays": 4}
 
+#: the sweep fixture's D grid: the ends of the shipped d_three grid (3.0, 4.6, 7.0 x 1e-10). Two good
+#: points, not three (issue 15: the fixture was a third of the suite's work; each point is six
+#: submitted jobs, ~6 s CPU each, nearly all of it process start-up): two distinct truths still show
+#: each recovered D beside its own truth, and D = 4.6e-10 is recovered at full size by test_chain.
+GRID = [3.0e-10, 7.0e-10]
+GOOD = ("p000", "p001")
+#: the bad point, after the grid's points
+BAD = "p002"
+
 
 def make_sweep(folder: Path, name: str, bad_point: bool = True, **changes) -> Path:
     """The shipped d_three sweep at :data:`TINY` size, its base made absolute, plus (optionally) one
@@ -86,7 +95,7 @@ def base_config(tmp: Path, sweep: str) -> dict:
 @pytest.fixture(scope="module")
 def sweep_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("wf")
-    make_sweep(tmp / "sweeps", "t3")
+    make_sweep(tmp / "sweeps", "t3", grid={"medium.D": GRID})
     cfg = {**base_config(tmp, "t3"), "guided": True}
     if HAVE_CLUSTER_GENERIC:
         log = tmp / "submitted.txt"
@@ -113,21 +122,21 @@ def test_good_points_finish_bad_point_fails_and_is_marked(sweep_run):
     r, res = sweep_run["result"], sweep_run["res"]
     out = r.stdout + r.stderr
     assert r.returncode != 0, "the bad point must fail the run"
-    assert "Error in rule sweep_extract" in out and "p003" in out
-    for p in ("p000", "p001", "p002"):
+    assert "Error in rule sweep_extract" in out and BAD in out
+    for p in GOOD:
         assert (res / p / "fit.json").is_file(), out[-4000:]
-    assert not (res / "p003" / "centerline.csv").exists() and (res / "p003" / "photo.jpg").exists()
+    assert not (res / BAD / "centerline.csv").exists() and (res / BAD / "photo.jpg").exists()
     rows = rows_of(res / "summary.csv")
-    assert list(rows) == ["p000", "p001", "p002", "p003"]
-    assert [rows[p]["status"] for p in ("p000", "p001", "p002")] == ["ok"] * 3
-    assert rows["p003"]["status"].startswith("failed at extract") and "no laser beam found" in rows["p003"]["status"]
+    assert list(rows) == [*GOOD, BAD]
+    assert [rows[p]["status"] for p in GOOD] == ["ok"] * len(GOOD)
+    assert rows[BAD]["status"].startswith("failed at extract") and "no laser beam found" in rows[BAD]["status"]
     page = (res / "report.html").read_text()
     assert 'class="failed"' in page and page.count("data:image/png;base64,") >= 2
 
 
 def test_summary_shows_recovered_D_beside_truth(sweep_run):
     rows = rows_of(sweep_run["res"] / "summary.csv")
-    for p, truth in zip(("p000", "p001", "p002"), (3.0e-10, 4.6e-10, 7.0e-10)):
+    for p, truth in zip(GOOD, GRID, strict=True):
         r = rows[p]
         assert float(r["medium.D"]) == truth and float(r["D_true"]) == truth
         D, sd = float(r["D_fit"]), float(r["D_fit_sd"])
@@ -142,9 +151,9 @@ def test_summary_shows_recovered_D_beside_truth(sweep_run):
 @pytest.mark.skipif(not HAVE_CLUSTER_GENERIC, reason="snakemake-executor-plugin-cluster-generic is not installed")
 def test_jobs_ran_as_independent_submitted_scripts(sweep_run):
     lines = sweep_run["submit_log"].read_text().splitlines()
-    # one submission per job: 4 configs, 4 renders, 4 extractions, 3 fits (p003 stops at extract),
-    # 3 guided extractions and 3 guided fits
-    assert len(lines) == 21, lines
+    # one submission per job: 3 configs, 3 renders, 3 extractions, 2 fits (the bad point stops at
+    # extract), 2 guided extractions and 2 guided fits
+    assert len(lines) == 3 * 3 + 3 * 2, lines
     scripts = [ln.split()[2] for ln in lines]
     assert len(set(scripts)) == len(scripts)  # every job its own script, own process, sharing only files
 
@@ -152,7 +161,7 @@ def test_jobs_ran_as_independent_submitted_scripts(sweep_run):
 def test_removed_output_recomputes_only_its_stage(sweep_run):
     tmp, cfg, res = sweep_run["tmp"], sweep_run["cfg"], sweep_run["res"]
     keep = {p: {f: (res / p / f).stat().st_mtime_ns for f in ("config.yaml", "photo.jpg", "centerline.csv")}
-            for p in ("p000", "p001", "p002")}
+            for p in GOOD}
     fit0 = (res / "p000" / "fit.json").stat().st_mtime_ns
     (res / "p001" / "fit.json").unlink()
     r = snakemake(tmp, "--cores", "2", "--dry-run", config=cfg, check=True)
@@ -160,7 +169,7 @@ def test_removed_output_recomputes_only_its_stage(sweep_run):
     planned = {ln.split(":", 1)[1].strip() for ln in dry.splitlines() if ln.strip().startswith("output:")}
     planned = {q.strip() for s in planned for q in s.split(",")}
     assert "res/sweeps/t3/p001/fit.json" in planned
-    assert not any(("/p000/" in q or "/p002/" in q) for q in planned), planned
+    assert not any("/p000/" in q for q in planned), planned  # the other good point: nothing
     assert not any(q.endswith(("photo.jpg", "centerline.csv", "config.yaml")) and "/p001/" in q for q in planned), planned
     r = snakemake(tmp, "--cores", "2", "--keep-going", config=cfg)
     assert (res / "p001" / "fit.json").is_file(), r.stdout[-3000:]
@@ -172,10 +181,11 @@ def test_removed_output_recomputes_only_its_stage(sweep_run):
 
 def test_interrupted_run_resumes_without_recomputing(sweep_run):
     tmp, cfg, res = sweep_run["tmp"], sweep_run["cfg"], sweep_run["res"]
-    (res / "p002" / "fit.json").unlink()
-    log = res / "p002" / "logs" / "fit.log"
+    p = GOOD[-1]
+    (res / p / "fit.json").unlink()
+    log = res / p / "logs" / "fit.log"
     log.unlink()
-    photo = (res / "p002" / "photo.jpg").stat().st_mtime_ns
+    photo = (res / p / "photo.jpg").stat().st_mtime_ns
     proc = snakemake(tmp, "--cores", "1", "--keep-going", config=cfg, background=True)
     t0 = time.time()
     # the fit job has started once its shell opened the log; interrupt the run right then
@@ -184,18 +194,18 @@ def test_interrupted_run_resumes_without_recomputing(sweep_run):
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGTERM)
     proc.wait(timeout=HANG_GUARD_S)
-    assert not (res / "p002" / "fit.json").exists()  # nothing half-written
-    assert not list((res / "p002").glob(".fit.json*"))
+    assert not (res / p / "fit.json").exists()  # nothing half-written
+    assert not list((res / p).glob(".fit.json*"))
     r = snakemake(tmp, "--cores", "2", "--dry-run", "--rerun-incomplete", config=cfg, check=True)
     dry = r.stdout + r.stderr
     planned = [q.strip() for ln in dry.splitlines() if ln.strip().startswith("output:") for q in ln.split(":", 1)[1].split(",")]
-    assert any(q == "res/sweeps/t3/p002/fit.json" for q in planned), dry[-3000:]
-    # the bad point p003 is retried (its extraction never finished); nothing finished is redone
-    assert not any(q.endswith(("photo.jpg", "render.exr", "centerline.csv", "config.yaml")) and "/p003/" not in q
+    assert any(q == f"res/sweeps/t3/{p}/fit.json" for q in planned), dry[-3000:]
+    # the bad point is retried (its extraction never finished); nothing finished is redone
+    assert not any(q.endswith(("photo.jpg", "render.exr", "centerline.csv", "config.yaml")) and f"/{BAD}/" not in q
                    for q in planned), planned
     snakemake(tmp, "--cores", "2", "--keep-going", "--rerun-incomplete", config=cfg)
-    assert (res / "p002" / "fit.json").is_file()
-    assert (res / "p002" / "photo.jpg").stat().st_mtime_ns == photo
+    assert (res / p / "fit.json").is_file()
+    assert (res / p / "photo.jpg").stat().st_mtime_ns == photo
 
 
 def test_interrupted_chain_is_continued(tmp_path):
@@ -237,7 +247,7 @@ def test_guided_round_ran_on_every_good_point_and_is_summarised(sweep_run):
     from pipeline.workflow.guided import same_centerlines
     res = sweep_run["res"]
     rows = rows_of(res / "summary.csv")
-    for p in ("p000", "p001", "p002"):
+    for p in GOOD:
         d = res / p
         info = json.loads((d / "centerline_guided.json").read_text())["info"]
         assert info["guide"] == "fit MAP", info
@@ -252,7 +262,7 @@ def test_guided_round_ran_on_every_good_point_and_is_summarised(sweep_run):
         first = json.loads((d / "fit.json").read_text())
         assert float(rows[p]["D_fit_unguided"]) == pytest.approx(first["estimates"]["D"], rel=1e-5)
         assert float(rows[p]["time_extract_guided_s"]) > 0 and float(rows[p]["time_fit_guided_s"]) > 0
-    assert not (res / "p003" / "centerline_guided.csv").exists()
+    assert not (res / BAD / "centerline_guided.csv").exists()
 
 
 def test_guided_fit_refits_a_changed_centerline(sweep_run, tmp_path):
