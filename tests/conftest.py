@@ -1,4 +1,5 @@
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -30,13 +31,18 @@ SPLIT_GROUPS = {
 }
 
 # The groups go out in this order, the slowest first (longest first is what keeps two workers
-# finishing together; CI log of 2026-12-18, fresh clone, quiet machine: test_chain's fit fixture
-# 117-151 s, its one-photo posterior 129-136 s, the sweep fixture 82-104 s, the bright render 93 s;
-# test_sample's calibration ~90 s since it was halved); every other group follows in collection
-# order. The sort is stable: a group keeps its tests' order.
-SLOW_GROUPS_FIRST = ("test_chain.py", "test_chain.py::one_photo", "test_workflow.py", "test_extract_render.py::bright",
-                     "test_extract_render.py", "test_sample.py", "test_workflow.py::chain", "test_report.py",
-                     "test_centerline.py", "test_stratified.py")
+# finishing together). pytest-xdist's loadgroup scheduler hands a worker its next group as soon as
+# it has 2 tests or fewer left, so a one-test group (the one-photo posterior) brings the next group
+# along at once. Quiet fresh-clone run of 2026-12-22 (301-361 s), less issue 15's cuts: the
+# workflow file ~125 s (its sweep fixture 110 s with three good points, two now), test_sample ~90 s
+# (its calibration 60 s; its MAP fits now a fifth of the budget), test_extract_render with
+# test_centerline's bench ~60 s, test_chain ~55 s, its one-photo posterior 75 s (sigma0 free now,
+# converging in 2100 steps instead of 3600), test_render ~45 s (two 17 s tests), the interrupted
+# chain 33 s, the bright render ~20 s; every other group follows in collection order. The sort is
+# stable: a group keeps its tests' order.
+SLOW_GROUPS_FIRST = ("test_workflow.py", "test_sample.py", "test_extract_render.py", "test_chain.py",
+                     "test_chain.py::one_photo", "test_render.py", "test_workflow.py::chain",
+                     "test_extract_render.py::bright", "test_report.py", "test_centerline.py", "test_stratified.py")
 
 
 def _group(item) -> str:
@@ -69,22 +75,45 @@ def bouncing_render_case(tmp_path_factory) -> dict:
     return centerline.bench_render_case(CONFIGS / "bouncing_330.yaml", tmp_path_factory.mktemp("bouncing_render"))
 
 
+def _compiled_marker() -> Path:
+    """The file that says ``rrte compile`` finished into the current Numba cache folder.
+
+    The folder is keyed by the hash of rrte's Numba sources (``pipeline.numba_cache_dir``), and the
+    name carries the Numba, llvmlite and Python versions, whose change also invalidates a cache.
+    """
+    from importlib.metadata import version
+
+    import pipeline  # sets NUMBA_CACHE_DIR (a user's own wins)
+
+    tag = f"numba{version('numba')}-llvmlite{version('llvmlite')}-py{sys.version_info[0]}.{sys.version_info[1]}"
+    return Path(os.environ.get("NUMBA_CACHE_DIR") or pipeline.numba_cache_dir()) / f".rrte-compiled-{tag}"
+
+
 def pytest_sessionstart(session) -> None:
     """Under pytest-xdist, compile the Numba kernels once (``rrte compile``) before the workers start.
 
     Otherwise, on a fresh clone every worker, and every CLI subprocess the tests start before a
     cache file is written, compiles the same kernels: ~300 s of the suite's wall time there,
     against ~80 s for the two compile processes. Runs only in the controlling process; a
-    failure is reported and the tests, which will meet it again, go on.
+    failure is reported and the tests, which will meet it again, go on. Once it has succeeded
+    for a cache folder (:func:`_compiled_marker`) later sessions skip it: loading every kernel
+    to find it cached cost the suite's start ~34 s of wall at load 12 (2026-12-22). (Cache files
+    deleted by hand behind the marker are compiled again by the tests that need them.)
     """
     config = session.config
     if hasattr(config, "workerinput") or not config.getoption("numprocesses", None):
         return
+    tw = config.get_terminal_writer()
+    marker = _compiled_marker()
+    if marker.exists():
+        tw.line(f"rrte compile: Numba kernels already cached in {marker.parent}")
+        return
+    from pipeline import atomic
     from pipeline.workflow import compile as compile_cmd
 
-    tw = config.get_terminal_writer()
     try:
         took = compile_cmd.compile_kernels(progress=lambda line: tw.line(f"rrte compile: {line}"))
         tw.line(f"rrte compile: Numba kernels cached ({', '.join(f'{k} {v:.0f} s' for k, v in took.items())})")
+        atomic.write_text(marker, "rrte compile finished for this cache folder\n")
     except Exception as exc:  # the tests that use the failing stage report it properly
         tw.line(f"rrte compile failed ({exc.__class__.__name__}: {exc}); the tests compile as they go", red=True)
