@@ -76,16 +76,21 @@ def bouncing_render_case(tmp_path_factory) -> dict:
 
 
 def _compiled_marker() -> Path:
-    """The file that says ``rrte compile`` finished into the current Numba cache folder.
+    """The file that says ``rrte compile`` finished into the current Numba cache folder for this checkout.
 
-    The folder is keyed by the hash of rrte's Numba sources (``pipeline.numba_cache_dir``), and the
-    name carries the Numba, llvmlite and Python versions, whose change also invalidates a cache.
+    The folder is keyed by the hash of rrte's Numba sources (``pipeline.numba_cache_dir``); inside
+    it Numba keeps each source folder's kernels apart by that folder's absolute path, so a second
+    checkout of the same sources compiles its own (measured: a copy under /tmp recompiled every
+    kernel), and the marker's name carries a hash of the package's path, and the Numba, llvmlite
+    and Python versions, whose change also invalidates a cache.
     """
+    import hashlib
     from importlib.metadata import version
 
     import pipeline  # sets NUMBA_CACHE_DIR (a user's own wins)
 
-    tag = f"numba{version('numba')}-llvmlite{version('llvmlite')}-py{sys.version_info[0]}.{sys.version_info[1]}"
+    where = hashlib.sha1(str(Path(pipeline.__file__).resolve().parent).encode()).hexdigest()[:12]
+    tag = f"{where}-numba{version('numba')}-llvmlite{version('llvmlite')}-py{sys.version_info[0]}.{sys.version_info[1]}"
     return Path(os.environ.get("NUMBA_CACHE_DIR") or pipeline.numba_cache_dir()) / f".rrte-compiled-{tag}"
 
 
