@@ -343,3 +343,25 @@ def test_a_uniform_wall_seen_from_inside_the_graded_liquid_obeys_the_n2_law(z_ca
     T2 = 1 - 0.5 * sum(fresnel.fresnel(ng, 1.0, 1.0)[:2])
     attenuation = np.exp(-(cfg["medium"]["sigma_s"] + cfg["medium"]["sigma_a"]) * 0.01)  # 1 cm of liquid
     assert L == pytest.approx(n_cam**2 * T1 * T2 * attenuation * 0.01, rel=5e-3)
+
+
+@pytest.mark.parametrize("count", [16, 17])
+def test_laser_sub_rays_have_the_beams_centroid_and_spread_for_every_seed(count):
+    # issue 17: 16 scrambled Sobol sub-rays put the centroid up to 0.07 sd off the central ray and
+    # the spread up to 28 % off, so the beam's image sat a seed-dependent ~0.1 px off its central
+    # ray in the camera SBC (draw 6), which an image-offset correction rendered with another seed
+    # cannot predict; mirrored, moment-matched sub-rays have the beam's centroid and spread exactly
+    laser = {"position": [-0.05, 0.05, 0.033], "direction": [1.0, 0.0, 0.2], "waist": 1.5e-3,
+             "divergence": 1e-3, "power": 0.005, "wavelength": 5.32e-7}
+    d = np.asarray(laser["direction"]) / np.linalg.norm(laser["direction"])
+    u, v = ph._basis(d)
+    for seed in range(6):
+        pos, dirs, phase = ph.laser_rays(laser, count, seed, with_phase=True)
+        assert pos.shape == (count, 3) and np.all((phase >= 0) & (phase < 1))
+        off = pos - np.asarray(laser["position"])
+        tilt = dirs / (dirs @ d)[:, None] - d
+        for basis_vec in (u, v):
+            a, b = off @ basis_vec, tilt @ basis_vec
+            np.testing.assert_allclose([a.mean() / 0.75e-3, b.mean() / 0.5e-3], 0.0, atol=1e-9)
+            np.testing.assert_allclose(np.sqrt(np.mean(a ** 2)), 0.75e-3, rtol=1e-9)  # waist / 2
+            np.testing.assert_allclose(np.sqrt(np.mean(b ** 2)), 0.5e-3, rtol=2e-6)  # divergence / 2

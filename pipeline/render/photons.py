@@ -71,24 +71,41 @@ def laser_rays(laser: dict, count: int, seed: int = 0, qmc_points: bool = True,
     distribution; likewise the 1/e^2 half-angle ``divergence`` for the direction. With
     ``with_phase`` also return a fifth stratified coordinate in [0, 1) per ray (used to stagger
     the photons along the sub-rays, so that their spacing does not alias with the kernel).
+
+    With ``qmc_points`` (the renderer's sub-rays) the rays come in mirrored pairs (the offsets of
+    one ray negated in the other; the central ray added when ``count`` is odd), scaled so that
+    each offset's mean square is exactly the beam's: the sub-rays' centroid is the central ray and
+    their spread the beam's, whatever the seed. Sixteen scrambled Sobol points alone put the
+    centroid up to 0.07 standard deviations off and the spread up to 28 % off (issue 17): the
+    beam's image then sits a seed-dependent +-0.1 px off its central ray (camera_sbc draw 6),
+    which the image-offset correction, rendered with another seed, cannot predict.
     """
     origin = np.asarray(laser["position"], float)
     d = np.asarray(laser["direction"], float)
     d = d / np.linalg.norm(d)
     u, v = _basis(d)
     if qmc_points:
+        half = int(count) // 2
         with warnings.catch_warnings():  # any count is fine; powers of 2 are merely better balanced
             warnings.simplefilter("ignore", UserWarning)
-            z = qmc.Sobol(5, scramble=True, seed=seed).random(count)
+            z = qmc.Sobol(5, scramble=True, seed=seed).random(max(half, 1))[:half]
+        g = norm.ppf(np.clip(z[:, :4], 1e-12, 1 - 1e-12))
+        odd = [np.zeros((1, 4))] if count % 2 else []
+        g = np.vstack([g, -g, *odd])
+        rms = np.sqrt(np.mean(g ** 2, axis=0))
+        g = g / np.where(rms > 0, rms, 1.0)
+        # the mirror's photons staggered half a spacing from its twin's
+        phase = np.concatenate([z[:, 4], (z[:, 4] + 0.5) % 1.0, *([np.array([0.5])] if count % 2 else [])])
     else:
         z = np.random.default_rng(seed).random((count, 5))
-    g = norm.ppf(np.clip(z[:, :4], 1e-12, 1 - 1e-12))
+        g = norm.ppf(np.clip(z[:, :4], 1e-12, 1 - 1e-12))
+        phase = z[:, 4]
     sw, sa = laser["waist"] / 2.0, laser["divergence"] / 2.0
     pos = origin + sw * (g[:, :1] * u + g[:, 1:2] * v)
     dirs = d + sa * (g[:, 2:3] * u + g[:, 3:4] * v)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     if with_phase:
-        return pos, dirs, z[:, 4]
+        return pos, dirs, phase
     return pos, dirs
 
 
