@@ -422,13 +422,15 @@ def true_camera_control(seed: int, folder: str | os.PathLike, sampler: dict | No
     cfg = fit_config(truth, seed, d / "camera.yaml", sampler)
     cfg["camera"] = rcfg["camera"]
     cfg["fit"]["camera_uncertainty"] = False
-    (out / "experiment.yaml").write_text(yaml.safe_dump(cfg))
+    from ..atomic import write_text
+
+    write_text(out / "experiment.yaml", yaml.safe_dump(cfg))
     csv = out / "c.csv"
-    if not csv.is_file():
+    if not csv.is_file():  # a rerun keeps c.csv, so it must never be left half-written
         side = json.loads((d / "c.json").read_text())
         side.pop("experiment", None)  # the points are the draw's; the config differs in its camera only
-        (out / "c.json").write_text(json.dumps(side))
-        csv.write_text((d / "c.csv").read_text())
+        write_text(out / "c.json", json.dumps(side))
+        write_text(csv, (d / "c.csv").read_text())
     if not (out / "fit.json").is_file():
         _rrte("fit", str(csv), "-c", str(out / "experiment.yaml"), "-o", str(out / "fit.json"))
     if not (out / "chain.json").is_file():
