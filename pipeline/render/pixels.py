@@ -2,25 +2,35 @@
 
 A pixel's value is the integral of the image irradiance against a pixel filter f centred on it
 (``box``: the pixel's square, a sensor with a full fill factor; ``tent``: the separable triangle
-of half-width 1 px; ``gaussian``: sigma = 0.5 px, the default of Mitsuba 3 and close to a
-real lens's blur plus the pixel). A hard-edged scene filtered by the box keeps edges one pixel
-sharp, and sub-pixel corner detectors (OpenCV's ``cornerSubPix``) are then biased by up to
+of half-width 1 px; ``gaussian``: sigma = ``render.pixel_filter_sigma``, 0.5 px by default as in
+Mitsuba 3, about a real lens's blur plus the pixel). A hard-edged scene filtered by the box
+keeps edges one pixel sharp, and sub-pixel corner detectors (OpenCV's ``cornerSubPix``) are then biased by up to
 ~0.1 px depending on where the edge falls in the pixel, however many rays are traced (measured:
 0.068 px rms at 64 rays/px on the BOS board); the Gaussian's smooth edges remove that bias. With ``n`` camera rays per pixel we estimate it by filter
 importance sampling (Ernst et al., "Filter importance sampling", 2006): the sample offsets are
 drawn from f itself, so every sample weighs 1/n and a pixel needs no neighbours' samples (the
 tiles of :mod:`pipeline.render.render` stay independent).
 
-The offsets are stratified and jittered: the filter's domain is cut into k x k strata of equal
-mass (k = ``render.supersample``) and each sample is uniform in its own stratum, from a hash of
-(seed, pixel index, sample) (SplitMix64). An edge crossing a pixel is then located with about
-half the error of k^2 independent samples (one row or column of strata straddles it), the
-estimate stays unbiased, and the errors of neighbouring pixels are independent, so corner
-detectors average them down instead of inheriting the fixed-pattern bias of a regular k x k
-grid (the ±0.15 px corner aliasing of issue 14). A sample depends only on its pixel, not on
-the thread or tile that computes it, so an image is the same for any number of threads. One
-ray per pixel is the pixel centre. (R2 low-discrepancy points with a per-pixel shift were
-tried and are worse on random edges at 16 samples: 0.064 vs 0.053 rms of the covered fraction.)
+The offsets are correlated multi-jittered (Kensler, "Correlated multi-jittered sampling",
+Pixar 2013): the filter's domain is cut into k x k cells of equal mass (k = ``render.supersample``),
+one sample in each, and each cell's sub-cell is chosen by two permutations (one of the rows,
+shared by the columns, and one of the columns) so that the samples' x also fill k^2 strata of
+equal mass, one each, and so do their y; the rest is a uniform jitter, from a hash of (seed,
+pixel index, sample) (SplitMix64). The estimate stays unbiased. A near-axial edge (the BOS
+board's, any rectified target's) is then integrated like k^2 stratified samples in one
+dimension, not k: on the BOS crop the corners' sampling noise at 8 x 8 rays on the edges halved
+(0.0255 -> 0.0122 px rms, Gaussian sigma 0.5, docs/renderer.md). The errors of neighbouring
+pixels are independent, so corner detectors average them down instead of inheriting the
+fixed-pattern bias of a regular grid (the ±0.15 px corner aliasing of issue 14). A sample
+depends only on its pixel, not on the thread or tile that computes it, so an image is the same
+for any number of threads. One ray per pixel is the pixel centre. (R2 low-discrepancy points
+with a per-pixel shift were tried and are worse on random edges at 16 samples: 0.064 vs 0.053
+rms of the covered fraction.)
+
+The Gaussian's sigma (``render.pixel_filter_sigma``, default 0.5 px) sets how band-limited the
+image is: OpenCV's ``cornerSubPix`` on an exactly filtered hard checkerboard is off by 0.045 px
+rms at 0.5 (an aliasing error that follows where the corner falls in its pixel), 0.028 at 0.7,
+0.018 at 1.0 (``tests/test_bos_corners.py``).
 
 The lens: :func:`pipeline.optics.camera.distort_point` (OpenCV's model) inverted by Newton's
 method, so the rays equal :meth:`pipeline.optics.camera.Camera.pixel_rays`.
@@ -37,7 +47,8 @@ from ..optics import camera as cammod
 
 FILTERS = {"box": 0, "tent": 1, "gaussian": 2}
 BOX, TENT, GAUSSIAN = 0, 1, 2
-GAUSSIAN_SIGMA = 0.5  # px (Mitsuba 3's default reconstruction filter)
+GAUSSIAN_SIGMA = 0.5  # px (Mitsuba 3's default reconstruction filter; render.pixel_filter_sigma)
+MAX_K = 16  # samples per axis (render.edge_supersample's maximum)
 
 
 @njit(cache=True, inline="always")
@@ -86,19 +97,41 @@ def _normal_inverse(u):
         (((((_NB[0] * r + _NB[1]) * r + _NB[2]) * r + _NB[3]) * r + _NB[4]) * r + 1.0)
 
 
+#: keys of a pixel's hashes: its samples' jitter (j < 256, k <= 16) and its two permutations
+_KEYS_PER_PIXEL = 1024
+
+
 @njit(cache=True, inline="always")
-def sample_offset(j, k, seed, index, filt):
-    """Offset (px) from the pixel centre of sample ``j`` of the k x k jittered strata of pixel
-    ``index``, drawn from the filter ``filt``; k = 1 is the centre."""
+def _rank(seed, index, salt, i, k):
+    """Position of ``i`` in a random permutation of 0..k-1 of (seed, pixel index, salt): the rank of
+    its hash among the k hashes (stateless, so a sample needs no per-pixel table)."""
+    base = index * _KEYS_PER_PIXEL + 256 * salt
+    hi, _ = pixel_shift(seed, base + i)
+    r = 0
+    for q in range(k):
+        hq, _ = pixel_shift(seed, base + q)
+        if hq < hi or (hq == hi and q < i):
+            r += 1
+    return r
+
+
+@njit(cache=True, inline="always")
+def sample_offset(j, k, seed, index, filt, sigma):
+    """Offset (px) from the pixel centre of sample ``j`` of pixel ``index``'s k x k correlated
+    multi-jittered samples (module docstring), drawn from the filter ``filt`` (``sigma``: the
+    Gaussian's, px); k = 1 is the centre."""
     if k == 1:
         return 0.0, 0.0
-    jx, jy = pixel_shift(seed, index * 64 + j)  # k <= 8: 64 samples a pixel at most
-    ux = (j % k + jx) / k
-    uy = (j // k + jy) / k
+    ci, rj = j % k, j // k
+    jx, jy = pixel_shift(seed, index * _KEYS_PER_PIXEL + j)
+    # column ci's k samples fill its k sub-columns in the order of one permutation of the rows,
+    # row rj's its k sub-rows in that of one of the columns: k^2 strata in x and in y
+    ux = (ci + (_rank(seed, index, 1, rj, k) + jx) / k) / k
+    uy = (rj + (_rank(seed, index, 2, ci, k) + jy) / k) / k
     if filt == TENT:
         return _tent_inverse(ux), _tent_inverse(uy)
-    if filt == GAUSSIAN:  # separable, so each axis keeps its k strata (board edges are near-axial)
-        return GAUSSIAN_SIGMA * _normal_inverse(ux), GAUSSIAN_SIGMA * _normal_inverse(uy)
+    if filt == GAUSSIAN:  # separable, so each axis keeps its k^2 strata (board edges are near-axial)
+        return sigma * _normal_inverse(ux), sigma * _normal_inverse(uy)
     return ux - 0.5, uy - 0.5
 
 
@@ -158,13 +191,26 @@ def pixel_directions(cam: cammod.Camera, pixels: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def _offsets(k, filt, seed, index, out):
+def _offsets(k, filt, seed, index, sigma, out):
     for j in range(k * k):
-        out[j, 0], out[j, 1] = sample_offset(j, k, seed, index, filt)
+        out[j, 0], out[j, 1] = sample_offset(j, k, seed, index, filt, sigma)
 
 
-def sample_offsets(k: int, filt: str = "box", seed: int = 0, index: int = 0) -> np.ndarray:
+def sample_offsets(k: int, filt: str = "box", seed: int = 0, index: int = 0,
+                   sigma: float = GAUSSIAN_SIGMA) -> np.ndarray:
     """The k x k sub-pixel offsets (px) the renderer uses for pixel ``index`` (for tests, plots)."""
+    if not 1 <= k <= MAX_K:
+        raise ValueError(f"k = {k}: 1 to {MAX_K} samples per axis")
     out = np.empty((k * k, 2))
-    _offsets(k, FILTERS[filt], seed, index, out)
+    _offsets(k, FILTERS[filt], seed, index, float(sigma), out)
     return out
+
+
+def filter_reach(pixel_filter: str, sigma: float = GAUSSIAN_SIGMA) -> int:
+    """Pixels (Chebyshev) beyond which an edge does not change a pixel: the box's 1, the tent's
+    2, the Gaussian's ceil(3.72 sigma) (mass beyond it < 1e-4), at least 2."""
+    if pixel_filter == "box":
+        return 1
+    if pixel_filter == "tent":
+        return 2
+    return max(2, int(math.ceil(3.72 * sigma)))

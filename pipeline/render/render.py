@@ -275,7 +275,7 @@ def _render_kernel(origins, dirs, boxes, box_med, kinds, pars, tab, off, sigt, o
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _camera_kernel(row0, row1, W, tile, order, kmap, filt, seed, center, lens, lk, tilt, Rm,
+def _camera_kernel(row0, row1, W, tile, order, kmap, filt, fsig, seed, center, lens, lk, tilt, Rm,
                    boxes, box_med, kinds, pars, tab, off, sigt, opts, exact, liquid_box, tank_box, n2cam,
                    grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g, bg, mk, mtex, beam_y,
                    want_map, out, out_map, out_steps):
@@ -308,7 +308,7 @@ def _camera_kernel(row0, row1, W, tile, order, kmap, filt, seed, center, lens, l
                     continue
                 acc0, acc1 = 0.0, 0.0
                 for j in range(k * k):
-                    du, dv = px.sample_offset(j, k, seed, r * W + c, filt)
+                    du, dv = px.sample_offset(j, k, seed, r * W + c, filt, fsig)
                     px.pixel_direction(c + du, r + dv, lens, lk, tilt, Rm, d)
                     nsteps += _shade(center, d, boxes, box_med, kinds, pars, tab, off, sigt, opts, exact, liquid_box,
                                      tank_box, n2cam, grid_o, cell, gshape, gstart, gpos, gdir, gpow, radius, g,
@@ -415,13 +415,14 @@ def estimate_memory(cfg: dict) -> float:
 EDGE_CONTRAST = 0.05
 
 
-def edge_pixels(centre: np.ndarray, pixel_filter: str) -> np.ndarray:
+def edge_pixels(centre: np.ndarray, pixel_filter: str, sigma: float = px.GAUSSIAN_SIGMA) -> np.ndarray:
     """Pixels whose filter footprint an edge may cross: where the radiance at the pixel centres
-    within one pixel (the box filter's reach) or two (tent, Gaussian) differs by more than
-    :data:`EDGE_CONTRAST` of the largest."""
+    within the filter's reach (:func:`pipeline.render.pixels.filter_reach`: one pixel for the
+    box, two for the tent and the Gaussian of sigma 0.5 px, three for sigma 0.7) differs by more
+    than :data:`EDGE_CONTRAST` of the largest."""
     from scipy.ndimage import maximum_filter, minimum_filter
 
-    size = 3 if pixel_filter == "box" else 5
+    size = 2 * px.filter_reach(pixel_filter, sigma) + 1
     hi, lo = maximum_filter(centre, size=size, mode="nearest"), minimum_filter(centre, size=size, mode="nearest")
     return hi - lo > EDGE_CONTRAST * hi
 
@@ -458,6 +459,7 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
     lens, lk, tilt, Rm = px.lens_params(cam)
     exact = exact_camera_rays(cfg, kinds)
     k, ke = r["supersample"], r["edge_supersample"] or r["supersample"]
+    fsig = float(r.get("pixel_filter_sigma") or px.GAUSSIAN_SIGMA)  # optional key: absent, Mitsuba's 0.5
     out = np.zeros((H, W, 2))
     rmap = np.full((H, W, 8), np.nan) if want_map else np.zeros((1, 1, 8))
     band = 8 * _TILE
@@ -474,8 +476,8 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
             nt = ntx * ((r1 - r0 + _TILE - 1) // _TILE)
             order = np.random.default_rng(nt).permutation(nt)  # fixed: it only balances the threads
             st = np.zeros(nt, np.int64)
-            _camera_kernel(r0, r1, W, _TILE, order, kmap[r0:r1], px.FILTERS[r["pixel_filter"]], r["seed"], cam.center,
-                           lens, lk, tilt, Rm, boxes, box_med, kinds, pars, tab, off, sigt, opts, exact,
+            _camera_kernel(r0, r1, W, _TILE, order, kmap[r0:r1], px.FILTERS[r["pixel_filter"]], fsig, r["seed"],
+                           cam.center, lens, lk, tilt, Rm, boxes, box_med, kinds, pars, tab, off, sigt, opts, exact,
                            boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), n2cam, grid.origin, grid.cell, grid.shape,
                            grid.start, grid.position, grid.direction, grid.power, r["kernel_radius"], hg_g, bg, mk,
                            mtex, float(cfg["laser"]["position"][1]), with_map, image[r0:r1],
@@ -488,7 +490,7 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
     if passes == 2:  # a pilot of pixel centres finds the edges, which then get ke x ke samples
         pilot = np.zeros((H, W, 2))
         steps += run(np.ones((H, W), np.uint8), pilot, want_map)
-        edges = edge_pixels(pilot.sum(axis=2), r["pixel_filter"])
+        edges = edge_pixels(pilot.sum(axis=2), r["pixel_filter"], fsig)
         kmap[edges] = ke
         if k == 1:  # one ray away from the edges: the pilot's
             out[:] = pilot
