@@ -4,11 +4,12 @@ its exact ray map.
 The scene of issue 14: a 0.5 x 0.1 m tank with 12 cm of liquid (the 24 h sucrose profile of
 ``configs/checkerboard.yaml``, and plain water), a checkerboard with hard edges 2 mm behind the
 back glass, no laser, no scattering, seen at 1600 x 1000 px with fx = 2200 px. Each image is
-rendered with ``rays_per_px`` stratified-jittered camera rays per pixel and ``edge_rays_per_px``
-in the pixels near an edge, drawn from ``pixel_filter`` (:mod:`pipeline.render.pixels`; the
-bench's choice, ``BENCH_*``, is a user's for corner detection); OpenCV's ``cornerSubPix`` locates the board's corners in it, and
-each is compared with where the exact ray map (the pixel centres' camera rays, traced by the same
-tracer; ``rrte simulate --raymap``) says that corner is seen. Only corners seen through the
+rendered with ``rays_per_px`` multi-jittered camera rays per pixel and ``edge_rays_per_px`` in
+the pixels near an edge, drawn from ``pixel_filter`` (:mod:`pipeline.render.pixels`; the bench's
+choice, ``BENCH_*``, is a user's for corner detection); OpenCV's ``cornerSubPix`` locates the
+board's corners in it after a smoothing by :data:`DETECT_BLUR`, and each is compared with where
+the exact ray map (the pixel centres' camera rays, traced by the same tracer; ``rrte simulate
+--raymap``) says that corner is seen. Only corners seen through the
 liquid, away from its surface and the glass edges, are counted.
 
 Figures: ``seconds_wall`` (the render, photons to image), ``cpu_over_wall`` (process CPU / wall
@@ -29,12 +30,19 @@ from .. import config
 from . import render
 
 _WIN = 7  # cornerSubPix half-window, px (squares are ~26 px)
+#: sigma (px) of the Gaussian the image is smoothed by before cornerSubPix: the detector's
+#: bilinear resampling and central differences alias on edges sharper than ~1 px (0.045 px rms
+#: on exactly filtered sigma-0.5 corners, 0.020 after this; docs/renderer.md). A symmetric blur
+#: leaves an X-junction's saddle where it is.
+DETECT_BLUR = 1.0
 
 
 def bos_config(water: bool = False, width: int = 1600, height: int = 1000, fx: float = 2200.0,
-               rays_per_px: int = 16, pixel_filter: str = "box", edge_rays_per_px: int | None = None) -> dict:
+               rays_per_px: int = 16, pixel_filter: str = "box", edge_rays_per_px: int | None = None,
+               sigma: float | None = None) -> dict:
     """The BOS scene (module docstring); ``water``: a homogeneous n = 1.333 liquid instead;
-    ``edge_rays_per_px``: that many in the pixels near an edge (``render.edge_supersample``)."""
+    ``edge_rays_per_px``: that many in the pixels near an edge (``render.edge_supersample``);
+    ``sigma``: the Gaussian filter's (``render.pixel_filter_sigma``; None: its default)."""
     cfg = config.load(config.DEFAULT_CONFIG.with_name("checkerboard.yaml"))
     t = cfg["tank"]
     t.update(inner_length=0.5, inner_width=0.1, inner_height=0.15, liquid_height=0.12)
@@ -47,6 +55,8 @@ def bos_config(water: bool = False, width: int = 1600, height: int = 1000, fx: f
     cfg["camera"].update(width=width, height=height, fx=fx, cx=None, cy=None,
                          position=[0.25, -0.75, 0.06], target=[0.25, 0.05, 0.06])
     cfg["render"].update(laser=False, supersample=k, pixel_filter=pixel_filter, edge_supersample=ke)
+    if sigma is not None:
+        cfg["render"]["pixel_filter_sigma"] = float(sigma)
     cfg["render"]["background"].update(type="checkerboard", plane_y=0.1 + t["wall_thickness"] + 0.002,
                                        origin=[-0.01, -0.01], square=0.01, squares=[52, 14], edge_softness=0.0)
     return cfg
@@ -105,16 +115,24 @@ def _smooth(patch: np.ndarray, tol: float) -> bool:
     return bool(np.abs(A @ coef - y).max() < tol)
 
 
-def corner_errors(img: np.ndarray, exact: np.ndarray) -> np.ndarray:
-    """Distances (px) between OpenCV's sub-pixel corners, started at the nearest pixel, and ``exact``."""
+def corner_offsets(img: np.ndarray, exact: np.ndarray, blur: float = DETECT_BLUR) -> np.ndarray:
+    """OpenCV's sub-pixel corners of ``img`` smoothed by a Gaussian of ``blur`` px (0: none),
+    started at the pixel nearest ``exact`` (k, 2), minus ``exact``."""
     import cv2
 
     g = img.astype(np.float32)
     g = (g - g.min()) / max(float(g.max() - g.min()), 1e-30)
+    if blur > 0:
+        g = cv2.GaussianBlur(g, (0, 0), blur)
     start = np.round(exact).astype(np.float32).reshape(-1, 1, 2)
     det = cv2.cornerSubPix(g, start, (_WIN, _WIN), (-1, -1),
                            (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)).reshape(-1, 2)
-    return np.hypot(*(det - exact).T)
+    return det - exact
+
+
+def corner_errors(img: np.ndarray, exact: np.ndarray) -> np.ndarray:
+    """Distances (px) between OpenCV's sub-pixel corners (:func:`corner_offsets`) and ``exact``."""
+    return np.hypot(*corner_offsets(img, exact).T)
 
 
 def run_scene(cfg: dict) -> dict:
@@ -141,16 +159,18 @@ def run_scene(cfg: dict) -> dict:
 
 
 #: the bench's anti-aliasing, a user's choice for corner detection on hard edges, chosen by
-#: measurement (docs/renderer.md): the Gaussian filter, whose corner error falls with the rays
-#: (the box filter's does not), one ray in flat pixels and BENCH_EDGE_RAYS in edge pixels
-BENCH_FILTER, BENCH_RAYS, BENCH_EDGE_RAYS = "gaussian", 1, 64
+#: measurement (docs/renderer.md): the Gaussian filter of sigma BENCH_SIGMA px (Mitsuba's),
+#: one ray in flat pixels and BENCH_EDGE_RAYS multi-jittered ones in the pixels near an edge;
+#: the corners are found after smoothing by DETECT_BLUR
+BENCH_FILTER, BENCH_SIGMA, BENCH_RAYS, BENCH_EDGE_RAYS = "gaussian", 0.5, 1, 36
 
 
 def bench_bos(width: int = 1600, height: int = 1000, rays_per_px: int = BENCH_RAYS,
-              edge_rays_per_px: int | None = BENCH_EDGE_RAYS, pixel_filter: str = BENCH_FILTER) -> dict:
+              edge_rays_per_px: int | None = BENCH_EDGE_RAYS, pixel_filter: str = BENCH_FILTER,
+              sigma: float | None = BENCH_SIGMA) -> dict:
     """The BOS bench's JSON figures (module docstring): the sucrose scene, and ``water``."""
     kw = dict(width=width, height=height, rays_per_px=rays_per_px, edge_rays_per_px=edge_rays_per_px,
-              pixel_filter=pixel_filter)
+              pixel_filter=pixel_filter, sigma=sigma)
     small = bos_config(**{**kw, "width": 160, "height": 100})
     render.render(small, progress=False, want_map=True)  # compile the kernels outside the timings
     load0 = os.getloadavg()
@@ -159,6 +179,7 @@ def bench_bos(width: int = 1600, height: int = 1000, rays_per_px: int = BENCH_RA
     out["load_average_1min"] = [load0[0], os.getloadavg()[0]]
     out["cpu_count"] = os.cpu_count()
     out["pixel_filter"] = pixel_filter
+    out["pixel_filter_sigma"] = sigma
     out["edge_rays_per_px"] = edge_rays_per_px
     out["camera_rays"] = out["water"]["camera_rays"] = small["render"]["camera_rays"]
     return out
