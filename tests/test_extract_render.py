@@ -86,28 +86,40 @@ def test_predicted_entry_matches_truth(case):
 
 @pytest.fixture(scope="module")
 def bending(tmp_path_factory):
-    return C.bench_render_case(CONFIG.with_name("bending.yaml"), tmp_path_factory.mktemp("bending"))
+    from pipeline.measure.centerline.bench import bending_scene_case
+    return bending_scene_case(tmp_path_factory.mktemp("bending"))
 
 
-# configs/bending.yaml at 800 x 500 px: the beam widens from sigma 0.75 px to 3.4 px along the image
-# (the gradient bends its lower part more); the fits are judged against the beam's own width trend
-# along it (it was the whole beam's median: completeness 0.833, the far third flagged as too wide).
-# Measured (clean / photo): completeness 0.909 / 0.914, rms 0.073 / 0.116 px. Two causes:
-# * 48 laser sub-rays do not sample a beam that widens 4x: past x ~ 700 px the render is separate
-#   streaks, one per sub-ray, not a beam (with 384 sub-rays completeness is 0.9986 / 0.9973);
-# * the Gaussian profile's peak leaves the central ray as the beam widens and skews: 0.26 px above
-#   it at x = 700 px, 0.43 px at 4.2 px width (384 sub-rays: rms 0.140 / 0.154 px), where the
-#   intensity centroid across the beam stays within 0.03 px of the central ray that the truth
-#   (and the forward model) projects.
-@pytest.mark.xfail(strict=True, reason="bending scene: 48 sub-rays render streaks past x ~ 700 px (completeness "
-                                       "0.909 clean) and the Gaussian peak of the widening, skewed beam lies up to "
-                                       "0.43 px off the central ray (rms 0.140 px with 384 sub-rays); see above")
+# configs/bending.yaml at 800 x 500 px (tests/data/bending_scene, make_bending_scene.py): the beam
+# widens from sd 1.1 px to 4.6 px along the image and skews (the gradient bends its lower part
+# more); the fits are judged against the beam's own width trend along it. Rendered, as this test
+# did before, with 48 sub-rays, the far third is one streak per sub-ray (completeness 0.931 clean,
+# 0.926 photo): no camera sees that; the committed render has 1024 (photons every 0.4 mm), where
+# the streaks are gone (docs/extraction.md, "Continuous beams"). The truth is the beam image's
+# centre the fit's forward model predicts (central ray + image offset, pipeline.infer.image_offset;
+# here from the clean radiance, pipeline.measure.centerline.image_centre), which lies up to 0.45 px
+# off the central ray at the far end: against the central ray the clean rms would be 0.131 px.
 def test_bending_scene_defaults(bending):
     for kind, rms_max in (("clean", 0.1), ("photo", 0.3)):
         r = bending[kind]
+        assert r["true_length_px"] > 700
         assert r["rms_px"] < rms_max and r["completeness"] >= 0.98 and r["max_false_segment_px"] <= 5.0
         assert r["outside_image"] == 0
 
+
+def test_bending_scene_truth_is_the_image_centre_not_the_central_ray(bending):
+    # the truth the bars use leaves the central ray where the beam widens and skews, by the offset
+    # the image-offset model predicts; the extraction follows it there, not the central ray
+    from pipeline.workflow.synthetic_beam import distance_to_polyline
+    truth = bending["truth"]
+    (c,), (p,) = truth["central_ray"], truth["pieces"]
+    d = distance_to_polyline(p, c)[0]
+    assert np.max(d[p[:, 0] < 300]) < 0.05 and np.max(d[p[:, 0] > 700]) > 0.3
+    cl = bending["clean_centerline"]
+    xy = cl.xy()[cl.valid]
+    far = xy[:, 0] > 700
+    assert np.sqrt(np.mean(distance_to_polyline(xy[far], p)[0] ** 2)) < 0.1
+    assert np.sqrt(np.mean(distance_to_polyline(xy[far], c)[0] ** 2)) > 0.2
 
 
 @pytest.fixture(scope="module")

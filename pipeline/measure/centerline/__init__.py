@@ -43,7 +43,8 @@ user's ``extract.keep`` / ``extract.drop`` regions), :mod:`.path` (5), :mod:`.pr
 :mod:`.extract` runs them in order, :mod:`.output` writes the CSV, sidecar and overlay and is the
 ``rrte extract`` command, :mod:`.settings` holds the config section, :mod:`.result` the returned
 types, :mod:`.bench` is ``rrte bench extract``, :mod:`.offsets` measures the signed offset of a
-centerline from a true curve (a bias of the centre, issue 17).
+centerline from a true curve (a bias of the centre, issue 17), :mod:`.image_centre` the beam
+image's centre on a clean render's radiance (the truth of the render test scenes).
 """
 
 from .settings import EXTRACT_DEFAULTS, extract_config  # noqa: F401

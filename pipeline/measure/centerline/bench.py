@@ -22,6 +22,8 @@ from .settings import EXTRACT_DEFAULTS, extract_config
 REAL_SCENE = Path(__file__).resolve().parents[3] / "tests" / "data" / "real_scene"
 #: the sharp profile that splits the beam (issue 16; tests/data/split_scene/make_split_scene.py)
 SPLIT_SCENE = REAL_SCENE.parent / "split_scene"
+#: configs/bending.yaml's widening, skewing beam, rendered continuous (tests/data/bending_scene/make_bending_scene.py)
+BENDING_SCENE = REAL_SCENE.parent / "bending_scene"
 
 
 # =================================================================================================
@@ -60,10 +62,13 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
         cluttered test photo of tests/data/real_scene (:func:`real_scene_case`; absent without it),
         the same with the suffix ``_x2`` on the scene at twice the resolution and ``_x2_prior_guide``
         there with ``--guide prior``; ``completeness_split_scene``, ``points_over_3px_split_scene``,
-        ``median_px_split_scene``, ``max_px_split_scene`` on the beam a sharp layer splits
+        ``median_px_split_scene``, ``max_px_split_scene``, ``rms_px_split_scene`` on the beam a sharp layer splits
         (tests/data/split_scene, :func:`split_scene_case`; absent without it or with
         ``include_split=False``: three more extractions), the same with the
         suffix ``_prior_guide`` and ``_truth_guide`` (a fit guide at the scene's own parameters);
+        ``rms_px_bending_scene_clean``, ``completeness_bending_scene_clean``,
+        ``max_false_segment_px_bending_scene_clean`` and the same ``_photo`` on the widening beam of
+        tests/data/bending_scene (:func:`bending_scene_case`);
         ``seconds_1600x1000`` and ``seconds_24mp`` (wall time of :func:`extract` on the
         decoded photo, this machine), and ``threads``.
     """
@@ -139,6 +144,15 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
             out["completeness_" + key] = rs["completeness"]
             out["points_over_1px_" + key] = rs["points_over_1px"]
             out["rms_px_" + key] = rs["rms_px"]
+    # the widening, skewing beam of configs/bending.yaml, rendered continuous (1024 sub-rays),
+    # against the beam image's centre (the forward model's central ray plus its image offset)
+    if (BENDING_SCENE / "photo.jpg").is_file():
+        import tempfile
+        with tempfile.TemporaryDirectory() as td:
+            bs = bending_scene_case(td)
+        for kind in ("clean", "photo"):
+            for fig in ("rms_px", "completeness", "max_false_segment_px"):
+                out[f"{fig}_bending_scene_{kind}"] = bs[kind][fig]
     # the beam split by a sharp layer: how much of its bent part's image is followed, from the
     # image alone, with the prior's and the truth's guide (docs/extraction.md says how far it falls short)
     if include_split and (SPLIT_SCENE / "photo.jpg").is_file():
@@ -147,7 +161,7 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
                            ("split_scene_truth_guide", "truth")):
             with tempfile.TemporaryDirectory() as td:
                 rs = split_scene_case(td, guide=guide)
-            for fig in ("completeness", "points_over_3px", "median_px", "max_px"):
+            for fig in ("completeness", "points_over_3px", "median_px", "max_px", "rms_px"):
                 out[f"{fig}_{key}"] = rs[fig]
     out["threads"] = int(get_num_threads())
     return out
@@ -279,13 +293,22 @@ def bench_render_case(config_path: str | os.PathLike, workdir: str | os.PathLike
     overlap = 2.0 * 2.3548 * float(extract_config(cfg.get("extract"))["beam_sigma_px"])  # two FWHM
     out: dict[str, Any] = {"config": str(cfg_path), "exr": str(exr), "jpg": str(jpg), "truth": truth,
                            "overlap_px": overlap}
+    return {**out, **_clean_and_photo(cfg, cfg_path, exr, jpg, truth, overlap, workdir)}
+
+
+def _clean_and_photo(cfg: dict, cfg_path: Path, exr: Path, jpg: Path, truth: dict, overlap: float,
+                     workdir: Path) -> dict[str, Any]:
+    """Extract a render's clean EXR and its photo with the config's defaults and compare each with
+    the truth: ``clean`` and ``photo`` (figures, ``seconds``, ``outside_image``) and their centerlines."""
+    W, H = cfg["camera"]["width"], cfg["camera"]["height"]
+    out: dict[str, Any] = {}
     for name, img_path in (("clean", exr), ("photo", jpg)):
         t0 = time.perf_counter()
         cl = extract_file(img_path, cfg, workdir / f"{name}.csv", overlay=workdir / f"{name}.png",
                           config_source=str(cfg_path))
         r = compare_to_render_truth(cl, truth, overlap)
         r["seconds"] = time.perf_counter() - t0
-        r["outside_image"] = int(np.sum((cl.x < -0.5) | (cl.x > width - 0.5) | (cl.y < -0.5) | (cl.y > height - 0.5)))
+        r["outside_image"] = int(np.sum((cl.x < -0.5) | (cl.x > W - 0.5) | (cl.y < -0.5) | (cl.y > H - 0.5)))
         out[name] = r
         out[name + "_centerline"] = cl
     return out
@@ -366,10 +389,33 @@ def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None
     try:
         r = real_scene_case(workdir, scene_dir=SPLIT_SCENE, guide=guide)
     except NoBeamError:
-        return {"completeness": 0.0, "points_over_3px": None, "median_px": None, "max_px": None}
+        return {"completeness": 0.0, "points_over_3px": None, "median_px": None, "max_px": None, "rms_px": None}
     cl = r["centerline"]
     xy = np.column_stack([cl.x[cl.valid], cl.y[cl.valid]])
     d = np.min([sb.distance_to_polyline(xy, pc)[0] for pc in r["truth"]["pieces"]], axis=0) if len(xy) \
         else np.zeros(0)
     return {**r, "points_over_3px": int((d > 3.0).sum()), "median_px": float(np.median(d)) if len(d) else None,
             "max_px": float(d.max()) if len(d) else None}
+
+
+def bending_scene_case(workdir: str | os.PathLike, scene_dir: str | os.PathLike = BENDING_SCENE) -> dict[str, Any]:
+    """Extract the committed widening-beam render (tests/data/bending_scene: its clean EXR and its
+    photo) with ``extract_file``, the scene's config and no extract settings, and compare with its
+    truth: the beam image's centre (:mod:`.image_centre`), not the central ray.
+
+    Returns :func:`bench_render_case`'s dict: the figures of :func:`compare_to_render_truth` for
+    ``clean`` and ``photo`` (with ``outside_image``), their centerlines and the truth (with
+    ``central_ray``).
+    """
+    import json
+
+    from ... import config as config_mod
+    scene_dir, workdir = Path(scene_dir), Path(workdir)
+    cfg_path = scene_dir / "scene.yaml"
+    cfg = config_mod.load(cfg_path)
+    raw = json.loads((scene_dir / "truth.json").read_text())
+    truth = {k: [np.asarray(p, float) for p in raw[k]] for k in ("pieces", "visible", "others", "central_ray")}
+    overlap = 2.0 * 2.3548 * float(extract_config(cfg.get("extract"))["beam_sigma_px"])  # two FWHM
+    out: dict[str, Any] = {"config": str(cfg_path), "truth": truth, "overlap_px": overlap}
+    return {**out, **_clean_and_photo(cfg, cfg_path, scene_dir / "clean.exr", scene_dir / "photo.jpg", truth,
+                                      overlap, workdir)}
