@@ -116,7 +116,7 @@ def test_bending_scene_truth_is_the_image_centre_not_the_central_ray(bending):
     d = distance_to_polyline(p, c)[0]
     assert np.max(d[p[:, 0] < 300]) < 0.05 and np.max(d[p[:, 0] > 700]) > 0.3
     cl = bending["clean_centerline"]
-    xy = cl.xy()[cl.valid]
+    xy = cl.xy()
     far = xy[:, 0] > 700
     assert np.sqrt(np.mean(distance_to_polyline(xy[far], p)[0] ** 2)) < 0.1
     assert np.sqrt(np.mean(distance_to_polyline(xy[far], c)[0] ** 2)) > 0.2

@@ -279,7 +279,8 @@ def test_split_scene_a_fit_guide_follows_the_bent_part_past_its_first_bounce(spl
     # from the image alone the extraction follows the straight part; a fit guide at the truth
     # predicts the bent part's image (the fan) and keeps it. With the central ray's curve as the
     # guide (before the fan) completeness was 0.003 (the ridge ~2 px off it) and the beam ended at
-    # x ~ 416 px, after the first bounce; measured with the fan: 0.934, 13 of 601 points > 3 px
+    # x ~ 416 px, after the first bounce; measured with the fan on the 96-sub-ray render: 0.934, 13 of
+    # 601 points > 3 px; on the continuous render (8192 sub-rays, the image-centre truth) 0.977, 31 of 677
     r = split_truth_guided
     assert r["centerline"].info["guide"] == "fit MAP" and r["centerline"].info["guide_rejected_segments"] > 0
     assert r["completeness"] > 0.85
@@ -292,13 +293,16 @@ def test_split_scene_a_fit_guide_follows_the_bent_part_past_its_first_bounce(spl
         assert np.sum((x >= lo) & (x <= hi)) > 0.5 * (hi - lo), (lo, hi)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16 item 3, not all met: with the fan guide completeness 0.934 "
-                   "(bar 0.95), 13 points > 3 px (at the bottom between the second dive and rise, where the "
-                   "beam's streaks run along the bottom, and at the second dive's start), rms 0.33 px (bar 0.1: "
-                   "streaks of the bent part crossing the beam pull the measured centre ~1 px; docs/extraction.md)")
+@pytest.mark.xfail(strict=True, reason="issue 16 item 3, not all met on the continuous render (8192 sub-rays; truth "
+                   "the Gaussian centre of its clean radiance across the beam): with the fit guide completeness 0.977 "
+                   "(bar 0.95: met), 42 of 677 points over 1 px (31 over 3 px: at the turns, x ~ 114, 325, 365-374, "
+                   "534-577, 744-748 px), rms 0.36 px (bar 0.1): the photo's own profile centre lies 0.2-0.37 px off the "
+                   "truth along the normal, its sign the normal's x component's (docs/extraction.md)")
 def test_split_scene_meets_the_real_scene_bars_with_a_fit_guide(split_truth_guided):
-    assert split_truth_guided["completeness"] >= 0.95
-    assert split_truth_guided["points_over_3px"] == 0
+    r = split_truth_guided
+    assert r["completeness"] >= 0.95
+    assert r["n_false"] == 0  # no valid point over 1 px from the beam's image
+    assert r["rms_px"] <= 0.1
 
 
 def test_fan_predicts_where_the_bent_part_of_a_split_beam_is_bright():
@@ -310,7 +314,7 @@ def test_fan_predicts_where_the_bent_part_of_a_split_beam_is_bright():
     from pipeline import config
     from pipeline.imageio import read_image
     from pipeline.infer.forward import build_forward_model
-    from pipeline.measure.centerline.fan import beam_image
+    from pipeline.measure.centerline.fan import beam_image, guide_fan
     from pipeline.measure.centerline.bench import SPLIT_SCENE
 
     def along(img, pts):
@@ -321,7 +325,7 @@ def test_fan_predicts_where_the_bent_part_of_a_split_beam_is_bright():
 
     cfg = config.load(SPLIT_SCENE / "scene.yaml")
     fm = build_forward_model(cfg)
-    ridge, _, _ = beam_image(fm, {}, 0, cfg)
+    ridge, _, _ = beam_image(fm, {}, 0, cfg, fan=guide_fan(cfg))  # the guide's fan
     central = fm({})
     img, _ = read_image(SPLIT_SCENE / "photo.jpg")
     for lo, hi in ((5.0, 115.0), (170.0, 320.0), (400.0, 530.0), (590.0, 760.0)):  # the dives and rises

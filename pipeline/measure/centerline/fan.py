@@ -31,6 +31,12 @@ import numpy as np
 #: of 2 px): at the turns and bounces the bent part's streaks cross and swap and the ridge jumps
 #: between them in pieces of a few px (:func:`beam_image`).
 MIN_PIECE_PX = 30.0
+#: Most sub-rays of a guide's fan (:func:`guide_fan`): a photo's render may need thousands for a
+#: continuous beam (docs/extraction.md, "Continuous beams"), each one forward-model evaluation
+#: (~6 ms) for a guide whose tube is >= 3 px wide.  On tests/data/split_scene (8192 sub-rays) the
+#: image's Gaussian centre lies 0.21 px (median; 95th percentile 0.67 px) from the 96-sub-ray ridge
+#: on the visible stretches; a 1024-sub-ray fan's bundle rule takes another streak there.
+GUIDE_SUB_RAYS = 96
 
 
 @dataclass
@@ -52,6 +58,13 @@ def sub_ray_nodes(laser: dict, count: int, seed: int = 0) -> Fan:
     el0 = np.arctan2(d[2], np.hypot(d[0], d[1]))
     el = np.arctan2(dirs[:, 2], np.hypot(dirs[:, 0], dirs[:, 1]))
     return Fan(pos[:, 2] - float(laser["position"][2]), el - el0, np.full(len(pos), 1.0 / len(pos)))
+
+
+def guide_fan(config: dict) -> Fan:
+    """The fan a guide predicts with: the renderer's own sub-rays (``render.sub_rays``,
+    ``render.seed``), at most GUIDE_SUB_RAYS of them."""
+    r = config.get("render") or {}
+    return sub_ray_nodes(config["laser"], min(int(r.get("sub_rays", 96)), GUIDE_SUB_RAYS), int(r.get("seed", 0)))
 
 
 def fan_curves(model, theta: dict, photo: int, fan: Fan) -> list[np.ndarray]:

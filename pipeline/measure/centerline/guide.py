@@ -177,7 +177,7 @@ def _beam_guide(fm, config: dict, theta: dict, photo: int, curves: list[np.ndarr
     ref = curves[0]
     sd = _spread(ref, curves[1:])
     try:
-        img = fan.beam_image(fm, theta, photo, config)
+        img = fan.beam_image(fm, theta, photo, config, fan=fan.guide_fan(config))
     except (InputError, ValueError):  # a sub-ray the model does not accept: the central ray's curve
         img = None
     if img is None or int(np.sum(img[2])) < 2:

@@ -33,7 +33,8 @@ def curve_normals(curve: np.ndarray) -> np.ndarray:
     return np.column_stack([-t[:, 1], t[:, 0]])
 
 
-def image_centre(config: dict, curve: np.ndarray, search_px: float = 20.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def image_centre(config: dict, curve: np.ndarray, search_px: float = 20.0,
+                 normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The beam image's Gaussian centre across the beam at each point of ``curve``.
 
     Parameters
@@ -45,6 +46,9 @@ def image_centre(config: dict, curve: np.ndarray, search_px: float = 20.0) -> tu
         Image points (px) near the beam, in beam order; the profile is taken along its normals.
     search_px : float
         Half length (px) of the sampled profile along each normal.
+    normals : (N, 2) array, optional
+        Unit normals at the points (:func:`curve_normals` of ``curve`` by default); several curves
+        at once are rendered with one photon map (the map of thousands of sub-rays takes minutes).
 
     Returns
     -------
@@ -68,7 +72,7 @@ def image_centre(config: dict, curve: np.ndarray, search_px: float = 20.0) -> tu
     from .settings import extract_config
 
     curve = np.asarray(curve, float)
-    nrm = curve_normals(curve)
+    nrm = curve_normals(curve) if normals is None else np.asarray(normals, float)
     hw = float(extract_config(config.get("extract"))["profile_halfwidth_sigma"])
     cam = cm.camera_from_config(config["camera"])
     scene = sc.tank_scene(config, liquid=md.liquid_from_config(config), extra_points=np.array([cam.center]))

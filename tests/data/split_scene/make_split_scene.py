@@ -7,22 +7,29 @@ root):
 configs/bouncing_330.yaml an hour after pouring a sharp layer (sigma0 0.1 mm, 60 s of diffusion)
 with the laser at 30.6 mm, just above the layer's top, and a 1.6 mm waist: the lower part of the
 beam's width bends down into the layer, the upper part goes on nearly straight. Rendered by ``rrte
-simulate`` at 800 x 500 px (fx 1500, 96 laser sub-rays, the default look-at camera) and written as
-a photo (Bayer, noise, JPEG; :func:`pipeline.render.photo.write_photo`).
+simulate`` at 800 x 500 px (fx 1500, the default look-at camera) with SUB_RAYS laser sub-rays,
+photons every SPACING m along each, and written as a photo (Bayer, noise, JPEG;
+:func:`pipeline.render.photo.write_photo`). With 96 sub-rays (as this scene was rendered before) the
+bent part is streaks of a few sub-rays at every turn, which no camera sees; the Gaussian centre of
+the clean radiance across the beam at 192 points of its visible stretches, with 2048 and 4096
+sub-rays, lies 0.070 and 0.067 px rms (max 0.57, 0.81 px) from 8192's, 96's 0.30 px rms (max
+1.8 px). The render of 8192: 25.2 M photons, 11.0 GB peak memory, 16 min wall at load ~7 (34 % of
+two cores; 525 s the camera stage).
 
 Written next to this script: ``scene.yaml``, ``photo.jpg`` and ``truth.json``, in the format of
-tests/data/real_scene.  ``pieces`` is the beam's image:
-the ridge of the bundle of the render's own sub-rays (``render.sub_rays``, ``render.seed``) that
-bends with the central ray, following its brightest streak at every turn, projected by the
-forward model at the scene's parameters (:func:`pipeline.measure.centerline.fan.beam_image`,
-docs/extraction.md "A beam that splits"), within the image, less the turns and bounces where its
-streaks cross (pieces under ``fan.MIN_PIECE_PX``); ``visible`` its stretches farther than two FWHM from
-the part of the beam that went on (where the bent part parts from it and turns back into it the
-image cannot tell them apart: left out of completeness, as an occluder's stretch is in the real
-scene); ``central_ray`` the render's true
-central-ray pieces (px, from the EXR header's ``truth.beam_px``), which the bent part's ridge
-leaves (by ~2 px on the first dive, ~40 px on the second); ``others`` the central ray's other
-Fresnel branches (:func:`pipeline.measure.centerline.render_truth`).
+tests/data/real_scene.  ``pieces`` is the beam's image: the Gaussian centre of the render's clean
+radiance across the beam (:func:`pipeline.measure.centerline.image_centre.image_centre`: what the
+forward model with its image offset predicts, measured on the dense render), along the ridge of
+the guide's fan of sub-rays that bends with the central ray, following its brightest streak at
+every turn (which streak is the beam: :func:`pipeline.measure.centerline.fan.beam_image`,
+docs/extraction.md "A beam that splits"), within the image, where that centre lies within a sd of
+the ridge, less the turns and bounces where its streaks cross (pieces under
+``fan.MIN_PIECE_PX``); ``visible`` its stretches farther than two FWHM from the part of the beam
+that went on (where the bent part parts from it and turns back into it the image cannot tell them
+apart: left out of completeness, as an occluder's stretch is in the real scene); ``central_ray``
+the render's true central-ray pieces (px, from the EXR header's ``truth.beam_px``), which the bent
+part's ridge leaves (by ~2 px on the first dive, ~40 px on the second); ``others`` the central
+ray's other Fresnel branches (:func:`pipeline.measure.centerline.render_truth`).
 ``rrte bench extract`` reports ``completeness_split_scene`` (and ``_prior_guide``) on it.
 """
 
@@ -45,6 +52,9 @@ from pipeline.imageio import read_exr  # noqa: E402
 from pipeline.measure.centerline import render_truth  # noqa: E402
 from pipeline.render import photo  # noqa: E402
 
+#: laser sub-rays and photon spacing (m) of the render: a continuous beam (module docstring)
+SUB_RAYS, SPACING = 8192, 4e-4
+
 
 def scene_config() -> dict:
     raw = yaml.safe_load((ROOT / "configs" / "bouncing_330.yaml").read_text())
@@ -53,7 +63,9 @@ def scene_config() -> dict:
     raw["medium"].update({"sigma0": 1.0e-4, "time": 60.0})
     raw["laser"].update({"position": [-0.05, 0.05, 0.0306], "waist": 0.0016})
     raw["camera"] = {"width": 800, "height": 500, "fx": 1500.0}
-    raw.setdefault("render", {}).update({"sub_rays": 96})
+    # max_memory_gb: the renderer's estimate assumes 4 branches of the tracer's whole max_length per
+    # sub-ray (25.7 GiB here); the render's peak resident memory was 11.0 GB (25.2 M photons)
+    raw.setdefault("render", {}).update({"sub_rays": SUB_RAYS, "photon_spacing": SPACING, "max_memory_gb": 32.0})
     raw["photo"] = {"capture_time": "2024-03-01T10:01:00", "seed": 3}
     # priors for --guide prior (wide about the truth: a guide, not the answer)
     raw["fit"] = {"parameters": {
@@ -65,25 +77,49 @@ def scene_config() -> dict:
 
 
 def beam_truth(cfg: dict) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """The beam's image: the fan's ridge at the scene's own parameters, cut to the image, its
-    pieces of at least MIN_PIECE_PX (``pieces``), and their stretches clear of the part of the
-    beam that went on (``visible``: where the image can tell the bent part from it)."""
+    """The beam's image: the Gaussian centre of the render's clean radiance across the beam
+    (:func:`pipeline.measure.centerline.image_centre.image_centre`) along the ridge of the guide's
+    fan at the scene's own parameters (which streak is the beam:
+    :func:`pipeline.measure.centerline.fan.beam_image` with :func:`~pipeline.measure.centerline.fan.guide_fan`;
+    a fan of 1024 sub-rays takes another streak, 35-67 px away, on most of the beam), every 1 px,
+    cut to the image and to where that centre is found within a sd of the ridge, its pieces of at least MIN_PIECE_PX (``pieces``), and their
+    stretches clear of the part of the beam that went on (``visible``: where the image can tell
+    the bent part from it)."""
     from pipeline.infer.forward import build_forward_model
     from pipeline.measure.centerline.bench import _split_visible
-    from pipeline.measure.centerline.fan import MIN_PIECE_PX, beam_image
-    pts, _, clear = beam_image(build_forward_model(cfg), {}, 0, cfg)
+    from pipeline.measure.centerline.fan import MIN_PIECE_PX, beam_image, guide_fan
+    from pipeline.measure.centerline.image_centre import image_centre
+    ridge, _, clear = beam_image(build_forward_model(cfg), {}, 0, cfg, fan=guide_fan(cfg))
+    ridge, clear = ridge[::2], clear[::2]  # its rows are 0.5 px apart
     W, H = cfg["camera"]["width"], cfg["camera"]["height"]
-    inside = (pts[:, 0] >= -0.5) & (pts[:, 0] <= W - 0.5) & (pts[:, 1] >= -0.5) & (pts[:, 1] <= H - 0.5)
+    inside = (ridge[:, 0] >= -0.5) & (ridge[:, 0] <= W - 0.5) & (ridge[:, 1] >= -0.5) & (ridge[:, 1] <= H - 0.5)
+    # the centre along each stretch of the ridge between its jumps (normals within a stretch)
+    pts = np.full_like(ridge, np.nan)
+    runs = _runs(ridge, inside)
+    if runs:
+        from pipeline.measure.centerline.image_centre import curve_normals
+        idx = np.concatenate(runs)
+        pts[idx] = image_centre(cfg, ridge[idx], normals=np.concatenate([curve_normals(ridge[r]) for r in runs]))[0]
+    found = inside & np.all(np.isfinite(pts), axis=1)
 
     def long(pieces):
         return [p for p in pieces if np.hypot(*np.diff(p, axis=0).T).sum() >= MIN_PIECE_PX]
 
-    pieces = long(_split_visible(pts, inside))
-    row = {tuple(r): i for i, r in enumerate(pts)}
+    pieces = long(_split_visible(pts, found))
+    row = {tuple(r): i for i, r in enumerate(pts) if found[i]}
     kept = np.zeros(len(pts), bool)
     for p in pieces:
         kept[[row[tuple(r)] for r in p]] = True
     return pieces, long(_split_visible(pts, kept & clear))  # the clear stretches of the kept pieces
+
+
+def _runs(pts: np.ndarray, ok: np.ndarray, jump: float = 3.0) -> list[np.ndarray]:
+    """Index runs of ``ok`` rows with steps of at most ``jump`` px."""
+    idx = np.flatnonzero(ok & np.all(np.isfinite(pts), axis=1))
+    if len(idx) < 2:
+        return []
+    brk = np.flatnonzero((np.diff(idx) > 1) | (np.hypot(*np.diff(pts[idx], axis=0).T) > jump))
+    return [r for r in np.split(idx, brk + 1) if len(r) >= 2]
 
 
 def main() -> int:

@@ -39,7 +39,9 @@ camera:
   height: 500
   fx: 1500.0
 render:
-  sub_rays: 96
+  sub_rays: 8192
+  photon_spacing: 0.0004
+  max_memory_gb: 32.0
 photo:
   capture_time: '2024-03-01T10:01:00'
   seed: 3
