@@ -296,8 +296,9 @@ def test_split_scene_a_fit_guide_follows_the_bent_part_past_its_first_bounce(spl
 @pytest.mark.xfail(strict=True, reason="issue 16 item 3, not all met on the continuous render (8192 sub-rays; truth "
                    "the Gaussian centre of its clean radiance across the beam): with the fit guide completeness 0.977 "
                    "(bar 0.95: met), 42 of 677 points over 1 px (31 over 3 px: at the turns, x ~ 114, 325, 365-374, "
-                   "534-577, 744-748 px), rms 0.36 px (bar 0.1): the photo's own profile centre lies 0.2-0.37 px off the "
-                   "truth along the normal, its sign the normal's x component's (docs/extraction.md)")
+                   "534-577, 744-748 px), rms 0.36 px (bar 0.1): the photo pipeline (Bayer, demosaicing, JPEG) moves this thin "
+                   "beam's centre ~0.35 px along the normal; a clean 2048-sub-ray render of the scene gives rms 0.081 px "
+                   "but 48 of 693 points over 1 px at the turns (docs/extraction.md)")
 def test_split_scene_meets_the_real_scene_bars_with_a_fit_guide(split_truth_guided):
     r = split_truth_guided
     assert r["completeness"] >= 0.95
