@@ -162,7 +162,8 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
             with tempfile.TemporaryDirectory() as td:
                 rs = split_scene_case(td, guide=guide)
             for fig in ("completeness", "points_over_3px", "median_px", "max_px", "rms_px"):
-                out[f"{fig}_{key}"] = rs[fig]
+                v = rs[fig]  # no point within 1 px of the beam: no RMS (null, not NaN, in the JSON)
+                out[f"{fig}_{key}"] = None if isinstance(v, float) and not np.isfinite(v) else v
     out["threads"] = int(get_num_threads())
     return out
 
