@@ -28,6 +28,8 @@ SPLIT_GROUPS = {
     "test_workflow.py::test_interrupted_chain_is_continued": "test_workflow.py::chain",
     # the bench's render part reads the render tests' session fixture below: the same worker
     "test_centerline.py::test_bench_extract_keys_small": "test_extract_render.py",
+    # the image-offset model's clipped-photo test reads the same render
+    "test_image_offset_photo.py::test_prediction_follows_the_extractor_on_a_clipped_photo": "test_extract_render.py",
 }
 
 # The groups go out in this order, the slowest first (longest first is what keeps two workers

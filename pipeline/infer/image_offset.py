@@ -6,15 +6,17 @@ narrow the two agree; where it widens (a diverging beam refracted by the gradien
 fitted width 1.8-2.9 px) the light is not spread symmetrically about the central ray and the image's
 centre lies up to ~0.1 px off it, which moved the series fit's D by +0.5 % (docs/reliability.md).
 
-This module renders, at a fit's MAP, the clean (noise-free) beam radiance across the beam at each
-centerline point -- only the pixels sampled along the point's normal, through the renderer's own
-photon map and camera-ray kernel, not a full image -- fits the extractor's model (a Gaussian plus a
-linear background, over the extractor's window of ``extract.profile_halfwidth_sigma`` widths) to
-it, and returns the fitted centre's signed offset from the MAP central ray along the normal. The
+This module predicts, at a fit's MAP, where the extractor puts that centre in the photo: the beam's
+image in a band of whole pixels around the centerline, exposed, clipped, mosaiced, noisy and
+JPEG-compressed as the photo was, measured by the extractor's own profile fit at the CSV's points
+(:mod:`pipeline.infer.photo_offset`), and returns that centre's signed offset from the MAP central
+ray along the normal. (The clean, unclipped radiance sampled along the normal, which it replaces,
+missed what clipping and JPEG 70 do to a ~1 px beam: docs/camera.md section 4.) The
 fit subtracts it from the points (:func:`corrected_points`) and fits again; sample and report read
 the offsets from fit.json and apply the same correction. The prediction is only as good as the
 renderer's beam model (``render.sub_rays``, ``render.kernel_radius``, ``laser.beam_radius`` and
-``laser.divergence`` of the config): docs/physics.md.
+``laser.divergence`` of the config): docs/physics.md; and the photo's camera stage as the config's
+``photo`` section describes it.
 """
 
 from __future__ import annotations
@@ -26,57 +28,17 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
-from scipy.optimize import curve_fit
-
 from ..errors import InputError
 
-#: the profile is sampled every STEP_U px along the normal
-STEP_U = 0.25
-#: every EVERY-th point is rendered; the offsets between are interpolated in arc length (they vary
-#: over tens of px: the widening stretch is ~90 px long)
-EVERY = 2
-
-
-def clean_beam_radiance(cfg_k: dict, cam, pixels: np.ndarray) -> np.ndarray:
-    """The renderer's noise-free single-scattering beam radiance at ``pixels`` (N, 2) of ``cam``.
-
-    The photons of the config's laser (``render.sub_rays``, ``render.photon_spacing``,
-    ``render.seed``) gathered with ``render.kernel_radius`` along each pixel's camera ray: the beam
-    channel of :func:`pipeline.render.render.render` at those pixel centres.
-    """
-    from ..optics import scene as sc
-    from ..physics import medium as md
-    from ..render import render as R
-
-    scene = sc.tank_scene(cfg_k, liquid=md.liquid_from_config(cfg_k), extra_points=np.array([cam.center]))
-    return R.radiance_at_pixels(cfg_k, scene, cam, pixels)[:, 0]
-
-
-def _gauss_lin(u, A, mu, sg, b0, b1):
-    return A * np.exp(-0.5 * ((u - mu) / sg) ** 2) + b0 + b1 * u
-
-
-def gaussian_centre(u: np.ndarray, p: np.ndarray, width: float, halfwidth_sigma: float) -> float:
-    """Centre of the extractor's model (Gaussian + linear background) fitted to profile ``p(u)``
-    over ``|u| <= halfwidth_sigma * width`` (the extractor's window); NaN if the fit fails."""
-    sg = max(float(width), 0.5)
-    m = np.abs(u) <= halfwidth_sigma * sg
-    if m.sum() < 6 or not np.any(p[m] > 0):
-        return math.nan
-    try:
-        pr, _ = curve_fit(_gauss_lin, u[m], p[m], p0=[float(p[m].max()), 0.0, sg, 0.0, 0.0], maxfev=4000)
-    except (RuntimeError, ValueError):
-        return math.nan
-    return float(pr[1]) if abs(pr[1]) < sg and pr[2] > 0 else math.nan
-
-
 def centerline_geometry(path: str | Path) -> dict[str, np.ndarray]:
-    """Seen and undistorted points, normals, widths and arc length of a centerline CSV's
-    measurement rows: the rows :func:`pipeline.infer.fit.read_centerline_csv` keeps, in its order."""
+    """Seen and undistorted points, normals, widths, amplitudes, flags and arc length of a centerline
+    CSV's measurement rows (and the CSV's ``path``, whose sidecar says what the photo was): the
+    rows :func:`pipeline.infer.fit.read_centerline_csv` keeps, in its order."""
     from .fit import FLAG_INVALID
 
     c = np.genfromtxt(path, delimiter=",", names=True, comments="#")
-    need = ("s_px", "x_px", "y_px", "x_undist_px", "y_undist_px", "normal_x", "normal_y", "width_px", "flags")
+    need = ("s_px", "x_px", "y_px", "x_undist_px", "y_undist_px", "normal_x", "normal_y", "width_px", "intensity",
+            "flags")
     missing = [n for n in need if n not in (c.dtype.names or ())]
     if missing:
         raise InputError(f"{path}: fit.image_offsets needs column '{missing[0]}' (rrte extract writes it); "
@@ -88,13 +50,15 @@ def centerline_geometry(path: str | Path) -> dict[str, np.ndarray]:
     nrm = np.column_stack((c["normal_x"], c["normal_y"]))
     return {"s": c["s_px"], "seen": np.column_stack((c["x_px"], c["y_px"])),
             "undist": np.column_stack((c["x_undist_px"], c["y_undist_px"])),
-            "normal": nrm / np.linalg.norm(nrm, axis=1, keepdims=True), "width": c["width_px"]}
+            "normal": nrm / np.linalg.norm(nrm, axis=1, keepdims=True), "width": c["width_px"],
+            "intensity": c["intensity"], "flags": c["flags"], "path": str(path)}
 
 
-def predict_offsets(cfg: dict, theta: Mapping[str, float], k: int, geom: Mapping[str, np.ndarray],
-                    fm_seen=None, every: int = EVERY) -> np.ndarray:
-    """The predicted offset (px, along the normal, seen pixels) of the beam image's Gaussian centre
-    from the central ray, at each point of ``geom`` (:func:`centerline_geometry`) of photo k.
+def predict_offsets(cfg: dict, theta: Mapping[str, float], k: int, geom: Mapping[str, Any],
+                    fm_seen=None) -> np.ndarray:
+    """The predicted offset (px, along the normal, seen pixels) of the extracted beam centre from
+    the central ray, at each point of ``geom`` (:func:`centerline_geometry`) of photo k: the
+    extractor's centre in the model's photo at the MAP (:func:`pipeline.infer.photo_offset.extracted_centres`).
 
     Parameters
     ----------
@@ -105,11 +69,9 @@ def predict_offsets(cfg: dict, theta: Mapping[str, float], k: int, geom: Mapping
     k : int
         The photo.
     geom : mapping
-        The photo's centerline points, normals and widths.
+        The photo's centerline points, normals, widths, amplitudes, flags (and CSV path).
     fm_seen : ForwardModel, optional
         The forward model in seen coordinates (built from ``cfg`` if not given).
-    every : int
-        Render every ``every``-th point; the rest interpolated in arc length.
 
     Returns
     -------
@@ -118,37 +80,33 @@ def predict_offsets(cfg: dict, theta: Mapping[str, float], k: int, geom: Mapping
     """
     from ..measure.centerline.guide import _pieces
     from ..measure.centerline.offsets import signed_offsets
+    from ..optics.camera import camera_from_config
     from ..workflow.report import render_config
     from .forward import ForwardModel
+    from .photo_offset import extracted_centres
 
     if fm_seen is None:
         fm_seen = ForwardModel(cfg, coordinates="seen")
     cam = fm_seen.camera_at(theta, k)
     r = cfg["render"]
     cfg_k = render_config(cfg, theta, k, float(fm_seen.times[k]), cam, sub_rays=int(r["sub_rays"]))
-    for key in ("kernel_radius", "photon_spacing", "seed"):  # render_config keeps the rest of the section
+    for key in ("kernel_radius", "photon_spacing", "seed", "pixel_filter"):  # render_config keeps the rest
         cfg_k["render"][key] = r[key]
-    from ..optics.camera import camera_from_config
-
     cam_k = camera_from_config(cfg_k["camera"])  # with camera_dx/dz: the camera the renderer uses
-    xy, nrm, width, s = geom["seen"], geom["normal"], geom["width"], geom["s"]
+    xy, nrm, s = geom["seen"], geom["normal"], geom["s"]
     n = len(xy)
-    sel = np.unique(np.r_[np.arange(0, n, max(1, int(every))), n - 1]) if n else np.zeros(0, int)
-    hw = float((cfg.get("extract") or {}).get("profile_halfwidth_sigma", 3.5))
-    half = hw * max(float(np.max(width[sel])) if len(sel) else 1.0, 0.5) + 1.0
-    u = np.arange(-half, half + 1e-9, STEP_U)
-    pix = (xy[sel, None, :] + u[None, :, None] * nrm[sel, None, :]).reshape(-1, 2)
-    P = clean_beam_radiance(cfg_k, cam_k, pix).reshape(len(sel), len(u))
-    cen = np.array([gaussian_centre(u, P[i], width[j], hw) for i, j in enumerate(sel)])
+    if not n:
+        return np.zeros(0)
+    cen = extracted_centres(cfg, cfg_k, cam_k, geom, geom.get("path"), seed=k)["mu"]
     curve = np.asarray(fm_seen(theta, k), float)
-    q = xy[sel] + np.nan_to_num(cen)[:, None] * nrm[sel]
-    off_sel, dist = signed_offsets(q, nrm[sel], _pieces(curve))
-    off_sel[~np.isfinite(cen) | (dist > 3.0)] = np.nan  # a point off the MAP beam has no prediction
-    ok = np.isfinite(off_sel)
+    q = xy + np.nan_to_num(cen)[:, None] * nrm
+    off, dist = signed_offsets(q, nrm, _pieces(curve))
+    off[~np.isfinite(cen) | (dist > 3.0)] = np.nan  # a point off the MAP beam has no prediction
+    ok = np.isfinite(off)
     if not ok.any():
         return np.full(n, np.nan)
-    out = np.interp(s, s[sel][ok], off_sel[ok])
-    out[(s < s[sel][ok][0]) | (s > s[sel][ok][-1])] = np.nan
+    out = np.interp(s, s[ok], off[ok])
+    out[(s < s[ok][0]) | (s > s[ok][-1])] = np.nan
     return out
 
 

@@ -1,0 +1,292 @@
+"""The beam's image as the extractor measures it in the photo, at a fit's MAP (issue 17).
+
+The image-offset correction (:mod:`pipeline.infer.image_offset`) needs where the extractor would
+put the centre of the beam's image if the MAP were the truth. The extractor measures a *photo*:
+whole pixels integrated over the renderer's pixel filter, exposed so the core may clip
+(``photo.saturation`` > 1), mosaiced, noisy, demosaiced, 8-bit, JPEG-compressed; it leaves the
+clipped core and its 3 x 3 neighbours out and fits a Gaussian plus a linear background to the
+flanks (:mod:`pipeline.measure.centerline.refine`). The clean radiance's own Gaussian centre is
+not that: on the camera SBC's draw 6 clipping and JPEG 70 each moved D by ~+0.25 % (docs/camera.md
+section 4).
+
+So this module makes the model's photo of a band of pixels around the centerline and hands it to
+the extractor's own functions:
+
+1. the renderer's beam and background radiance of every pixel within the extractor's windows,
+   sampled as the renderer samples them (the config's ``render.supersample``,
+   ``render.edge_supersample`` and ``render.pixel_filter``: :func:`render_band`);
+2. the exposure: the model's beam scaled so that its fitted amplitudes match the photo's (the
+   centerline CSV's ``intensity`` column, the extractor's fitted amplitude, at the points not
+   flagged saturated), plus the config's ambient light;
+3. for an 8-bit or JPEG photo, the photo's camera stage (:func:`pipeline.render.photo.sensor`:
+   Bayer mosaic, shot and read noise of ``photo.full_well`` / ``photo.read_noise``, clipping at
+   the full well, demosaicing, 8-bit sRGB) and, for a JPEG, :func:`pipeline.render.photo.jpeg_bytes`
+   at ``photo.jpeg_quality``, decoded as :func:`pipeline.imageio.read_image` decodes it;
+4. the extractor's saturation mask (:func:`~pipeline.measure.centerline.colour._saturation`), its
+   saturated half-width along the normal, its usable-pixel rule (the clipped pixels dilated by 3 x
+   3) and its profile fit (:func:`~pipeline.measure.centerline.profile.fit_profiles`) at the CSV's
+   points, normals and widths: the window the extractor's last pass fitted there.
+
+The noise makes each realisation's centre scatter like the photo's; the centres of ``REALISATIONS``
+realisations are averaged (the extractor's *expected* centre is what the correction needs). The
+photo's own background, marker masks and branch splitting are not modelled: the band is the beam's
+radiance and the config's background and ambient light only.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import warnings
+from pathlib import Path
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+#: noise realisations whose extracted centres are averaged
+REALISATIONS = 8
+#: the band reaches this far (px) beyond the widest fit window: the 3 x 3 dilation of the clipped
+#: pixels, the demosaicing's neighbours and the saturated half-width's reach
+MARGIN_PX = 5.0
+
+
+def photo_kind(csv_path: str | Path | None) -> str:
+    """What the centerline was extracted from, by the input the CSV's sidecar names: ``"jpeg"``,
+    ``"linear"`` (EXR, 16-bit, float: no clipping, no 8-bit sensor modelled) or ``"srgb8"``
+    (another 8-bit image); ``"jpeg"`` when the sidecar is missing (what a camera gives)."""
+    side = _sidecar(csv_path)
+    name = str(side.get("input", "")).lower()
+    if name.endswith((".jpg", ".jpeg")) or not name:
+        return "jpeg"
+    if name.endswith((".exr", ".tif", ".tiff")) or side.get("encoding") == "linear":
+        return "linear"
+    return "srgb8"
+
+
+def _sidecar(csv_path: str | Path | None) -> dict[str, Any]:
+    if csv_path is None:
+        return {}
+    p = Path(csv_path).with_suffix(".json")
+    try:
+        return json.loads(p.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def extract_settings(cfg: Mapping[str, Any], csv_path: str | Path | None = None) -> dict[str, Any]:
+    """The extract section the centerline was measured with (its sidecar's), else the config's."""
+    from ..measure.centerline.settings import EXTRACT_DEFAULTS, extract_config
+
+    sec = (_sidecar(csv_path).get("config") or {}).get("extract") or cfg.get("extract") or {}
+    return extract_config({k: v for k, v in dict(sec).items() if k in EXTRACT_DEFAULTS})
+
+
+def band_pixels(xy: np.ndarray, nrm: np.ndarray, half_w: np.ndarray, half_len: float,
+                shape: tuple[int, int]) -> np.ndarray:
+    """Integer pixels (M, 2: x, y) inside the image within ``half_w + MARGIN_PX`` across and
+    ``half_len + MARGIN_PX`` along the curve of every point."""
+    H, W = shape
+    out = []
+    for (cx, cy), (nx, ny), hw in zip(xy, nrm, half_w):
+        r = int(math.ceil(max(hw, half_len) + MARGIN_PX))
+        gx, gy = np.meshgrid(np.arange(round(cx) - r, round(cx) + r + 1), np.arange(round(cy) - r, round(cy) + r + 1))
+        dx, dy = gx - cx, gy - cy
+        keep = (np.abs(dx * nx + dy * ny) <= hw + MARGIN_PX) & (np.abs(-dx * ny + dy * nx) <= half_len + MARGIN_PX)
+        out.append(np.column_stack((gx[keep], gy[keep])))
+    if not out:
+        return np.zeros((0, 2), np.int64)
+    p = np.unique(np.vstack(out), axis=0)
+    return p[(p[:, 0] >= 0) & (p[:, 0] < W) & (p[:, 1] >= 0) & (p[:, 1] < H)]
+
+
+def render_band(cfg_k: dict, cam, pix: np.ndarray) -> np.ndarray:
+    """Beam and background radiance (M, 2) of the whole pixels ``pix`` (M, 2 integers) of ``cam``,
+    sampled as the renderer samples a pixel (:func:`pipeline.render.render.camera_stage`): the
+    mean of ``render.supersample``^2 camera rays placed by ``render.pixel_filter``
+    (:func:`pipeline.render.pixels.sample_offsets`, each pixel's own strata), and with
+    ``render.edge_supersample`` a pilot of pixel centres first whose edge pixels
+    (:func:`pipeline.render.render.edge_pixels`) get edge_supersample^2 rays."""
+    from ..optics import scene as sc
+    from ..physics import medium as md
+    from ..render import pixels as px
+    from ..render import render as R
+
+    r = cfg_k["render"]
+    scene = sc.tank_scene(cfg_k, liquid=md.liquid_from_config(cfg_k), extra_points=np.array([cam.center]))
+    filt, seed, W, H = str(r.get("pixel_filter", "box")), int(r.get("seed", 0)), int(cam.width), int(cam.height)
+    k = int(r.get("supersample") or 1)
+    ke = int(r.get("edge_supersample") or k)
+    if not len(pix):
+        return np.zeros((0, 2))
+
+    def sampled(sel: np.ndarray, kk: int) -> np.ndarray:
+        # each pixel's own jittered strata, as the renderer draws them (one pattern for all pixels
+        # would shift the whole band by its jitter: 0.13 px on the camera SBC's draw 6)
+        off = np.stack([px.sample_offsets(kk, filt, seed, int(y) * W + int(x)) for x, y in pix[sel]])
+        rays = (pix[sel][:, None, :].astype(float) + off).reshape(-1, 2)
+        return R.radiance_at_pixels(cfg_k, scene, cam, rays).reshape(int(sel.sum()), kk * kk, 2).mean(axis=1)
+
+    every = np.ones(len(pix), bool)
+    if ke <= k:
+        return sampled(every, k) if k > 1 else R.radiance_at_pixels(cfg_k, scene, cam, pix.astype(float))
+    pilot = R.radiance_at_pixels(cfg_k, scene, cam, pix.astype(float))
+    img = np.zeros((H, W))
+    img[pix[:, 1], pix[:, 0]] = pilot.sum(axis=1)
+    edge = R.edge_pixels(img, str(r.get("pixel_filter", "box")))[pix[:, 1], pix[:, 0]]
+    out = pilot.copy()
+    if k > 1:
+        out[~edge] = sampled(~edge, k)
+    if edge.any():
+        out[edge] = sampled(edge, ke)
+    return out
+
+
+def _fit_at(img: np.ndarray, usable: np.ndarray, xy: np.ndarray, nrm: np.ndarray, half_w: np.ndarray,
+            sigma: np.ndarray, ecfg: Mapping[str, Any]) -> np.ndarray:
+    """The extractor's profile fit (:func:`~pipeline.measure.centerline.profile.fit_profiles`) of
+    ``img`` at the points: (N, 6) parameters, NaN where a fit failed."""
+    from ..measure.centerline.profile import fit_profiles
+
+    n = len(xy)
+    half_len = 0.5 * float(ecfg["window_length_px"])
+    max_pix = int((2 * half_len + 3) * (2 * float(np.max(half_w, initial=1.0)) + 3) * 2.2) + 16
+    c = np.ascontiguousarray
+    z, zb = np.zeros(n), np.zeros(n, np.bool_)
+    params, stats, *_ = fit_profiles(c(img, dtype=np.float64), c(usable), c(xy[:, 0]), c(xy[:, 1]), c(nrm[:, 0]),
+                                     c(nrm[:, 1]), zb, z, z, z, z, half_len, c(half_w), c(sigma), max_pix, 60)
+    params[stats[:, 0] != 0] = np.nan
+    return params
+
+
+def _read_back(img8: np.ndarray, kind: str, quality: int) -> np.ndarray:
+    """The 8-bit sRGB image as :func:`pipeline.imageio.read_image` gives it (linear), through a JPEG
+    at ``quality`` first for a JPEG photo."""
+    from PIL import Image
+
+    from ..imageio import _decode_integer
+    from ..render.photo import jpeg_bytes
+
+    if kind == "jpeg":
+        with Image.open(io.BytesIO(jpeg_bytes(img8, quality))) as im:
+            img8 = np.asarray(im.convert("RGB"))
+    return _decode_integer(img8, Path("<model>"))[0]
+
+
+def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray], csv_path: str | Path | None = None,
+                      realisations: int = REALISATIONS, seed: int = 0, noise: bool = True) -> dict[str, Any]:
+    """Where the extractor would put the beam's centre in the model's photo at each point of ``geom``.
+
+    Parameters
+    ----------
+    cfg : dict
+        The experiment config (its ``photo`` section: the sensor; ``extract``: the settings where
+        the CSV's sidecar has none).
+    cfg_k : dict
+        The render config at the MAP (:func:`pipeline.workflow.report.render_config`).
+    cam : Camera
+        The camera the renderer uses for ``cfg_k``.
+    geom : mapping
+        The CSV's points (``seen``), normals, widths, amplitudes (``intensity``) and flags
+        (:func:`pipeline.infer.image_offset.centerline_geometry`).
+    csv_path : path, optional
+        The CSV: its sidecar says what the photo was (JPEG, 8-bit, linear) and the extract settings.
+    realisations : int
+        Noise realisations averaged (an 8-bit photo; a linear one has no noise modelled).
+    seed : int
+        Their random seed.
+    noise : bool
+        Without (False): one noise-free photo of the model.
+
+    Returns
+    -------
+    dict
+        ``mu`` (N,): the extracted centre's offset from the CSV point along its normal (px, NaN
+        where no fit), ``mu_clean`` (N,): the same fit's centre in the clean, unclipped model
+        (the radiance's own centre, what the correction predicted before), ``scale`` (the
+        exposure), ``saturated`` (N,): the fraction of realisations in which the point's window
+        had clipped pixels, ``n_pixels`` and ``kind``.
+    """
+    from ..measure.centerline.colour import _colour_signals, _saturation
+    from ..measure.centerline.profile import _saturated_halfwidth
+    from ..measure.centerline.result import FLAG_SATURATED
+    from ..render.photo import sensor
+    from ..render.render import laser_rgb
+
+    ecfg = extract_settings(cfg, csv_path)
+    kind = photo_kind(csv_path)
+    W, H = int(cfg_k["camera"]["width"]), int(cfg_k["camera"]["height"])
+    xy, nrm = np.asarray(geom["seen"], float), np.asarray(geom["normal"], float)
+    sig0 = float(ecfg["beam_sigma_px"])
+    hw_sig = float(ecfg["profile_halfwidth_sigma"])
+    sigma = np.clip(np.nan_to_num(np.asarray(geom["width"], float), nan=sig0), 0.5 * sig0, 3 * sig0)
+    sigma = np.maximum(sigma, 0.5)
+    reach = 6.0 * sig0 + 10
+    # the widest window a clipped core can open: the extractor adds the saturated half-width
+    half_w_max = hw_sig * sigma + 3.0 * sigma + 2.0
+    half_len = 0.5 * float(ecfg["window_length_px"])
+    pix = band_pixels(xy, nrm, half_w_max, half_len, (H, W))
+    rad = render_band(cfg_k, cam, pix)
+    colour = np.asarray(laser_rgb(cfg_k["laser"]["wavelength"]), float)
+    beam = np.zeros((H, W))
+    bg = np.zeros((H, W))
+    beam[pix[:, 1], pix[:, 0]] = rad[:, 0]
+    bg_level = float(np.median(rad[:, 1])) if len(rad) else 0.0
+    bg[:] = bg_level  # a smooth background outside the band: no edge for the demosaicing or the JPEG
+    bg[pix[:, 1], pix[:, 0]] = rad[:, 1]
+    wl = _loc_weights(ecfg, colour)
+    # exposure: the clean model's fitted amplitudes against the photo's, where the photo's core did not clip
+    clean_loc = beam * float(colour @ wl)
+    p_clean = _fit_at(clean_loc, np.ones((H, W), np.bool_), xy, nrm, hw_sig * sigma, sigma, ecfg)
+    A_photo = np.asarray(geom.get("intensity", np.full(len(xy), np.nan)), float)
+    flags = np.asarray(geom.get("flags", np.zeros(len(xy))), float)
+    unsat = (np.nan_to_num(flags).astype(np.int64) & FLAG_SATURATED) == 0
+    ratio = A_photo / p_clean[:, 0]
+    good = np.isfinite(ratio) & (ratio > 0)
+    use = good & unsat if (good & unsat).sum() >= 10 else good
+    scale = float(np.median(ratio[use])) if use.any() else math.nan
+    out = {"scale": scale, "n_pixels": int(len(pix)), "kind": kind, "mu_clean": p_clean[:, 1]}
+    if not math.isfinite(scale):
+        out.update(mu=np.full(len(xy), np.nan), saturated=np.zeros(len(xy)))
+        return out
+    p = cfg["photo"]
+    if kind == "linear":
+        img = (beam[..., None] * colour + bg[..., None]) * scale
+        sets, meta = [img.astype(np.float32)], {"encoding": "linear", "saturation": math.inf}
+    else:
+        # the photo's units are the full well: scale and ambient as fractions of it
+        e = ((beam[..., None] * colour + bg[..., None]) * scale + float(p["ambient"])) * float(p["full_well"])
+        rng = np.random.default_rng([17, int(seed)]) if noise else None
+        n_real = int(realisations) if noise else 1
+        sets = [_read_back(sensor(e, p, rng), kind, int(p["jpeg_quality"])) for _ in range(n_real)]
+        meta = {"encoding": "srgb", "saturation": 1.0}
+    mus, sats = [], []
+    for img in sets:
+        _, loc, chans = _colour_signals(img, ecfg, "<model>")
+        sat_loc, _ = _saturation(img, meta, ecfg, chans)
+        usable = ~cv2.dilate(sat_loc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        sat_half = _saturated_halfwidth(sat_loc, xy, nrm, reach)
+        mu = _fit_at(loc, usable, xy, nrm, hw_sig * sigma + sat_half, sigma, ecfg)[:, 1]
+        # the extractor's plausibility rule: a centre more than 0.75 widths (or 1.5 px) off is no point
+        mu[~(np.abs(mu) <= np.maximum(1.5, 0.75 * sigma))] = np.nan
+        mus.append(mu)
+        sats.append(sat_half > 0)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: no centre
+        mu = np.nanmean(np.vstack(mus), axis=0)
+    out.update(mu=mu, saturated=np.mean(np.vstack(sats), axis=0))
+    return out
+
+
+def _loc_weights(ecfg: Mapping[str, Any], colour: np.ndarray) -> np.ndarray:
+    """The extractor's localisation weights of R, G, B for the config's colour (the clean model's
+    amplitude; the photo's own signal is :func:`~pipeline.measure.centerline.colour._colour_signals`)."""
+    from ..measure.centerline.settings import _PRESET_WEIGHTS
+
+    c = ecfg["color"]
+    if c == "weights":
+        return np.asarray(ecfg["channel_weights"], float)
+    if c == "hue":
+        return np.eye(3)[int(np.argmax(colour))]  # the max of the channels: the laser's own
+    return np.asarray(_PRESET_WEIGHTS[c][1], float)
