@@ -25,7 +25,7 @@ def test_prediction_follows_the_extractor_on_a_clipped_photo(bouncing_render_cas
     from pipeline.infer.image_offset import centerline_geometry
     from pipeline.infer.photo_offset import extracted_centres
     from pipeline.measure.centerline import extract_file
-    from pipeline.measure.centerline.result import FLAG_SATURATED
+    from pipeline.measure.centerline.result import FLAG_NEAR_BRANCH, FLAG_SATURATED
     from pipeline.optics.camera import camera_from_config
     from pipeline.render.photo import sensor
 
@@ -41,7 +41,9 @@ def test_prediction_follows_the_extractor_on_a_clipped_photo(bouncing_render_cas
     csv = tmp_path / "clipped.csv"
     extract_file(png, cfg, csv)
     geom = centerline_geometry(csv)
-    sat = (geom["flags"].astype(np.int64) & FLAG_SATURATED) != 0
+    fl = geom["flags"].astype(np.int64)
+    # the clipped points; not those the extractor split with a rejected ridge (no prediction there)
+    sat = ((fl & FLAG_SATURATED) != 0) & ((fl & FLAG_NEAR_BRANCH) == 0)
     assert sat.sum() >= 30, sat.sum()  # the clipped core is what this test is about
     cfg_m = dict(cfg, photo=p)
     got = extracted_centres(cfg_m, cfg, camera_from_config(cfg["camera"]), geom, csv, noise=False)
@@ -54,7 +56,7 @@ def test_prediction_follows_the_extractor_on_a_clipped_photo(bouncing_render_cas
     assert len(stretches) >= 8
     # per stretch of 15 clipped points, the median offset of the model's extracted centre from the
     # extractor's (new) and of the clean radiance's centre from it (old); measured 2026-12-22:
-    # median over the 14 stretches 0.008 px (new) and 0.094 px (old)
+    # median over the 12 stretches 0.007 px (new) and 0.074 px (old)
     new = float(np.median([abs(np.median(mu[j])) for j in stretches]))
     old = float(np.median([abs(np.median(clean[j])) for j in stretches]))
     assert new < 0.03, (new, old)

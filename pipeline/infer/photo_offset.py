@@ -25,11 +25,12 @@ the extractor's own functions:
 4. the extractor's saturation mask (:func:`~pipeline.measure.centerline.colour._saturation`), its
    saturated half-width along the normal, its usable-pixel rule (the clipped pixels dilated by 3 x
    3) and its profile fit (:func:`~pipeline.measure.centerline.profile.fit_profiles`) at the CSV's
-   points, normals and widths: the window the extractor's last pass fitted there.
+   points, normals and widths, the pixels split with another branch where the CSV says the
+   extractor split them (:func:`other_branch`): the window the extractor's last pass fitted there.
 
 The noise makes each realisation's centre scatter like the photo's; the centres of ``REALISATIONS``
 realisations are averaged (the extractor's *expected* centre is what the correction needs). The
-photo's own background, marker masks and branch splitting are not modelled: the band is the beam's
+photo's own background, marker masks, spot glows and rejected ridges are not modelled: the band is the beam's
 radiance and the config's background and ambient light only.
 """
 
@@ -97,8 +98,10 @@ def band_pixels(xy: np.ndarray, nrm: np.ndarray, half_w: np.ndarray, half_len: f
         out.append(np.column_stack((gx[keep], gy[keep])))
     if not out:
         return np.zeros((0, 2), np.int64)
-    p = np.unique(np.vstack(out), axis=0)
-    return p[(p[:, 0] >= 0) & (p[:, 0] < W) & (p[:, 1] >= 0) & (p[:, 1] < H)]
+    p = np.vstack(out)
+    p = p[(p[:, 0] >= 0) & (p[:, 0] < W) & (p[:, 1] >= 0) & (p[:, 1] < H)]
+    lin = np.unique(p[:, 1].astype(np.int64) * W + p[:, 0])  # unique on one key: 10x faster than on rows
+    return np.column_stack((lin % W, lin // W))
 
 
 def render_band(cfg_k: dict, cam, pix: np.ndarray) -> np.ndarray:
@@ -144,20 +147,50 @@ def render_band(cfg_k: dict, cam, pix: np.ndarray) -> np.ndarray:
 
 
 def _fit_at(img: np.ndarray, usable: np.ndarray, xy: np.ndarray, nrm: np.ndarray, half_w: np.ndarray,
-            sigma: np.ndarray, ecfg: Mapping[str, Any]) -> np.ndarray:
+            sigma: np.ndarray, ecfg: Mapping[str, Any], other=None) -> np.ndarray:
     """The extractor's profile fit (:func:`~pipeline.measure.centerline.profile.fit_profiles`) of
-    ``img`` at the points: (N, 6) parameters, NaN where a fit failed."""
+    ``img`` at the points, the pixels split with the other branch where ``other`` (:func:`other_branch`)
+    says: (N, 6) parameters, NaN where a fit failed."""
     from ..measure.centerline.profile import fit_profiles
 
     n = len(xy)
     half_len = 0.5 * float(ecfg["window_length_px"])
     max_pix = int((2 * half_len + 3) * (2 * float(np.max(half_w, initial=1.0)) + 3) * 2.2) + 16
     c = np.ascontiguousarray
-    z, zb = np.zeros(n), np.zeros(n, np.bool_)
+    has_o, o, on = other if other is not None else (np.zeros(n, np.bool_), np.zeros((n, 2)), np.zeros((n, 2)))
     params, stats, *_ = fit_profiles(c(img, dtype=np.float64), c(usable), c(xy[:, 0]), c(xy[:, 1]), c(nrm[:, 0]),
-                                     c(nrm[:, 1]), zb, z, z, z, z, half_len, c(half_w), c(sigma), max_pix, 60)
+                                     c(nrm[:, 1]), c(has_o), c(o[:, 0]), c(o[:, 1]), c(on[:, 0]), c(on[:, 1]),
+                                     half_len, c(half_w), c(sigma), max_pix, 60)
     params[stats[:, 0] != 0] = np.nan
     return params
+
+
+def other_branch(geom: Mapping[str, np.ndarray], reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the extractor split a window's pixels with another branch of the beam (its
+    ``near_other_branch`` flag in the CSV): the nearest point of the curve within ``reach`` px that
+    is another branch by the extractor's rule (the arc between them more than 1.3 times their
+    distance plus 2 px: :func:`pipeline.measure.centerline.refine._neighbours`), with its normal.
+    Returns ``has_other`` (N,), the other point (N, 2) and its normal (N, 2). A rejected ridge the
+    extractor split with is not in the CSV: those windows are fitted whole."""
+    from scipy.spatial import cKDTree
+
+    from ..measure.centerline.result import FLAG_NEAR_BRANCH
+
+    xy, nrm, s = (np.asarray(geom[k], float) for k in ("seen", "normal", "s"))
+    n = len(xy)
+    has_o, o, on = np.zeros(n, np.bool_), np.zeros((n, 2)), np.zeros((n, 2))
+    near = (np.nan_to_num(np.asarray(geom["flags"], float)).astype(np.int64) & FLAG_NEAR_BRANCH) != 0
+    if not near.any():
+        return has_o, o, on
+    tree = cKDTree(xy)
+    for k in np.nonzero(near)[0]:
+        jj = np.asarray(tree.query_ball_point(xy[k], reach), int)
+        dd = np.hypot(*(xy[jj] - xy[k]).T)
+        other = np.abs(s[jj] - s[k]) > 1.3 * dd + 2.0
+        if other.any():
+            j = jj[other][np.argmin(dd[other])]
+            has_o[k], o[k], on[k] = True, xy[j], nrm[j]
+    return has_o, o, on
 
 
 def _read_back(img8: np.ndarray, kind: str, quality: int) -> np.ndarray:
@@ -210,7 +243,7 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
     """
     from ..measure.centerline.colour import _colour_signals, _saturation
     from ..measure.centerline.profile import _saturated_halfwidth
-    from ..measure.centerline.result import FLAG_SATURATED
+    from ..measure.centerline.result import FLAG_NEAR_BRANCH, FLAG_SATURATED
     from ..render.photo import sensor
     from ..render.render import laser_rgb
 
@@ -238,7 +271,8 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
     wl = _loc_weights(ecfg, colour)
     # exposure: the clean model's fitted amplitudes against the photo's, where the photo's core did not clip
     clean_loc = beam * float(colour @ wl)
-    p_clean = _fit_at(clean_loc, np.ones((H, W), np.bool_), xy, nrm, hw_sig * sigma, sigma, ecfg)
+    other = other_branch(geom, float(np.max(half_w_max, initial=1.0)) + 3.0 * sig0)
+    p_clean = _fit_at(clean_loc, np.ones((H, W), np.bool_), xy, nrm, hw_sig * sigma, sigma, ecfg, other)
     A_photo = np.asarray(geom.get("intensity", np.full(len(xy), np.nan)), float)
     flags = np.asarray(geom.get("flags", np.zeros(len(xy))), float)
     unsat = (np.nan_to_num(flags).astype(np.int64) & FLAG_SATURATED) == 0
@@ -267,11 +301,17 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
         sat_loc, _ = _saturation(img, meta, ecfg, chans)
         usable = ~cv2.dilate(sat_loc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
         sat_half = _saturated_halfwidth(sat_loc, xy, nrm, reach)
-        mu = _fit_at(loc, usable, xy, nrm, hw_sig * sigma + sat_half, sigma, ecfg)[:, 1]
+        mu = _fit_at(loc, usable, xy, nrm, hw_sig * sigma + sat_half, sigma, ecfg, other)[:, 1]
         # the extractor's plausibility rule: a centre more than 0.75 widths (or 1.5 px) off is no point
         mu[~(np.abs(mu) <= np.maximum(1.5, 0.75 * sigma))] = np.nan
         mus.append(mu)
         sats.append(sat_half > 0)
+    # a window the extractor split with a line the CSV does not hold (a rejected ridge: a ghost, the
+    # bottom glass's glow) cannot be fitted as it was: no prediction there (interpolated along the
+    # curve by the caller; the test_chain scene's bridged bounce: 0.54 px from the whole window)
+    unknown = ((np.nan_to_num(flags).astype(np.int64) & FLAG_NEAR_BRANCH) != 0) & ~other[0]
+    for mu in mus:
+        mu[unknown] = np.nan
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: no centre
         mu = np.nanmean(np.vstack(mus), axis=0)
