@@ -27,7 +27,9 @@ def experiment(tmp_path_factory):
         "laser_dz": {"prior": "normal", "mu": 0.0, "sigma": 5e-4, "lower": -3e-3, "upper": 3e-3, "unit": "m"},
         "laser_tilt": {"prior": "normal", "mu": 0.0, "sigma": 2e-3, "lower": -1e-2, "upper": 1e-2, "unit": "rad"},
         "s_extra_px": {"prior": "loguniform", "lower": 1e-3, "upper": 2.0, "scale": "log", "unit": "px"}},
-        "times": [cfg["medium"]["time"]]}
+        "times": [cfg["medium"]["time"]],
+        # the correction's uncertainty term renders the beam 8 more times: tests/test_offset_uncertainty.py
+        "image_offset_uncertainty": {"realisations": 0}}
     (d / "exp.yaml").write_text(yaml.safe_dump(cfg))
     _rrte("simulate", "exp.yaml", "-o", "img.exr", "--photo", "photo.jpg", "--quiet", cwd=d)
     return d
@@ -51,7 +53,7 @@ def test_fit_records_image_offsets_and_sample_applies_them(experiment):
     import numpy as np
 
     from pipeline.infer import fit as fitmod
-    from pipeline.infer import image_offset
+    from pipeline.infer import image_offset, offset_uncertainty
 
     d = experiment
     rc, fit = _fitted(d, "photo.jpg")
@@ -70,6 +72,14 @@ def test_fit_records_image_offsets_and_sample_applies_them(experiment):
     moved = np.einsum("ij,ij->i", like.datasets[0].points - raw, geom["normal"])
     ok = np.isfinite(off)
     assert np.allclose(moved[ok], -off[ok], atol=2e-3)  # undistorted coordinates: the map's local scale
+    assert like.datasets[0].offset_factor is None  # realisations: 0, no uncertainty term recorded
+    # a record with the correction's uncertainty (pipeline.infer.offset_uncertainty) gives the data its term
+    spec = {**offset_uncertainty.DEFAULTS, "realisations": 2}
+    unc = offset_uncertainty.record([off[None, :] + [[0.01], [-0.02]]], [{}, {}], spec, [off])
+    image_offset.apply_record(dict(rec, uncertainty=unc), like.datasets, [d / "photo.jpg.csv"], cfg,
+                              fs["likelihood"]["coordinates"])
+    U = like.datasets[0].offset_factor
+    assert U.shape == (len(off), 2) and np.allclose(np.abs(U[ok]) * np.sqrt(2), [0.01, 0.02], rtol=0.05)
     bad = dict(fit, extra=dict(fit["extra"], image_offsets=dict(rec, photos=[dict(ph, s_px=ph["s_px"][:-1])])))
     (d / "bad.fit.json").write_text(json.dumps(bad))
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "sample", "photo.jpg.csv", "-c", "exp.yaml", "-o",

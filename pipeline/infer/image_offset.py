@@ -202,6 +202,7 @@ def apply_record(rec: Mapping[str, Any], datasets: Sequence, csv_paths: Sequence
         raise InputError(f"{source}: image_offsets has {len(photos)} photo(s) but {len(datasets)} centerlines were given; "
                          "fit these centerlines again.")
     cams = camera_poses(cfg)
+    geoms, offs = [], []
     for k, (d, p, ph) in enumerate(zip(datasets, csv_paths, photos)):
         g = centerline_geometry(p)
         s_rec = np.asarray(ph["s_px"], float)
@@ -210,6 +211,12 @@ def apply_record(rec: Mapping[str, Any], datasets: Sequence, csv_paths: Sequence
                              "fit these centerlines again.")
         off = np.array([np.nan if v is None else v for v in ph["offset_px"]], float)
         d.points = np.ascontiguousarray(corrected_points(g, off, coordinates, cams[k if len(cams) > 1 else 0]))
+        geoms.append(g)
+        offs.append(off)
+    if rec.get("uncertainty"):  # the correction's own uncertainty, as the fit had it
+        from . import offset_uncertainty
+
+        offset_uncertainty.apply(rec["uncertainty"], datasets, geoms, offs, coordinates, cams, source)
 
 
 def refit_kwargs(kw: Mapping[str, Any], x0: np.ndarray | None) -> dict[str, Any]:
@@ -232,8 +239,10 @@ def fit_with_image_offsets(fit_once: Callable[..., Any], cfg: dict, fs: dict, pa
     """``rrte fit`` with the image-offset correction: fit, offsets at the MAP, corrected data, refit
     (``rounds`` times). ``fit_once(x0=None)`` fits the likelihood's current data (from ``x0``, the
     previous MAP in internal coordinates, when given: :func:`refit_kwargs`). Returns the last fit's result with ``extra["image_offsets"]`` (:func:`record`)."""
+    from . import offset_uncertainty
     from .forward import ForwardModel, camera_poses
 
+    spec = offset_uncertainty.settings(fs)  # its errors before the first fit, not after
     coords = fs["likelihood"]["coordinates"]
     geoms = [centerline_geometry(p) for p in csv_paths]
     cams = camera_poses(cfg)
@@ -258,8 +267,23 @@ def fit_with_image_offsets(fit_once: Callable[..., Any], cfg: dict, fs: dict, pa
         like.corr_length_px, like.sigma_scale, like.long_sd_px = (copy.deepcopy(v) for v in noise0)
         res = fit_once(np.asarray(res.theta))
         hist.append(_round(r + 1, res, seconds))
+    unc = None
+    if offsets and spec is not None and res.converged:
+        # the correction's own uncertainty (pipeline.infer.offset_uncertainty), its realisations at
+        # the theta of the applied offsets, so that they differ by the beam's realisation alone;
+        # one more polish with it: the rounds' Laplace sds before and after give its share
+        t0 = time.perf_counter()
+        per, meta = offset_uncertainty.predict(cfg, theta, geoms, spec)
+        offset_uncertainty.attach(like.datasets, geoms, offsets, per, coords, cams)
+        unc = offset_uncertainty.record(per, meta, spec, offsets)
+        unc["seconds"] = round(time.perf_counter() - t0, 2)
+        like.corr_length_px, like.sigma_scale, like.long_sd_px = (copy.deepcopy(v) for v in noise0)
+        res = fit_once(np.asarray(res.theta))
+        hist.append({**_round(len(hist), res, seconds), "offset_uncertainty": True})
     if offsets:
         res.extra["image_offsets"] = record(offsets, geoms, theta, seconds, hist)
+        if unc is not None:
+            res.extra["image_offsets"]["uncertainty"] = unc
     return res
 
 

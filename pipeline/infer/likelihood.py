@@ -95,12 +95,16 @@ class CenterlineData:
         Arc length from the laser entry (non-decreasing), px.
     name : str
         Source, for messages.
+    offset_factor : ndarray, shape (N, K), optional
+        A low-rank term ``U U^T`` (px^2) added to the points' noise covariance: the image-offset
+        correction's own uncertainty (:mod:`pipeline.infer.offset_uncertainty`); None: none.
     """
 
     points: np.ndarray
     sigma: np.ndarray
     s: np.ndarray
     name: str = "<data>"
+    offset_factor: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.points = np.ascontiguousarray(self.points, dtype=float)
@@ -121,6 +125,11 @@ class CenterlineData:
         if np.any(np.diff(self.s) < 0):
             i = int(np.argmax(np.diff(self.s) < 0)) + 1
             raise InputError(f"{self.name}: arc length decreases at point {i}; points must be in beam order.")
+        if self.offset_factor is not None:
+            U = np.ascontiguousarray(self.offset_factor, dtype=float)
+            if U.ndim != 2 or U.shape[0] != n or not np.all(np.isfinite(U)):
+                raise InputError(f"{self.name}: the image-offset uncertainty term must be finite, one row per point.")
+            self.offset_factor = U
 
     def __len__(self) -> int:
         return len(self.s)
@@ -435,7 +444,13 @@ class Likelihood:
     def _noise_loglike(self, r: np.ndarray, v: np.ndarray, s: np.ndarray, lam: float, index: int,
                        thin: bool = True, tau: float | None = None) -> float:
         tau = self._long(index) if tau is None else tau
-        B = self.long_basis(index) if tau > 0 else None
+        # the slow component (amplitude tau) and the image-offset correction's uncertainty are both
+        # low-rank terms of the covariance: one Woodbury correction with their columns side by side
+        cols = [tau * self.long_basis(index)] if tau > 0 else []
+        U = self.datasets[index].offset_factor
+        if U is not None and self.noise == "gaussian":
+            cols.append(U)
+        B = None if not cols else (cols[0] if len(cols) == 1 else np.hstack(cols))
         if thin and self.correlation == "thin":
             k = thinning_step(lam, self._spacing[index])
             r, v, s = r[::k], v[::k], s[::k]
@@ -449,7 +464,7 @@ class Likelihood:
         got = self._phi.get(index)
         if got is None or got[0] != lam or got[1] != len(s):
             got = self._phi[index] = (lam, len(s), long_range.ar1_phi(s, lam))
-        return ll + long_range.loglike_correction(r, v, got[2], B, tau)
+        return ll + long_range.loglike_correction(r, v, got[2], B, 1.0)
 
     def loglike_one(self, theta: Mapping[str, float], index: int) -> float:
         """Log-likelihood of dataset ``index``."""

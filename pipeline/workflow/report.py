@@ -1171,6 +1171,11 @@ def analyse(config: str | Path, images: Sequence[str | Path], centerlines: Seque
         fit_rows.append(("image offsets", "; ".join(
             f"photo {k}: mean {p['mean_px']:+.3f} px, largest {p['max_abs_px']:.3f} px"
             for k, p in enumerate(offsets_rec["photos"]) if p.get("n")) + " (subtracted from the points; fit.image_offsets)"))
+        from ..infer.offset_uncertainty import report_text
+
+        unc_text = report_text(offsets_rec, "D", params["D"].scale == "log") if "D" in names else None
+        if unc_text:
+            fit_rows.append(("image-offset uncertainty", unc_text))
     for text in widening_warnings(cls, corrected=bool(offsets_rec)):
         fit_rows.append(("widening beam", text))
         warnings.append(text)
