@@ -79,7 +79,14 @@ def test_fit_records_image_offsets_and_sample_applies_them(experiment):
     image_offset.apply_record(dict(rec, uncertainty=unc), like.datasets, [d / "photo.jpg.csv"], cfg,
                               fs["likelihood"]["coordinates"])
     U = like.datasets[0].offset_factor
-    assert U.shape == (len(off), 2) and np.allclose(np.abs(U[ok]) * np.sqrt(2), [0.01, 0.02], rtol=0.05)
+    assert U.shape == (len(off), 2)
+    # its columns are how the likelihood's own residuals move when the offsets move by +0.01 px
+    theta = params.to_dict(np.asarray(fit["theta"], float))
+    r0 = like.residuals(theta, 0)[0]
+    moved_rec = dict(rec, photos=[dict(ph, offset_px=[None if v is None else v + 0.01 for v in ph["offset_px"]])])
+    image_offset.apply_record(moved_rec, like.datasets, [d / "photo.jpg.csv"], cfg, fs["likelihood"]["coordinates"])
+    dr = like.residuals(theta, 0)[0] - r0
+    assert np.quantile(np.abs(dr - np.sqrt(2) * U[:, 0])[ok], 0.99) < 5e-4, np.abs(dr - np.sqrt(2) * U[:, 0])[ok].max()
     bad = dict(fit, extra=dict(fit["extra"], image_offsets=dict(rec, photos=[dict(ph, s_px=ph["s_px"][:-1])])))
     (d / "bad.fit.json").write_text(json.dumps(bad))
     r = subprocess.run([sys.executable, "-m", "pipeline.cli", "sample", "photo.jpg.csv", "-c", "exp.yaml", "-o",

@@ -125,3 +125,19 @@ def test_record_round_trip_and_settings():
     assert ou.settings({})["realisations"] == ou.DEFAULTS["realisations"]
     with pytest.raises(InputError, match="noise: gaussian"):
         ou.settings({"likelihood": {"noise": "student_t"}})
+
+
+def test_share_of_the_variance_and_report_line():
+    """The report's numbers from fit.json's rounds: D's sd (of ln D) 0.12 % -> 0.15 %: 36 % of the
+    variance; the move in sd of ln D, not of D."""
+    rounds = [{"round": 1, "estimates": {"D": 5.2e-10, "h0": 0.03}, "laplace_sd": {"D": 0.0012, "h0": 1e-5}},
+              {"round": 2, "offset_uncertainty": True, "estimates": {"D": 5.2e-10 * np.exp(0.0003), "h0": 0.03 - 5e-6},
+               "laplace_sd": {"D": 0.0015, "h0": 1.25e-5}}]
+    unc = {**ou.DEFAULTS, "photos": [{"rms_deviation_px": 0.018}, {"rms_deviation_px": None}]}
+    rec = {"rounds": rounds, "uncertainty": unc}
+    d = ou.share(rec, "D")
+    assert d["variance_share"] == pytest.approx(0.36) and d["shift_sd"] == pytest.approx(0.2)
+    assert ou.share(rec, "h0", log_scale=False)["shift_sd"] == pytest.approx(-0.4)
+    text = ou.report_text(rec)
+    assert "0.018, - px" in text and "1.25 times" in text and "36 %" in text and "+0.20 sd" in text
+    assert ou.share({"rounds": rounds[:1]}, "D") is None and ou.report_text({"rounds": rounds}) is None

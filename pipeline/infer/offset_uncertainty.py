@@ -21,7 +21,9 @@ added to the AR(1) noise covariance as a low-rank term ``U U^T``, ``U = J d / sq
 Woodbury identity (:func:`pipeline.infer.long_range.loglike_correction`, O(N K^2)).
 
 fit.json records the realisations' offsets (``image_offsets.uncertainty``), so that ``rrte sample``
-and ``rrte report`` rebuild the same term (:func:`apply`).
+and ``rrte report`` rebuild the same term (:func:`apply`). On lab_series it is 27 % of D's Laplace
+variance, its own sd of D (0.074 %) the size of the MAP's scatter over re-rendered photos (0.073 %;
+docs/reliability.md).
 """
 
 from __future__ import annotations
