@@ -141,3 +141,5 @@ def test_share_of_the_variance_and_report_line():
     text = ou.report_text(rec)
     assert "0.018, - px" in text and "1.25 times" in text and "36 %" in text and "+0.20 sd" in text
     assert ou.share({"rounds": rounds[:1]}, "D") is None and ou.report_text({"rounds": rounds}) is None
+    rounds[1]["laplace_sd"]["D"] = 0.001  # narrower with the term (its noise settings re-estimated): no share told
+    assert "0.83 times as wide and" in ou.report_text(rec)

@@ -203,8 +203,10 @@ def report_text(rec: Mapping[str, Any], name: str = "D", log_scale: bool = True)
         return None
     rms = ", ".join(f"{p['rms_deviation_px']:.3f}" if p.get("rms_deviation_px") is not None else "-"
                     for p in unc["photos"])
+    # the polish with the term re-estimates the noise settings too, so the sd can also come out narrower
+    part = f" ({100 * sh['variance_share']:.0f} % of its variance)" if sh["variance_share"] > 0 else ""
     return (f"{unc['realisations']} renders of the beam (render seed; waist sd {100 * unc['waist_rel_sd']:.0f} %, "
             f"divergence sd {100 * unc['divergence_rel_sd']:.0f} %) differ from the applied offsets by {rms} px RMS "
             f"(per photo); in the covariance they make {name}'s Laplace sd {sh['sd_with'] / sh['sd_without']:.2f} times "
-            f"as wide ({100 * sh['variance_share']:.0f} % of its variance) and move {name} by {sh['shift_sd']:+.2f} sd "
-            "(fit.image_offset_uncertainty)")
+            f"as wide{part} and move {name} by {sh['shift_sd']:+.2f} sd (fit.image_offset_uncertainty; the noise "
+            "settings re-estimated with it)")
