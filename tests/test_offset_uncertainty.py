@@ -122,9 +122,11 @@ def test_record_round_trip_and_settings():
         ou.apply(rec, [b], [_geom(s[:-1], s[:-1], g["normal"][:-1])], [applied[:-1]], "seen", [None])
     assert ou.settings({"image_offset_uncertainty": {"realisations": 0}}) is None
     assert ou.settings({"image_offsets": False}) is None
-    assert ou.settings({})["realisations"] == ou.DEFAULTS["realisations"]
+    assert ou.DEFAULTS["realisations"] == 0 and ou.settings({}) is None  # off unless asked for
+    on = ou.settings({"image_offset_uncertainty": {"realisations": 8}})
+    assert on["realisations"] == 8 and on["waist_rel_sd"] == ou.DEFAULTS["waist_rel_sd"]
     with pytest.raises(InputError, match="noise: gaussian"):
-        ou.settings({"likelihood": {"noise": "student_t"}})
+        ou.settings({"likelihood": {"noise": "student_t"}, "image_offset_uncertainty": {"realisations": 8}})
 
 
 def test_share_of_the_variance_and_report_line():
@@ -133,13 +135,14 @@ def test_share_of_the_variance_and_report_line():
     rounds = [{"round": 1, "estimates": {"D": 5.2e-10, "h0": 0.03}, "laplace_sd": {"D": 0.0012, "h0": 1e-5}},
               {"round": 2, "offset_uncertainty": True, "estimates": {"D": 5.2e-10 * np.exp(0.0003), "h0": 0.03 - 5e-6},
                "laplace_sd": {"D": 0.0015, "h0": 1.25e-5}}]
-    unc = {**ou.DEFAULTS, "photos": [{"rms_deviation_px": 0.018}, {"rms_deviation_px": None}]}
+    unc = {**ou.DEFAULTS, "realisations": 8, "photos": [{"rms_deviation_px": 0.018}, {"rms_deviation_px": None}]}
     rec = {"rounds": rounds, "uncertainty": unc}
     d = ou.share(rec, "D")
     assert d["variance_share"] == pytest.approx(0.36) and d["shift_sd"] == pytest.approx(0.2)
     assert ou.share(rec, "h0", log_scale=False)["shift_sd"] == pytest.approx(-0.4)
     text = ou.report_text(rec)
     assert "0.018, - px" in text and "1.25 times" in text and "36 %" in text and "+0.20 sd" in text
-    assert ou.share({"rounds": rounds[:1]}, "D") is None and ou.report_text({"rounds": rounds}) is None
+    assert ou.share({"rounds": rounds[:1]}, "D") is None and ou.report_text({"rounds": rounds[:1], "uncertainty": unc}) is None
+    assert "not in the posterior" in ou.report_text({"rounds": rounds[:1]})  # off: named instead
     rounds[1]["laplace_sd"]["D"] = 0.001  # narrower with the term (its noise settings re-estimated): no share told
     assert "0.83 times as wide and" in ou.report_text(rec)

@@ -196,10 +196,15 @@ def share(rec: Mapping[str, Any], name: str = "D", log_scale: bool = True) -> di
 
 
 def report_text(rec: Mapping[str, Any], name: str = "D", log_scale: bool = True) -> str | None:
-    """``rrte report``'s fit-diagnostics line for the term (None without it)."""
+    """``rrte report``'s fit-diagnostics line for the term: what it did, or that it is off (None
+    when the record has the term but not its round)."""
     unc = rec.get("uncertainty")
+    if not unc:  # named, since it is not in the posterior (issue 17: every error source in one or the other)
+        return ("not in the posterior: the correction assumes the config's beam (laser waist, divergence) "
+                "and one render of it; fit.image_offset_uncertainty.realisations: 8 adds their spread to the "
+                "covariance (docs/reliability.md)")
     sh = share(rec, name, log_scale)
-    if not unc or sh is None:
+    if sh is None:
         return None
     rms = ", ".join(f"{p['rms_deviation_px']:.3f}" if p.get("rms_deviation_px") is not None else "-"
                     for p in unc["photos"])
