@@ -36,7 +36,8 @@ NARROW_PX, WIDE_PX = 1.3, 1.8
 @pytest.fixture(scope="module")
 def photo0(tmp_path_factory):
     exp = DATA / "experiment.yaml"
-    cl = C.extract_file(DATA / "photo_0.jpg", config.load(exp), tmp_path_factory.mktemp("bias") / "p0.csv",
+    csv = tmp_path_factory.mktemp("bias") / "p0.csv"
+    cl = C.extract_file(DATA / "photo_0.jpg", config.load(exp), csv,
                         config_source=str(exp))
     truth = forward.ForwardModel(config.load(DATA / "photo_0.yaml"))({}, 0)  # true medium, render camera
     m = cl.valid
@@ -46,7 +47,8 @@ def photo0(tmp_path_factory):
     on = dist < 1.0
     assert on.mean() > 0.99
     return {"s": cl.s[m][on], "off": off[on], "sigma": cl.sigma_perp[m][on], "width": cl.width[m][on],
-            "xy": np.column_stack([cl.x[m], cl.y[m]])[on], "normal": np.column_stack([cl.nx[m], cl.ny[m]])[on]}
+            "xy": np.column_stack([cl.x[m], cl.y[m]])[on], "normal": np.column_stack([cl.nx[m], cl.ny[m]])[on],
+            "csv": csv}
 
 
 def test_narrow_beam_centre_is_unbiased(photo0):
@@ -61,15 +63,18 @@ def test_corrected_widening_beam_centre_is_the_central_ray(photo0):
     """The extraction less the image offset the renderer predicts (pipeline.infer.image_offset, at
     the true parameters and the render camera: the forward model's own inputs) is centred on the
     central ray on the widening stretch, where the uncorrected extraction is not."""
-    from pipeline.infer.image_offset import predict_offsets
+    from pipeline.infer.image_offset import centerline_geometry, predict_offsets
 
     wide = photo0["width"] >= WIDE_PX
     raw = offset_summary(photo0["s"][wide], photo0["off"][wide], photo0["sigma"][wide])
     assert raw["n"] > 50
     # measured: +0.087 px, bound 3 x 0.023 px: the uncorrected stretch fails the bound below
     assert raw["mean_px"] > 3.0 * raw["se_px"], raw
-    geom = {k: photo0[k][wide] for k in ("s", "width", "normal")}
-    geom["seen"] = photo0["xy"][wide]
+    # the prediction models the photo as the CSV and its sidecar describe it (amplitudes, flags, JPEG)
+    g = centerline_geometry(photo0["csv"])
+    sel = np.abs(g["s"][:, None] - photo0["s"][wide][None, :]).argmin(axis=0)  # the CSV rounds s
+    assert np.abs(g["s"][sel] - photo0["s"][wide]).max() < 0.01
+    geom = {k: (v[sel] if isinstance(v, np.ndarray) else v) for k, v in g.items()}
     pred = predict_offsets(config.load(DATA / "photo_0.yaml"), {}, 0, geom)
     assert np.isfinite(pred).mean() > 0.95
     ok = np.isfinite(pred)
