@@ -37,7 +37,6 @@ radiance and the config's background and ambient light only.
 from __future__ import annotations
 
 import io
-import json
 import math
 import warnings
 from pathlib import Path
@@ -67,13 +66,10 @@ def photo_kind(csv_path: str | Path | None) -> str:
 
 
 def _sidecar(csv_path: str | Path | None) -> dict[str, Any]:
-    if csv_path is None:
-        return {}
-    p = Path(csv_path).with_suffix(".json")
-    try:
-        return json.loads(p.read_text())
-    except (OSError, ValueError):
-        return {}
+    """The CSV's sidecar as the fit reads it (:func:`pipeline.infer.fit._sidecar`), {} without one."""
+    from .fit import _sidecar as read_sidecar
+
+    return (read_sidecar(Path(csv_path)) or {}) if csv_path is not None else {}
 
 
 def extract_settings(cfg: Mapping[str, Any], csv_path: str | Path | None = None) -> dict[str, Any]:
@@ -268,9 +264,8 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
     bg_level = float(np.median(rad[:, 1])) if len(rad) else 0.0
     bg[:] = bg_level  # a smooth background outside the band: no edge for the demosaicing or the JPEG
     bg[pix[:, 1], pix[:, 0]] = rad[:, 1]
-    wl = _loc_weights(ecfg, colour)
     # exposure: the clean model's fitted amplitudes against the photo's, where the photo's core did not clip
-    clean_loc = beam * float(colour @ wl)
+    _, clean_loc, _ = _colour_signals(beam[..., None] * colour, ecfg, "<model>")
     other = other_branch(geom, float(np.max(half_w_max, initial=1.0)) + 3.0 * sig0)
     p_clean = _fit_at(clean_loc, np.ones((H, W), np.bool_), xy, nrm, hw_sig * sigma, sigma, ecfg, other)
     A_photo = np.asarray(geom.get("intensity", np.full(len(xy), np.nan)), float)
@@ -318,15 +313,3 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
     out.update(mu=mu, saturated=np.mean(np.vstack(sats), axis=0))
     return out
 
-
-def _loc_weights(ecfg: Mapping[str, Any], colour: np.ndarray) -> np.ndarray:
-    """The extractor's localisation weights of R, G, B for the config's colour (the clean model's
-    amplitude; the photo's own signal is :func:`~pipeline.measure.centerline.colour._colour_signals`)."""
-    from ..measure.centerline.settings import _PRESET_WEIGHTS
-
-    c = ecfg["color"]
-    if c == "weights":
-        return np.asarray(ecfg["channel_weights"], float)
-    if c == "hue":
-        return np.eye(3)[int(np.argmax(colour))]  # the max of the channels: the laser's own
-    return np.asarray(_PRESET_WEIGHTS[c][1], float)
