@@ -113,6 +113,31 @@ def test_guide_counts_what_it_rejected(guided):
     assert cl.info["guide_rejected_points"] >= sum(len(c.points) for c in off) > 0
 
 
+def test_guide_keeps_every_leg_of_a_ridge_connected_through_a_turn():
+    """A ridge that stays connected from one leg of the beam through a turn into the next (on the
+    split scene's noise-free photos the rise, the turn at the layer and the second dive were one
+    segment) leaves the tube between the legs: both legs stay live, each its own segment, and
+    only the turn is cut; a run inside the tube shorter than ``min_len`` is not kept."""
+    from pipeline.measure.centerline.guide import Guide, apply_guide
+    from pipeline.measure.centerline.result import Candidate
+    from pipeline.measure.centerline.settings import extract_config
+    x = np.arange(0.0, 201.0)
+    # the predicted beam: a dive to (100, 100) and a rise; its tube is guide_min_px (3 px) wide
+    guide = Guide(curve=np.column_stack([x, 100.0 - np.abs(x - 100.0)]), sd=np.zeros(len(x)), source="test")
+    leg1 = np.column_stack([x[:80], 100.0 - np.abs(x[:80] - 100.0) + 0.5])
+    turn = np.column_stack([np.linspace(80, 120, 41), np.full(41, 60.0)])  # 20-40 px off the tube
+    leg2 = np.column_stack([x[121:], 100.0 - np.abs(x[121:] - 100.0) - 0.5])
+    blip = np.column_stack([np.full(6, 120.0), np.linspace(80.5, 81.5, 6)])  # back in the tube, 1 px long
+    pts = np.vstack([leg1, turn, blip, turn[::-1][:5] + [0, -1], leg2])
+    cands = [Candidate(pts, 0.0, 1.0, 10.0, 1.0)]
+    live, overruled, counts = apply_guide(cands, [0], guide, extract_config({}), min_len=8.0)
+    assert not overruled and len(live) == 2 and len(cands) == 2
+    kept = [cands[i].points for i in live]
+    assert np.array_equal(kept[0], leg1) and np.array_equal(kept[1], leg2)
+    assert all(not cands[i].reason for i in live)
+    assert counts == {"rejected_segments": 0, "rejected_points": len(pts) - len(leg1) - len(leg2)}
+
+
 def test_prior_guide(tmp_path):
     r = C.real_scene_case(tmp_path, guide="prior")
     _bars(r)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -255,26 +256,23 @@ def guide_from_prior(config: dict, photo: int | None = None, n_draws: int = 24, 
     return Guide(*_beam_guide(fm, cfg, thetas[0], k, curves), "prior", note)
 
 
-def _longest_run(ok: np.ndarray) -> tuple[int, int]:
-    best, start = (0, 0), None
-    for i, v in enumerate(np.append(ok, False)):
-        if v and start is None:
-            start = i
-        elif not v and start is not None:
-            if i - start > best[1] - best[0]:
-                best = (start, i)
-            start = None
-    return best
+def _runs_of(ok: np.ndarray) -> list[tuple[int, int]]:
+    """``(start, stop)`` of every maximal run of True in ``ok``."""
+    edges = np.diff(np.concatenate([[0], np.asarray(ok, np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
 
 
 def apply_guide(candidates: list[Candidate], live: list[int], guide: Guide, cfg: dict,
                 min_len: float) -> tuple[list[int], bool, dict[str, int]]:
-    """Keep the live segments inside the guide's tube, each cut to its longest run of points
-    inside; the rest get the reason.  Segments the user kept (``extract.keep``) stay as they are.
-    Returns the live indices left, whether a kept segment lies mostly outside the tube (the
-    guide is then wrong here: the path is linked from the image alone) and what the guide took
+    """Keep the live segments inside the guide's tube, each cut to its runs of points inside that
+    are at least ``min_len`` long; the rest get the reason.  A segment with several such runs (a
+    ridge that stays connected through a turn of the beam, leaving the tube between two legs) is
+    split: each run is a live segment (appended to ``candidates``), not only the longest, so no
+    leg of the beam is lost with its neighbour.  Segments the user kept (``extract.keep``) stay as
+    they are.  Returns the live indices left, whether a kept segment lies mostly outside the tube
+    (the guide is then wrong here: the path is linked from the image alone) and what the guide took
     away: ``rejected_segments`` (whole segments) and ``rejected_points`` (their ridge points plus
-    those cut off the ends of kept segments), which the sidecar's ``info`` and the report state."""
+    those cut off kept segments), which the sidecar's ``info`` and the report state."""
     tol = guide.tolerance(cfg)
     out = []
     overruled = False
@@ -287,13 +285,19 @@ def apply_guide(candidates: list[Candidate], live: list[int], guide: Guide, cfg:
             overruled |= bool(np.mean(inside) < 0.5)
             out.append(i)
             continue
-        a, b = _longest_run(inside)
-        if b - a >= 2 and float(_arc(c.points[a:b])[-1]) >= min_len:
-            if (a, b) != (0, len(c.points)):
-                counts["rejected_points"] += len(c.points) - (b - a)
-                c.points = c.points[a:b]
-                c.length = float(_arc(c.points)[-1])
-            out.append(i)
+        runs = [(a, b) for a, b in _runs_of(inside) if b - a >= 2 and float(_arc(c.points[a:b])[-1]) >= min_len]
+        if runs:
+            counts["rejected_points"] += len(c.points) - sum(b - a for a, b in runs)
+            pts = c.points
+            for j, (a, b) in enumerate(runs):
+                piece = c if j == 0 else dataclasses.replace(c)
+                piece.points = pts[a:b]
+                piece.length = float(_arc(piece.points)[-1])
+                if j == 0:
+                    out.append(i)
+                else:
+                    candidates.append(piece)
+                    out.append(len(candidates) - 1)
             continue
         k = int(np.argmin(d - tol[idx]))
         c.reason = (f"off the predicted beam ({guide.source}): {float(np.median(d)):.1f} px from it, "
