@@ -321,14 +321,47 @@ def test_split_scene_a_fit_guide_follows_the_bent_part_past_its_first_bounce(spl
 @pytest.mark.xfail(strict=True, reason="issue 16 item 3, not all met on the continuous render (8192 sub-rays; truth "
                    "the Gaussian centre of its clean radiance across the beam): with the fit guide completeness 0.977 "
                    "(bar 0.95: met), 42 of 677 points over 1 px (31 over 3 px: at the turns, x ~ 114, 325, 365-374, "
-                   "534-577, 744-748 px), rms 0.36 px (bar 0.1): the photo pipeline (Bayer, demosaicing, JPEG) moves this thin "
-                   "beam's centre ~0.35 px along the normal; a clean 2048-sub-ray render of the scene gives rms 0.081 px "
+                   "534-577, 744-748 px), rms 0.36 px (bar 0.1): the photo pipeline (Bayer, demosaicing, JPEG) blurs this thin "
+                   "beam's edge-and-tail profile, which moves its Gaussian centre ~0.35 px towards the tail (0.21 px with "
+                   "extract.localise: luma); a clean 2048-sub-ray render of the scene gives rms 0.081 px "
                    "but 48 of 693 points over 1 px at the turns (docs/extraction.md)")
 def test_split_scene_meets_the_real_scene_bars_with_a_fit_guide(split_truth_guided):
     r = split_truth_guided
     assert r["completeness"] >= 0.95
     assert r["n_false"] == 0  # no valid point over 1 px from the beam's image
     assert r["rms_px"] <= 0.1
+
+
+def test_split_scene_luma_localisation_halves_the_photo_offset(split_truth_guided, tmp_path):
+    """The split scene's bent part is thin (sd 0.76 px in the clean render) with a sharp edge on one
+    side and the fanned rays' tail on the other: blurring it moves its Gaussian centre towards the
+    tail. The JPEG's chroma (subsampled 2 x 2, coarsely quantised) is part of the green channel;
+    its luma is not. Localised on the luma (``extract.localise: luma``) the points within 1 px of
+    the beam's image are centred closer to it, every leg, against the same truth (the clean
+    render's centre). Measured: rms 0.359 -> 0.207 px, legs' mean offsets -0.34/+0.37/-0.34/+0.31
+    -> -0.17/+0.19/-0.19/+0.17 px; what is left is the demosaicing's blur (docs/extraction.md)."""
+    from pipeline.measure.centerline.bench import split_scene_case
+    from pipeline.measure.centerline.offsets import signed_offsets
+
+    def legs(r):
+        cl = r["centerline"]
+        m = cl.valid
+        off, d = signed_offsets(np.column_stack([cl.x[m], cl.y[m]]), np.column_stack([cl.nx[m], cl.ny[m]]),
+                                r["truth"]["visible"])
+        return [np.mean(off[(d <= 1.0) & (cl.x[m] >= p[:, 0].min()) & (cl.x[m] <= p[:, 0].max())])
+                for p in r["truth"]["visible"]]
+
+    luma = split_scene_case(tmp_path, guide="truth", extract={"localise": "luma"})
+    chan = split_truth_guided
+    assert luma["completeness"] >= 0.95
+    assert luma["rms_px"] < 0.6 * chan["rms_px"], (luma["rms_px"], chan["rms_px"])
+    for a, b in zip(legs(luma), legs(chan)):  # same sign (the blur's), smaller
+        assert np.sign(a) == np.sign(b) and abs(a) < 0.65 * abs(b), (a, b)
+
+
+def test_localise_setting_is_checked():
+    with pytest.raises(InputError, match="extract.localise"):
+        C.extract_config({"localise": "blue"})
 
 
 def test_fan_predicts_where_the_bent_part_of_a_split_beam_is_bright():

@@ -3,8 +3,9 @@
 The method, in order:
 
 1. *Colour*: a detection signal that is the laser colour's excess over the other channels (a grey
-   or white line cancels) and a localisation signal that is the laser's own channel (full
-   resolution luma in a JPEG, whose chroma is subsampled).  ``extract.color``: green, red, blue,
+   or white line cancels) and a localisation signal that is the laser's own channel (or, with
+   ``extract.localise: luma``, the image's luma scaled to it: in a JPEG the channel of a saturated
+   colour is partly chroma, which JPEG subsamples and quantises coarsely).  ``extract.color``: green, red, blue,
    white, explicit ``channel_weights``, or a hue distance.
 2. *Background*: median of block means over ``background_scale_px``, subtracted from the detection
    signal (the profile fit models what is left as a local linear background).

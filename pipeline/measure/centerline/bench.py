@@ -64,8 +64,9 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
         there with ``--guide prior``; ``completeness_split_scene``, ``points_over_3px_split_scene``,
         ``median_px_split_scene``, ``max_px_split_scene``, ``rms_px_split_scene`` on the beam a sharp layer splits
         (tests/data/split_scene, :func:`split_scene_case`; absent without it or with
-        ``include_split=False``: three more extractions), the same with the
-        suffix ``_prior_guide`` and ``_truth_guide`` (a fit guide at the scene's own parameters);
+        ``include_split=False``: four more extractions), the same with the
+        suffix ``_prior_guide`` and ``_truth_guide`` (a fit guide at the scene's own parameters),
+        and ``_truth_guide_luma`` (that guide, ``extract.localise: luma``);
         ``rms_px_bending_scene_clean``, ``completeness_bending_scene_clean``,
         ``max_false_segment_px_bending_scene_clean`` and the same ``_photo`` on the widening beam of
         tests/data/bending_scene (:func:`bending_scene_case`);
@@ -157,10 +158,11 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
     # image alone, with the prior's and the truth's guide (docs/extraction.md says how far it falls short)
     if include_split and (SPLIT_SCENE / "photo.jpg").is_file():
         import tempfile
-        for key, guide in (("split_scene", None), ("split_scene_prior_guide", "prior"),
-                           ("split_scene_truth_guide", "truth")):
+        for key, guide, ext in (("split_scene", None, None), ("split_scene_prior_guide", "prior", None),
+                                ("split_scene_truth_guide", "truth", None),
+                                ("split_scene_truth_guide_luma", "truth", {"localise": "luma"})):
             with tempfile.TemporaryDirectory() as td:
-                rs = split_scene_case(td, guide=guide)
+                rs = split_scene_case(td, guide=guide, extract=ext)
             for fig in ("completeness", "points_over_3px", "median_px", "max_px", "rms_px"):
                 v = rs[fig]  # no point within 1 px of the beam: no RMS (null, not NaN, in the JSON)
                 out[f"{fig}_{key}"] = None if isinstance(v, float) and not np.isfinite(v) else v
@@ -336,13 +338,15 @@ def _signed_residuals(cl: Centerline, truth: np.ndarray, mask: np.ndarray | None
 
 
 def real_scene_case(workdir: str | os.PathLike, scene_dir: str | os.PathLike = REAL_SCENE,
-                    guide: str | os.PathLike | None = None, scale: int = 1) -> dict[str, Any]:
+                    guide: str | os.PathLike | None = None, scale: int = 1,
+                    extract: dict | None = None) -> dict[str, Any]:
     """Extract a committed cluttered test photo (rotated camera, background, markers, the bottom
     glass's jump and its faint direct reflection, a ruler across the beam, a reflection band, a
     label) with ``extract_file`` and the scene's config, and compare with its truth.
 
     ``scale`` 1 is the 800 x 500 px photo, 2 the same scene rendered at 1600 x 1000 px (files
-    ``*_x2.*``); ``guide`` is passed to ``extract_file`` (a fit JSON or "prior").
+    ``*_x2.*``); ``guide`` is passed to ``extract_file`` (a fit JSON or "prior"); ``extract``
+    overrides keys of the scene config's ``extract`` section.
 
     Returns the figures of :func:`compare_to_render_truth` (completeness over the visible beam:
     the truth less the stretches an opaque occluder hides), ``points_over_1px`` (valid points
@@ -355,6 +359,8 @@ def real_scene_case(workdir: str | os.PathLike, scene_dir: str | os.PathLike = R
     sfx = "" if scale == 1 else f"_x{scale}"
     cfg_path = scene_dir / f"scene{sfx}.yaml"
     cfg = config_mod.load(cfg_path)
+    if extract:
+        cfg["extract"] = {**(cfg.get("extract") or {}), **extract}
     raw = json.loads((scene_dir / f"truth{sfx}.json").read_text())
     truth = {k: [np.asarray(p, float) for p in raw[k]] for k in ("pieces", "visible", "others")}
     overlap = 2.0 * 2.3548 * 2.0 * scale  # two FWHM of the beam (sigma 2 px at scale 1)
@@ -366,7 +372,8 @@ def real_scene_case(workdir: str | os.PathLike, scene_dir: str | os.PathLike = R
     return {**r, "centerline": cl, "truth": truth, "occluders": raw["occluders"], "config": cfg}
 
 
-def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None = None) -> dict[str, Any]:
+def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None = None,
+                     extract: dict | None = None) -> dict[str, Any]:
     """Extract the split-beam test photo (tests/data/split_scene) and compare it with the beam's
     image (its truth's ``pieces``: the ridge of the render's sub-rays that bend with the central
     ray, :mod:`.fan`; completeness over ``visible``, the stretches clear of the straight part):
@@ -375,7 +382,8 @@ def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None
 
     ``guide`` is passed to ``extract_file`` ("prior", a fit JSON), or "truth": a fit guide at the
     scene's own D, sigma0 and h0 with a narrow spread (2 % in D, 5 um in sigma0 and h0), the best a
-    fit could hand back.  A photo where no beam is found has completeness 0 and ``None`` for the rest.
+    fit could hand back; ``extract`` overrides keys of the scene's ``extract`` section.  A photo
+    where no beam is found has completeness 0 and ``None`` for the rest.
     """
     import json
 
@@ -388,7 +396,7 @@ def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None
         guide.write_text(json.dumps({"estimates": {n: float(med[n]) for n in ("D", "sigma0", "h0")},
                                      "converged": True, "laplace_cov": cov.tolist()}))
     try:
-        r = real_scene_case(workdir, scene_dir=SPLIT_SCENE, guide=guide)
+        r = real_scene_case(workdir, scene_dir=SPLIT_SCENE, guide=guide, extract=extract)
     except NoBeamError:
         return {"completeness": 0.0, "points_over_3px": None, "median_px": None, "max_px": None, "rms_px": None}
     cl = r["centerline"]

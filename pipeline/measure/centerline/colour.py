@@ -1,5 +1,5 @@
 """Step 1, colour: the detection signal (the laser colour's excess over the other channels) and the
-localisation signal (the laser's own channel)."""
+localisation signal (the laser's own channel, or the image's luma scaled to it)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,28 @@ from .settings import _PRESET_WEIGHTS
 # signals
 # =================================================================================================
 def _colour_signals(img: np.ndarray, cfg: dict, path: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
-    """Detection signal, localisation signal (both float32 H x W) and the localisation channels."""
+    """Detection signal, localisation signal (both float32 H x W) and the localisation channels.
+
+    Parameters
+    ----------
+    img : ndarray, (H, W, 3) or (H, W), linear
+    cfg : dict
+        The ``extract`` section (:func:`~.settings.extract_config`).
+    path : str
+        File name for messages.
+
+    With ``extract.localise = "luma"`` (any colour setting but ``hue``) the localisation signal is
+    the image's luma (:func:`_luma_signal`) instead of the laser's channel.  A JPEG keeps the luma
+    Y' at full resolution and quantises it finely; a saturated laser colour's own channel is, in
+    part, chroma (``G' = Y' - 0.344 Cb - 0.714 Cr``), subsampled 2 x 2 and coarsely quantised,
+    which blurs a thin beam's profile (docs/extraction.md, "A beam that splits").
+
+    Returns
+    -------
+    det, loc : ndarray
+    loc_channels : list of int
+        The channels whose clipping makes a localisation pixel unusable (:func:`_saturation`).
+    """
     color = cfg["color"]
     if img.ndim == 2 or img.shape[2] == 1:
         g = img if img.ndim == 2 else img[:, :, 0]
@@ -36,7 +57,24 @@ def _colour_signals(img: np.ndarray, cfg: dict, path: str) -> tuple[np.ndarray, 
         wd, wl = (np.asarray(w, np.float32) for w in _PRESET_WEIGHTS[color])
     det = img[:, :, 0] * wd[0] + img[:, :, 1] * wd[1] + img[:, :, 2] * wd[2]
     loc = img[:, :, 0] * wl[0] + img[:, :, 1] * wl[1] + img[:, :, 2] * wl[2]
+    if cfg.get("localise", "channel") == "luma":
+        loc = _luma_signal(img, loc, det)
     return det.astype(np.float32), loc.astype(np.float32), [i for i in range(3) if wl[i] > 0]
+
+
+def _luma_signal(img: np.ndarray, channel: np.ndarray, det: np.ndarray) -> np.ndarray:
+    """A JPEG's luma (BT.601 Y' of the sRGB values, as JFIF codes it), linearised and scaled to
+    the laser ``channel``'s level on the beam, so that the profile fit's amplitude keeps its
+    meaning (the centerline's ``intensity``, which :mod:`pipeline.infer.photo_offset` matches the
+    model's exposure to).  The scale is the median ratio of ``channel`` to the linearised luma at
+    the beam's pixels (``det`` over half its 99.9th percentile), leaving out clipped ones; 1 when
+    there are fewer than 10 of them."""
+    from ...imageio import linear_to_srgb, srgb_to_linear
+    s = linear_to_srgb(np.clip(img, 0.0, 1.0))
+    y = srgb_to_linear(0.299 * s[:, :, 0] + 0.587 * s[:, :, 1] + 0.114 * s[:, :, 2])
+    beam = (det >= 0.5 * float(np.percentile(det, 99.9))) & (det > 0) & (channel < 0.95) & (y > 1e-6)
+    scale = float(np.median(channel[beam] / y[beam])) if int(beam.sum()) >= 10 else 1.0
+    return (y * scale).astype(np.float32)
 
 
 def _hue_deg(img: np.ndarray) -> np.ndarray:

@@ -26,6 +26,7 @@ EXTRACT_DEFAULTS: dict[str, Any] = {
     "step_px": 1.0,
     "window_length_px": 3.0,
     "profile_halfwidth_sigma": 3.5,
+    "localise": "channel",
     "min_relative_strength": 0.03,
     "straight_line_min_length_px": 0.0,
     "straight_line_tolerance_px": 0.75,
@@ -43,8 +44,9 @@ EXTRACT_DEFAULTS: dict[str, Any] = {
 
 
 _PRESET_WEIGHTS = {
-    # detection: colour excess (a grey/white line cancels); localisation: the laser's own channel,
-    # which carries the full-resolution luma of a JPEG (its chroma is subsampled 2x).
+    # detection: colour excess (a grey/white line cancels); localisation: the laser's own channel
+    # (extract.localise = "luma": the luma instead; in a JPEG a saturated colour's channel is part
+    # chroma, subsampled 2x and coarsely quantised: colour._colour_signals)
     "green": ((-0.5, 1.0, -0.5), (0.0, 1.0, 0.0)),
     "red": ((1.0, -0.5, -0.5), (1.0, 0.0, 0.0)),
     "blue": ((-0.5, -0.5, 1.0), (0.0, 0.0, 1.0)),
@@ -64,6 +66,8 @@ def extract_config(section: dict | None) -> dict:
         raise InputError(f"extract.color = {out['color']!r} must be one of green, red, blue, white, weights, hue.")
     if out["color"] == "weights" and (out["channel_weights"] is None or len(out["channel_weights"]) != 3):
         raise InputError("extract.channel_weights: extract.color = 'weights' needs three channel weights [r, g, b].")
+    if out["localise"] not in ("channel", "luma"):
+        raise InputError(f"extract.localise = {out['localise']!r} must be 'channel' or 'luma'.")
     if out["entry_side"] not in ("left", "right", "top", "bottom"):
         raise InputError(f"extract.entry_side = {out['entry_side']!r} must be one of left, right, top, bottom.")
     if out["beam_sigma_px"] <= 0:
