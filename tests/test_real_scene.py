@@ -320,8 +320,8 @@ def test_split_scene_a_fit_guide_follows_the_bent_part_past_its_first_bounce(spl
 
 @pytest.mark.xfail(strict=True, reason="issue 16 item 3, not all met on the continuous render (8192 sub-rays; truth "
                    "the Gaussian centre of its clean radiance across the beam): with the fit guide completeness 0.977 "
-                   "(bar 0.95: met), 42 of 677 points over 1 px (31 over 3 px: at the turns, x ~ 114, 325, 365-374, "
-                   "534-577, 744-748 px), rms 0.36 px (bar 0.1): the photo pipeline (Bayer, demosaicing, JPEG) blurs this thin "
+                   "(bar 0.95: met), 27 of 662 points over 1 px (at the turns, x ~ 114, 325-374, 534-540, 744-748 px; "
+                   "the faint line across the second bounce is flagged), rms 0.36 px (bar 0.1): the photo pipeline (Bayer, demosaicing, JPEG) blurs this thin "
                    "beam's edge-and-tail profile, which moves its Gaussian centre ~0.35 px towards the tail (0.21 px with "
                    "extract.localise: luma); a clean 2048-sub-ray render of the scene gives rms 0.081 px "
                    "but 48 of 693 points over 1 px at the turns (docs/extraction.md)")
@@ -357,6 +357,24 @@ def test_split_scene_luma_localisation_halves_the_photo_offset(split_truth_guide
     assert luma["rms_px"] < 0.6 * chan["rms_px"], (luma["rms_px"], chan["rms_px"])
     for a, b in zip(legs(luma), legs(chan)):  # same sign (the blur's), smaller
         assert np.sign(a) == np.sign(b) and abs(a) < 0.65 * abs(b), (a, b)
+
+
+def test_a_fit_far_fainter_than_the_beam_beside_it_is_flagged():
+    """On the split scene the curve crosses the second bounce on a faint line (amplitude 1/8 of
+    the legs', 13 px off the beam): such fits are outliers, however well they fit. A beam that
+    fades along its length is not, nor a flank fit's amplitude (left out: ``use``)."""
+    from pipeline.measure.centerline.refine import _faint
+    rng = np.random.default_rng(1)
+    a = 1.0 + 0.05 * rng.standard_normal(429)
+    a[300:329] = 0.12  # mid-curve
+    use = np.ones(len(a), bool)
+    assert np.array_equal(np.flatnonzero(_faint(a, use, 30)), np.arange(300, 329))
+    end = np.r_[np.ones(200), np.full(30, 0.1)]  # at the curve's end: the upper percentile keeps the level
+    assert np.array_equal(np.flatnonzero(_faint(end, np.ones(230, bool), 30)), np.arange(200, 230))
+    fade = np.linspace(1.0, 0.05, 600)
+    assert not _faint(fade, np.ones(600, bool), 30).any()
+    use[300:329] = False  # flank fits of a clipped core
+    assert not _faint(a, use, 30).any()
 
 
 def test_localise_setting_is_checked():

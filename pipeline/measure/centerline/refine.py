@@ -85,7 +85,8 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
                 np.ascontiguousarray(on[:, 0]), np.ascontiguousarray(on[:, 1]), half_len,
                 np.ascontiguousarray(half_w))
         params, stats, acf, acfn, vm, vr = fit_profiles(*args, np.ascontiguousarray(sigma_est), max_pix, 60)
-        fl = _flag_fits(params, stats, flags, has_o, sep, sep_d, sat_half, excluded, pts, sig0)
+        fl = _flag_fits(params, stats, flags, has_o, sep, sep_d, sat_half, excluded, pts, sig0,
+                        faint_window=max(5, int(round(30.0 / step))))
         mu0, sg = params[:, 1], params[:, 3]
         ok = (fl & FLAG_INVALID) == 0
         new = pts + mu0[:, None] * nrm
@@ -199,9 +200,10 @@ def _neighbours(pts: np.ndarray, nrm: np.ndarray, half_w: np.ndarray, step: floa
 
 def _flag_fits(params: np.ndarray, stats: np.ndarray, flags: np.ndarray, has_o: np.ndarray, sep: np.ndarray,
                sep_d: np.ndarray, sat_half: np.ndarray, excluded: np.ndarray, pts: np.ndarray,
-               sig0: float) -> np.ndarray:
-    """The flags of one pass's fits: failed, implausible (centre, width or amplitude), near another
-    branch, overlapping it, saturated core, masked."""
+               sig0: float, faint_window: int = 30) -> np.ndarray:
+    """The flags of one pass's fits: failed, implausible (centre, width or amplitude, or far fainter
+    than the beam within ``faint_window`` points: :func:`_faint`), near another branch,
+    overlapping it, saturated core, masked."""
     H, W = excluded.shape
     fl = flags.copy()
     fail = stats[:, 0] != 0
@@ -214,6 +216,8 @@ def _flag_fits(params: np.ndarray, stats: np.ndarray, flags: np.ndarray, has_o: 
     bad = good & ((np.abs(mu0) > np.maximum(1.5, 0.75 * med_sig)) | (sg < 0.4 * med_sig) | (sg > 2.5 * med_sig)
                   | (A < 5.0 * np.sqrt(np.maximum(stats[:, 1] / np.maximum(stats[:, 2] - 6, 1), 0))))
     fl[bad] |= FLAG_OUTLIER
+    # a flank fit's amplitude (clipped core) is no measure of the beam's brightness: left out
+    fl[_faint(A, good & ~bad & (sat_half <= 0), faint_window)] |= FLAG_OUTLIER
     fl[has_o] |= FLAG_NEAR_BRANCH
     fl[np.minimum(sep, sep_d) < 2.5 * med_sig] |= FLAG_OVERLAP
     fl[sat_half > 0] |= FLAG_SATURATED
@@ -221,6 +225,30 @@ def _flag_fits(params: np.ndarray, stats: np.ndarray, flags: np.ndarray, has_o: 
     iy = np.clip(np.round(pts[:, 1]).astype(int), 0, H - 1)
     fl[excluded[iy, ix]] |= FLAG_MASKED
     return fl
+
+
+#: a fit whose amplitude is under this fraction of the beam's nearby (:func:`_faint`) is not the beam
+FAINT_FRACTION = 0.3
+
+
+def _faint(amplitude: np.ndarray, use: np.ndarray, window: int) -> np.ndarray:
+    """Fits far fainter than the beam around them: amplitude under ``FAINT_FRACTION`` of the
+    beam's level, the 75th percentile of the ``use`` fits' amplitudes within ``window`` of them (in
+    their order along the curve), its maximum within ``window`` (a faint run at a piece's end fills
+    its own window there; the beam before it sets the level).  Such a fit found something beside
+    the beam, not the beam: on the split scene the curve crossed its second bounce on a faint line
+    at 1/8 of the legs' amplitude, 13 px off the beam (docs/extraction.md).  A beam that fades
+    along its length is followed (its neighbours fade with it)."""
+    out = np.zeros(len(amplitude), bool)
+    idx = np.flatnonzero(use)
+    if len(idx) < 2 * window + 1:
+        return out
+    from scipy.ndimage import maximum_filter1d, percentile_filter
+    level = percentile_filter(amplitude[idx], 75, size=2 * window + 1, mode="nearest")
+    # the beam's level from either side: a faint run at a piece's end fills its own window there
+    level = maximum_filter1d(level, size=2 * window + 1, mode="nearest")
+    out[idx] = amplitude[idx] < FAINT_FRACTION * level
+    return out
 
 
 def _beyond_ends(loc64, usable_c, pts0, piece, ext, new, ok, params, sat_half, sig0) -> np.ndarray:
