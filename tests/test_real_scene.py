@@ -377,6 +377,31 @@ def test_a_fit_far_fainter_than_the_beam_beside_it_is_flagged():
     assert not _faint(a, use, 30).any()
 
 
+def test_luma_signal_keeps_the_channel_amplitude():
+    """``localise: luma`` scales the luma to the laser channel on the beam (the centerline's
+    ``intensity``, which the fit's photo model matches its exposure to), for an 8-bit photo read
+    back from a JPEG and for a linear render at any radiance scale."""
+    import io
+
+    from PIL import Image
+
+    from pipeline.imageio import _SRGB_LUT8
+    from pipeline.measure.centerline.colour import _colour_signals
+    from pipeline.render.photo import jpeg_bytes, to_srgb8
+    from pipeline.render.render import laser_rgb
+    x = np.arange(96.0)
+    prof = 0.6 * np.exp(-0.5 * ((x - 47.3) / 1.5) ** 2)
+    img = np.repeat(prof[None, :, None] * laser_rgb(5.32e-7)[None, None, :] / 1.3, 32, 0) + 0.01
+    with Image.open(io.BytesIO(jpeg_bytes(to_srgb8(img, exposure=1.0), 90))) as im:
+        photo = _SRGB_LUT8[np.asarray(im.convert("RGB"))]
+    for k, image in ((1.0, photo), (1e-3, img), (1e3, img)):
+        image = (image * k).astype(np.float32)
+        _, luma, _ = _colour_signals(image, C.extract_config({"localise": "luma"}), "x")
+        _, chan, _ = _colour_signals(image, C.extract_config({}), "x")
+        peak = lambda a: float(np.median(a[:, 47] - a[:, 5]))  # noqa: E731
+        assert peak(luma) == pytest.approx(peak(chan), rel=0.05), k
+
+
 def test_localise_setting_is_checked():
     with pytest.raises(InputError, match="extract.localise"):
         C.extract_config({"localise": "blue"})

@@ -68,11 +68,15 @@ def _luma_signal(img: np.ndarray, channel: np.ndarray, det: np.ndarray) -> np.nd
     meaning (the centerline's ``intensity``, which :mod:`pipeline.infer.photo_offset` matches the
     model's exposure to).  The scale is the median ratio of ``channel`` to the linearised luma at
     the beam's pixels (``det`` over half its 99.9th percentile), leaving out clipped ones; 1 when
-    there are fewer than 10 of them."""
+    there are fewer than 10 of them.  Meant for sRGB-encoded photos (a JPEG); a linear image has no
+    subsampled chroma to avoid, and the sRGB curve is applied to it after scaling it into [0, 1]."""
     from ...imageio import linear_to_srgb, srgb_to_linear
-    s = linear_to_srgb(np.clip(img, 0.0, 1.0))
+    # the sRGB curve is for values in [0, 1]: a linear render's radiance (any scale) is brought
+    # there first (the scale below undoes it); a decoded 8-bit image already is
+    norm = max(1.0, float(np.max(img)))
+    s = linear_to_srgb(np.clip(img / norm, 0.0, 1.0))
     y = srgb_to_linear(0.299 * s[:, :, 0] + 0.587 * s[:, :, 1] + 0.114 * s[:, :, 2])
-    beam = (det >= 0.5 * float(np.percentile(det, 99.9))) & (det > 0) & (channel < 0.95) & (y > 1e-6)
+    beam = (det >= 0.5 * float(np.percentile(det, 99.9))) & (det > 0) & (channel < 0.95 * norm) & (y > 1e-6)
     scale = float(np.median(channel[beam] / y[beam])) if int(beam.sum()) >= 10 else 1.0
     return (y * scale).astype(np.float32)
 
