@@ -113,6 +113,31 @@ def test_guide_counts_what_it_rejected(guided):
     assert cl.info["guide_rejected_points"] >= sum(len(c.points) for c in off) > 0
 
 
+def test_guide_keeps_every_leg_of_a_ridge_connected_through_a_turn():
+    """A ridge that stays connected from one leg of the beam through a turn into the next (on the
+    split scene's noise-free photos the rise, the turn at the layer and the second dive were one
+    segment) leaves the tube between the legs: both legs stay live, each its own segment, and
+    only the turn is cut; a run inside the tube shorter than ``min_len`` is not kept."""
+    from pipeline.measure.centerline.guide import Guide, apply_guide
+    from pipeline.measure.centerline.result import Candidate
+    from pipeline.measure.centerline.settings import extract_config
+    x = np.arange(0.0, 201.0)
+    # the predicted beam: a dive to (100, 100) and a rise; its tube is guide_min_px (3 px) wide
+    guide = Guide(curve=np.column_stack([x, 100.0 - np.abs(x - 100.0)]), sd=np.zeros(len(x)), source="test")
+    leg1 = np.column_stack([x[:80], 100.0 - np.abs(x[:80] - 100.0) + 0.5])
+    turn = np.column_stack([np.linspace(80, 120, 41), np.full(41, 60.0)])  # 20-40 px off the tube
+    leg2 = np.column_stack([x[121:], 100.0 - np.abs(x[121:] - 100.0) - 0.5])
+    blip = np.column_stack([np.full(6, 120.0), np.linspace(80.5, 81.5, 6)])  # back in the tube, 1 px long
+    pts = np.vstack([leg1, turn, blip, turn[::-1][:5] + [0, -1], leg2])
+    cands = [Candidate(pts, 0.0, 1.0, 10.0, 1.0)]
+    live, overruled, counts = apply_guide(cands, [0], guide, extract_config({}), min_len=8.0)
+    assert not overruled and len(live) == 2 and len(cands) == 2
+    kept = [cands[i].points for i in live]
+    assert np.array_equal(kept[0], leg1) and np.array_equal(kept[1], leg2)
+    assert all(not cands[i].reason for i in live)
+    assert counts == {"rejected_segments": 0, "rejected_points": len(pts) - len(leg1) - len(leg2)}
+
+
 def test_prior_guide(tmp_path):
     r = C.real_scene_case(tmp_path, guide="prior")
     _bars(r)
@@ -295,15 +320,91 @@ def test_split_scene_a_fit_guide_follows_the_bent_part_past_its_first_bounce(spl
 
 @pytest.mark.xfail(strict=True, reason="issue 16 item 3, not all met on the continuous render (8192 sub-rays; truth "
                    "the Gaussian centre of its clean radiance across the beam): with the fit guide completeness 0.977 "
-                   "(bar 0.95: met), 42 of 677 points over 1 px (31 over 3 px: at the turns, x ~ 114, 325, 365-374, "
-                   "534-577, 744-748 px), rms 0.36 px (bar 0.1): the photo pipeline (Bayer, demosaicing, JPEG) moves this thin "
-                   "beam's centre ~0.35 px along the normal; a clean 2048-sub-ray render of the scene gives rms 0.081 px "
+                   "(bar 0.95: met), 27 of 662 points over 1 px (at the turns, x ~ 114, 325-374, 534-540, 744-748 px; "
+                   "the faint line across the second bounce is flagged), rms 0.36 px (bar 0.1): the photo pipeline (Bayer, demosaicing, JPEG) blurs this thin "
+                   "beam's edge-and-tail profile, which moves its Gaussian centre ~0.35 px towards the tail (0.21 px with "
+                   "extract.localise: luma); a clean 2048-sub-ray render of the scene gives rms 0.081 px "
                    "but 48 of 693 points over 1 px at the turns (docs/extraction.md)")
 def test_split_scene_meets_the_real_scene_bars_with_a_fit_guide(split_truth_guided):
     r = split_truth_guided
     assert r["completeness"] >= 0.95
     assert r["n_false"] == 0  # no valid point over 1 px from the beam's image
     assert r["rms_px"] <= 0.1
+
+
+def test_split_scene_luma_localisation_halves_the_photo_offset(split_truth_guided, tmp_path):
+    """The split scene's bent part is thin (sd 0.76 px in the clean render) with a sharp edge on one
+    side and the fanned rays' tail on the other: blurring it moves its Gaussian centre towards the
+    tail. The JPEG's chroma (subsampled 2 x 2, coarsely quantised) is part of the green channel;
+    its luma is not. Localised on the luma (``extract.localise: luma``) the points within 1 px of
+    the beam's image are centred closer to it, every leg, against the same truth (the clean
+    render's centre). Measured: rms 0.359 -> 0.207 px, legs' mean offsets -0.34/+0.37/-0.34/+0.31
+    -> -0.17/+0.19/-0.19/+0.17 px; what is left is the demosaicing's blur (docs/extraction.md)."""
+    from pipeline.measure.centerline.bench import split_scene_case
+    from pipeline.measure.centerline.offsets import signed_offsets
+
+    def legs(r):
+        cl = r["centerline"]
+        m = cl.valid
+        off, d = signed_offsets(np.column_stack([cl.x[m], cl.y[m]]), np.column_stack([cl.nx[m], cl.ny[m]]),
+                                r["truth"]["visible"])
+        return [np.mean(off[(d <= 1.0) & (cl.x[m] >= p[:, 0].min()) & (cl.x[m] <= p[:, 0].max())])
+                for p in r["truth"]["visible"]]
+
+    luma = split_scene_case(tmp_path, guide="truth", extract={"localise": "luma"})
+    chan = split_truth_guided
+    assert luma["completeness"] >= 0.95
+    assert luma["rms_px"] < 0.6 * chan["rms_px"], (luma["rms_px"], chan["rms_px"])
+    for a, b in zip(legs(luma), legs(chan)):  # same sign (the blur's), smaller
+        assert np.sign(a) == np.sign(b) and abs(a) < 0.65 * abs(b), (a, b)
+
+
+def test_a_fit_far_fainter_than_the_beam_beside_it_is_flagged():
+    """On the split scene the curve crosses the second bounce on a faint line (amplitude 1/8 of
+    the legs', 13 px off the beam): such fits are outliers, however well they fit. A beam that
+    fades along its length is not, nor a flank fit's amplitude (left out: ``use``)."""
+    from pipeline.measure.centerline.refine import _faint
+    rng = np.random.default_rng(1)
+    a = 1.0 + 0.05 * rng.standard_normal(429)
+    a[300:329] = 0.12  # mid-curve
+    use = np.ones(len(a), bool)
+    assert np.array_equal(np.flatnonzero(_faint(a, use, 30)), np.arange(300, 329))
+    end = np.r_[np.ones(200), np.full(30, 0.1)]  # at the curve's end: the upper percentile keeps the level
+    assert np.array_equal(np.flatnonzero(_faint(end, np.ones(230, bool), 30)), np.arange(200, 230))
+    fade = np.linspace(1.0, 0.05, 600)
+    assert not _faint(fade, np.ones(600, bool), 30).any()
+    use[300:329] = False  # flank fits of a clipped core
+    assert not _faint(a, use, 30).any()
+
+
+def test_luma_signal_keeps_the_channel_amplitude():
+    """``localise: luma`` scales the luma to the laser channel on the beam (the centerline's
+    ``intensity``, which the fit's photo model matches its exposure to), for an 8-bit photo read
+    back from a JPEG and for a linear render at any radiance scale."""
+    import io
+
+    from PIL import Image
+
+    from pipeline.imageio import _SRGB_LUT8
+    from pipeline.measure.centerline.colour import _colour_signals
+    from pipeline.render.photo import jpeg_bytes, to_srgb8
+    from pipeline.render.render import laser_rgb
+    x = np.arange(96.0)
+    prof = 0.6 * np.exp(-0.5 * ((x - 47.3) / 1.5) ** 2)
+    img = np.repeat(prof[None, :, None] * laser_rgb(5.32e-7)[None, None, :] / 1.3, 32, 0) + 0.01
+    with Image.open(io.BytesIO(jpeg_bytes(to_srgb8(img, exposure=1.0), 90))) as im:
+        photo = _SRGB_LUT8[np.asarray(im.convert("RGB"))]
+    for k, image in ((1.0, photo), (1e-3, img), (1e3, img)):
+        image = (image * k).astype(np.float32)
+        _, luma, _ = _colour_signals(image, C.extract_config({"localise": "luma"}), "x")
+        _, chan, _ = _colour_signals(image, C.extract_config({}), "x")
+        peak = lambda a: float(np.median(a[:, 47] - a[:, 5]))  # noqa: E731
+        assert peak(luma) == pytest.approx(peak(chan), rel=0.05), k
+
+
+def test_localise_setting_is_checked():
+    with pytest.raises(InputError, match="extract.localise"):
+        C.extract_config({"localise": "blue"})
 
 
 def test_fan_predicts_where_the_bent_part_of_a_split_beam_is_bright():
