@@ -54,6 +54,39 @@ class Photons:
                        np.concatenate([p.power for p in parts]))
 
 
+#: The beam's first-scatter photons per metre of its length when ``render.photon_spacing`` is
+#: left out: those of 96 sub-rays every 0.1 mm (the defaults until 2026-12-22).
+PHOTONS_PER_M = 96 / 1e-4
+
+
+def photon_spacing(render: dict) -> float:
+    """The arc length (m) between first-scatter photons along each sub-ray.
+
+    ``render.photon_spacing`` if given; else 0.1 mm for up to 96 sub-rays (so that such configs
+    render as they did before the default grew to 512) and, beyond, the spacing that keeps the
+    beam's photons per metre at :data:`PHOTONS_PER_M`, at most ``render.kernel_radius``. The
+    sub-rays' photons are staggered (:func:`laser_rays`' phase), so a gather sees the beam's
+    photons spread along it whatever each sub-ray's spacing: 512 sub-rays every 0.5 mm cost the
+    gather about what 96 every 0.1 mm did, with a tenth of the beam core's noise
+    (docs/renderer.md, "The laser's sub-rays and the beam-core noise").
+
+    Parameters
+    ----------
+    render : dict
+        The config's ``render`` section (``sub_rays``, ``kernel_radius``, ``photon_spacing``).
+
+    Returns
+    -------
+    float
+        The spacing, m.
+    """
+    given = render.get("photon_spacing")
+    if given is not None:
+        return float(given)
+    per_ray = int(render["sub_rays"]) / PHOTONS_PER_M
+    return max(1e-4, min(float(render["kernel_radius"]), per_ray))
+
+
 def _basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d = d / np.linalg.norm(d)
     a = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([1.0, 0.0, 0.0])

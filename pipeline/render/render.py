@@ -223,7 +223,7 @@ def beam_photon_grid(cfg: dict, scene: sc.Scene) -> ph.PhotonGrid:
     binned for gathers of ``render.kernel_radius``."""
     r = cfg["render"]
     photons, _ = ph.first_scatter_photons(cfg, scene, tr.settings_from_config(cfg), r["sub_rays"],
-                                          r["photon_spacing"], seed=r["seed"])
+                                          ph.photon_spacing(r), seed=r["seed"])
     return ph.PhotonGrid.build(photons, r["kernel_radius"])
 
 
@@ -404,7 +404,7 @@ def estimate_memory(cfg: dict) -> float:
     r = cfg["render"]
     cam = cfg["camera"]
     length = cfg["tracer"]["max_length"]
-    n_first = r["sub_rays"] * length / r["photon_spacing"] * 4  # a few bright branches per sub-ray
+    n_first = r["sub_rays"] * length / ph.photon_spacing(r) * 4  # a few bright branches per sub-ray
     n_walk = r["photons"] * (min(r["max_orders"], 12) * 7 * 8) if r["mode"] == "multiple" else 0
     pixels = cam["width"] * cam["height"]
     return n_first * 7 * 8 * 2 + n_walk + pixels * 8 * 12
@@ -538,7 +538,7 @@ def render(cfg: dict, progress: bool = True, want_map: bool = False) -> dict:
     t0 = time.perf_counter()
     if r["laser"]:
         bar = tqdm(total=r["sub_rays"], desc="laser sub-rays", disable=not progress, leave=False)
-        photons, branches = ph.first_scatter_photons(cfg, scene, settings, r["sub_rays"], r["photon_spacing"],
+        photons, branches = ph.first_scatter_photons(cfg, scene, settings, r["sub_rays"], ph.photon_spacing(r),
                                                      seed=r["seed"], progress=bar)
         bar.close()
     stats["seconds_photons_first"] = time.perf_counter() - t0
@@ -726,6 +726,29 @@ def _kdtree_gather(scene: sc.Scene, cam: cammod.Camera, grid: ph.PhotonGrid, pix
     return out
 
 
+def beam_core(beam: np.ndarray) -> np.ndarray:
+    """The beam's brightest pixels: over half its 99.9th percentile (the core and its flanks)."""
+    return beam > 0.5 * np.percentile(beam, 99.9)
+
+
+def beam_core_rel_noise(a: np.ndarray, b: np.ndarray) -> float:
+    """Relative noise of one render's beam core from two renders that differ only in ``render.seed``.
+
+    Parameters
+    ----------
+    a, b : (H, W) arrays
+        The beam radiance of the two renders.
+
+    Returns
+    -------
+    float
+        The sd of ``a - b`` over :func:`beam_core` of ``a``, divided by sqrt(2) (one render's
+        share) and by the core's mean radiance.
+    """
+    core = beam_core(a)
+    return float((a - b)[core].std() / np.sqrt(2) / a[core].mean())
+
+
 def bench_render(config_path: str | None = None) -> dict:
     """Render figures of the default bouncing scene at 1280x800 (single and multiple scattering)."""
     import copy
@@ -737,7 +760,8 @@ def bench_render(config_path: str | None = None) -> dict:
     small = copy.deepcopy(cfg)
     small["camera"].update(width=64, height=40, fx=cfg["camera"]["fx"] / 20)
     render(small, progress=False)  # compile the kernels outside the timings
-    out: dict = {"config": Path(path).name, "width": 1280, "height": 800}
+    out: dict = {"config": Path(path).name, "width": 1280, "height": 800,
+                 "sub_rays": cfg["render"]["sub_rays"], "photon_spacing": ph.photon_spacing(cfg["render"])}
     t0 = time.perf_counter()
     a = render(cfg, progress=False)
     out["seconds_single_scatter"] = time.perf_counter() - t0
@@ -746,10 +770,9 @@ def bench_render(config_path: str | None = None) -> dict:
     c2 = copy.deepcopy(cfg)
     c2["render"]["seed"] = cfg["render"]["seed"] + 100
     b = render(c2, progress=False)
-    core = a["beam"] > 0.5 * np.percentile(a["beam"], 99.9)
-    diff = (a["beam"] - b["beam"])[core]
+    core = beam_core(a["beam"])
     out["beam_core_pixels"] = int(core.sum())
-    out["beam_core_rel_noise"] = float(diff.std() / np.sqrt(2) / a["beam"][core].mean())
+    out["beam_core_rel_noise"] = beam_core_rel_noise(a["beam"], b["beam"])
     cm = copy.deepcopy(cfg)
     cm["render"]["mode"] = "multiple"
     t0 = time.perf_counter()
