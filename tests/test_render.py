@@ -365,3 +365,51 @@ def test_laser_sub_rays_have_the_beams_centroid_and_spread_for_every_seed(count)
             np.testing.assert_allclose([a.mean() / 0.75e-3, b.mean() / 0.5e-3], 0.0, atol=1e-9)
             np.testing.assert_allclose(np.sqrt(np.mean(a ** 2)), 0.75e-3, rtol=1e-9)  # waist / 2
             np.testing.assert_allclose(np.sqrt(np.mean(b ** 2)), 0.5e-3, rtol=2e-6)  # divergence / 2
+
+
+def test_photon_spacing_default_keeps_the_beams_photons_per_metre():
+    # up to 96 sub-rays the old 0.1 mm (such configs render as before); beyond, the beam's photons
+    # per metre of 96 every 0.1 mm, at most the kernel's radius; a given spacing is kept
+    r = {"sub_rays": 96, "kernel_radius": 5e-4, "photon_spacing": None}
+    assert ph.photon_spacing(r) == 1e-4
+    assert ph.photon_spacing({**r, "sub_rays": 4}) == 1e-4
+    assert ph.photon_spacing({**r, "sub_rays": 384}) == pytest.approx(4e-4, rel=1e-12)
+    assert ph.photon_spacing({**r, "sub_rays": 4096}) == 5e-4
+    assert ph.photon_spacing({**r, "sub_rays": 4096, "kernel_radius": 5e-5}) == 1e-4
+    assert ph.photon_spacing({**r, "photon_spacing": 3e-4}) == 3e-4
+    default = config.load(CONFIGS / "bouncing_330.yaml")["render"]
+    assert default["sub_rays"] == 512 and ph.photon_spacing(default) == 5e-4
+
+
+#: The stretch of the default scene's 1280 x 800 image (fx 1500) where the sub-rays' spread sets
+#: the beam's width and their sampling shows most (the first descent): columns 140-500, rows
+#: 400-505, rendered alone by moving the principal point (the same pixels as the full image's).
+CROP = (140, 400, 360, 105)
+
+
+def _default_crop(seed: int, **render_settings) -> np.ndarray:
+    cfg = config.load(CONFIGS / "bouncing_330.yaml")
+    c0, r0, w, h = CROP
+    cam = cfg["camera"]
+    cam.update(width=w, height=h, cx=(cam["width"] - 1) / 2 - c0, cy=(cam["height"] - 1) / 2 - r0)
+    cfg["render"].update(seed=seed, **render_settings)
+    return render.render(cfg, progress=False)["beam"]
+
+
+@pytest.mark.slow
+def test_default_beam_core_noise_is_below_the_bar_and_matches_a_dense_bundle():
+    # rrte bench render's bar (beam_core_rel_noise <= 1 %) on the crop, with the bench's seeds.
+    # Measured 2026-12-22: the default (512 sub-rays every 0.5 mm) 0.0035 (seeds 1 / 101: 0.0019);
+    # the old default (96 every 0.1 mm) 0.029, which this test fails
+    a, b = _default_crop(0), _default_crop(100)
+    assert render.beam_core_rel_noise(a, b) < 0.01
+    # against a dense bundle (2048 sub-rays every 2 mm: the same photons per metre; it is 0.0023
+    # rms over the core from 2048 every 0.1 mm, a 25 M-photon render too heavy for a test), each
+    # render within the bar: measured 0.0040 / 0.0042 (seeds 1 / 101: 0.0033 / 0.0029); the old
+    # default 0.041 / 0.016
+    ref = _default_crop(7, sub_rays=2048, photon_spacing=2e-3)
+    core = render.beam_core(ref)
+    assert core.sum() > 400  # the beam's core is in the crop (572 px)
+    for img in (a, b):
+        rel = (img - ref)[core] / ref[core]
+        assert np.sqrt(np.mean(rel ** 2)) < 0.01
