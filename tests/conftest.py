@@ -30,6 +30,8 @@ SPLIT_GROUPS = {
     "test_centerline.py::test_bench_extract_keys_small": "test_extract_render.py",
     # the image-offset model's clipped-photo test reads the same render
     "test_image_offset_photo.py::test_prediction_follows_the_extractor_on_a_clipped_photo": "test_extract_render.py",
+    # renders its own crop three times (~25 s at load 4): no fixture shared with test_render's rest
+    "test_render.py::test_default_beam_core_noise_is_below_the_bar_and_matches_a_dense_bundle": "test_render.py::noise",
 }
 
 # The groups go out in this order, the slowest first (longest first is what keeps two workers
@@ -44,7 +46,7 @@ SPLIT_GROUPS = {
 # stable: a group keeps its tests' order.
 SLOW_GROUPS_FIRST = ("test_workflow.py", "test_sample.py", "test_extract_render.py", "test_chain.py",
                      "test_chain.py::one_photo", "test_render.py", "test_workflow.py::chain",
-                     "test_extract_render.py::bright", "test_report.py", "test_centerline.py", "test_stratified.py")
+                     "test_extract_render.py::bright", "test_report.py", "test_render.py::noise", "test_centerline.py", "test_stratified.py")
 
 
 def _group(item) -> str:
