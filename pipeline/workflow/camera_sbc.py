@@ -23,7 +23,7 @@ reported errors (intrinsics in the calibration's standard errors, the marker pos
 Mahalanobis distance in its covariance) and how far the measured camera moves the beam at the
 true parameters compared with the spread the posterior's camera nuisance parameters allow.
 
-Per-draw work is small (640 x 400 photos, 16 laser sub-rays, 8 calibration views, a short chain) and
+Per-draw work is small (640 x 400 photos, 8 calibration views, a chain of at most 2000 steps) and
 every draw is one JSON file written atomically into the run's folder as it finishes, so a killed
 run continues where it stopped (``python -m pipeline.workflow.camera_sbc --draws N --folder DIR``).
 :func:`bench_camera_sbc` is the ``camera_sbc_*`` part of ``rrte bench infer``.
@@ -67,12 +67,17 @@ PRIORS = {
 }
 #: a 1.5 mm beam (1/e^2 radius) is ~1 px sigma at this scale, as the default scene's beam is at 1280 px
 LASER_WAIST = 1.5e-3
-#: the render: few sub-rays and photons (the extraction sees a smooth beam all the same); the
-#: markers' paper reflects a tenth of the beam's peak radiance, as in a photo exposed for the beam.
+#: the photo's render, the draw's "reality": its beam is never a coarser model than the fit's own
+#: (the image-offset model renders with the render defaults, 96 sub-rays, 0.1 mm photon spacing,
+#: 0.5 mm kernel): 384 sub-rays at the defaults' spacing and kernel. With 16 sub-rays and a 1 mm
+#: kernel, as before, the photo's beam was a worse model than the fit's; going from that to this
+#: moved draws 0-4's D by -0.15, +0.11, -0.32, -0.02, +0.66 % (the marker pose, solved from the new
+#: photo, changing with it) against posterior sds of 0.12-0.30 % (issue 17).
+#: The markers' paper reflects a tenth of the beam's peak radiance, as in a photo exposed for the beam.
 #: 4 x 4 rays in the pixels near an edge, which a sensor integrates over: with one ray at each
 #: pixel's centre the markers' edges are aliased and their corners come out 0.42 px rms off
 #: (draws 0 and 1: the camera centre 2.2 and 7.3 mm off); with 4 x 4, 0.10-0.13 px (0.9-2.4 mm)
-RENDER = {"sub_rays": 16, "photon_spacing": 4e-4, "kernel_radius": 1e-3, "edge_supersample": 4,
+RENDER = {"sub_rays": 384, "photon_spacing": 1e-4, "kernel_radius": 5e-4, "edge_supersample": 4,
           "background": {"type": "checkerboard", "plane_y": 0.3, "origin": [5.0, 5.0], "square": 0.001,
                          "squares": [1, 1], "white": 0.003, "black": 0.0003, "wall": 0.0003,
                          "edge_softness": 0.3}}
@@ -81,8 +86,11 @@ N_VIEWS = 8
 #: evaluations of its local polish) and rrte sample refused the unconverged fit
 MAXEVAL = 10000
 #: 40 walkers: emcee needs twice the free parameters, and a draw's fit can have 18 (D, laser_dz,
-#: s_extra_px, 9 lens axes, 6 pose axes; with 32, draw 7 of the camera SBC was refused)
-SAMPLER = {"nwalkers": 40, "max_steps": 400, "check_every": 50, "target_tau": 20, "tau_rtol": 0.2}
+#: s_extra_px, 9 lens axes, 6 pose axes; with 32, draw 7 of the camera SBC was refused).
+#: A cap of 2000 steps: at 400 every chain stopped at the cap with tau estimated ~25; continued,
+#: draws 0-5 met the 20 tau rule at 800-1100 steps with tau 35-50 (posterior sd of ln D +4 % on
+#: average, z moved by at most 0.16: the short chains were not what made the intervals narrow)
+SAMPLER = {"nwalkers": 40, "max_steps": 2000, "check_every": 50, "target_tau": 20, "tau_rtol": 0.2}
 
 
 # ----------------------------------------------------------------------------- one draw's experiment
@@ -597,6 +605,9 @@ def summarize(records: list[dict]) -> dict[str, Any]:
         "camera_sbc_d_rel_sd_median": float(np.median([r["lnD_sd"] for r in ok])),
         "camera_sbc_fit_converged": int(sum(r["fit_converged"] for r in ok)),
         "camera_sbc_sample_converged": int(sum(r["sample_converged"] for r in ok)),
+        # the chains' length in their own autocorrelation times (the stopping rule asks 20)
+        "camera_sbc_tau_max_median": float(np.median([r["tau_max"] for r in ok])),
+        "camera_sbc_n_steps_median": float(np.median([r["n_steps"] for r in ok])),
         "camera_sbc_draw_s_median": float(np.median([r["times"]["total_s"] for r in ok])),
         # is the camera's measurement honest about its errors? z ~ N(0, 1), Mahalanobis ~ chi^2(6)
         "camera_sbc_calibration_z_rms": {k[2:]: float(np.sqrt(np.nanmean(v ** 2))) for k, v in errs.items()
