@@ -72,8 +72,8 @@ LASER_WAIST = 1.5e-3
 #: 0.5 mm kernel): 384 sub-rays at the defaults' spacing and kernel. With 16 sub-rays and a 1 mm
 #: kernel, as before, the photo's beam was a worse model than the fit's; going from that to this
 #: moved draws 0-4's D by -0.15, +0.11, -0.32, -0.02, +0.66 % (the marker pose, solved from the new
-#: photo, changing with it) against posterior sds of 0.12-0.30 %, though not towards the truth: z
-#: RMS 0.72 coarse, 0.96 fine over draws 0-7, 9, 13 (docs/camera.md section 4).
+#: photo, changing with it) against posterior sds of 0.12-0.30 %; over the 30 draws z RMS 1.36 ->
+#: 0.99, coverage 0.53 / 0.83 -> 0.73 / 0.93 (with the 2000-step cap; docs/camera.md section 4).
 #: The markers' paper reflects a tenth of the beam's peak radiance, as in a photo exposed for the beam.
 #: 4 x 4 rays in the pixels near an edge, which a sensor integrates over: with one ray at each
 #: pixel's centre the markers' edges are aliased and their corners come out 0.42 px rms off
