@@ -72,7 +72,7 @@ def test_pose_error_inherited_from_the_calibration_is_inside_the_fits_pose_covar
 
 def test_the_photo_is_never_a_coarser_beam_model_than_the_fits():
     # The draw's photo is its "reality"; the fit's image-offset model renders the beam with the fit
-    # config's render section (the defaults). A photo rendered with fewer laser sub-rays, sparser
+    # config's render section (camera_sbc.FIT_SUB_RAYS). A photo rendered with fewer laser sub-rays, sparser
     # photons or a wider gather kernel than that model is a worse beam than the model of it
     # (16 sub-rays and a 1 mm kernel against this: D of draws 0-4 moved by up to 0.66 %, issue 17).
     from pipeline import config
@@ -81,7 +81,9 @@ def test_the_photo_is_never_a_coarser_beam_model_than_the_fits():
     photo = config.validate(camera_sbc.render_config(truth, cam, 0), "<photo>")["render"]
     model = config.validate(camera_sbc.fit_config(truth, 0, "camera.yaml"), "<fit>")["render"]
     assert photo["sub_rays"] >= model["sub_rays"], (photo["sub_rays"], model["sub_rays"])
-    assert photo["photon_spacing"] <= model["photon_spacing"]
+    # photons per metre of beam (a null spacing is the renderer's rule for the sub-ray count)
+    from pipeline.render.photons import photon_spacing
+    assert photo["sub_rays"] / photon_spacing(photo) >= model["sub_rays"] / photon_spacing(model)
     assert photo["kernel_radius"] <= model["kernel_radius"]
     # and the sampler's cap lets a chain of the bench's size meet its own stopping rule: continued
     # from 400 steps, draws 0-5 reached it at 800-1100 steps with tau 35-50 (burn-in 2 tau)

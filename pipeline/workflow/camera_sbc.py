@@ -92,6 +92,11 @@ MAXEVAL = 10000
 #: draws 0-5 met the 20 tau rule at 800-1100 steps with tau 35-50 (posterior sd of ln D +4 % on
 #: average, z moved by at most 0.16: the short chains were not what made the intervals narrow)
 SAMPLER = {"nwalkers": 40, "max_steps": 2000, "check_every": 50, "target_tau": 20, "tau_rtol": 0.2}
+#: the fit's image-offset model renders the beam with 96 sub-rays (photons every 0.1 mm): the
+#: setting the coverage in docs/camera.md was measured with. The default became 512 sub-rays
+#: after it (docs/renderer.md); with it the photo (RENDER's 384) would be the coarser beam, and
+#: one image-offset prediction of lab_series photo 0 took 6.5-6.7 s of CPU against 4.1-5.5 s
+FIT_SUB_RAYS = 96
 
 
 # ----------------------------------------------------------------------------- one draw's experiment
@@ -150,6 +155,7 @@ def fit_config(truth: dict[str, float], seed: int, calibration_file: str | os.Pa
                   "likelihood": {"correlation": "ar1"}, "camera_uncertainty": True,
                   "optimizer": {"n_starts": 1, "maxeval": MAXEVAL, "seed": seed},
                   "sampler": {**SAMPLER, **(sampler or {}), "seed": seed}}
+    raw["render"] = {"sub_rays": FIT_SUB_RAYS}
     return raw
 
 
