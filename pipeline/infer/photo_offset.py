@@ -164,12 +164,11 @@ def _fit_at(img: np.ndarray, usable: np.ndarray, xy: np.ndarray, nrm: np.ndarray
 def other_branch(geom: Mapping[str, np.ndarray], reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the extractor split a window's pixels with another branch of the beam (its
     ``near_other_branch`` flag in the CSV): the nearest point of the curve within ``reach`` px that
-    is another branch by the extractor's rule (the arc between them more than 1.3 times their
-    distance plus 2 px: :func:`pipeline.measure.centerline.refine._neighbours`), with its normal.
+    is another branch by the extractor's rule
+    (:func:`pipeline.measure.centerline.refine.nearest_other_branch`), with its normal.
     Returns ``has_other`` (N,), the other point (N, 2) and its normal (N, 2). A rejected ridge the
     extractor split with is not in the CSV: those windows are fitted whole."""
-    from scipy.spatial import cKDTree
-
+    from ..measure.centerline.refine import nearest_other_branch
     from ..measure.centerline.result import FLAG_NEAR_BRANCH
 
     xy, nrm, s = (np.asarray(geom[k], float) for k in ("seen", "normal", "s"))
@@ -178,14 +177,9 @@ def other_branch(geom: Mapping[str, np.ndarray], reach: float) -> tuple[np.ndarr
     near = (np.nan_to_num(np.asarray(geom["flags"], float)).astype(np.int64) & FLAG_NEAR_BRANCH) != 0
     if not near.any():
         return has_o, o, on
-    tree = cKDTree(xy)
-    for k in np.nonzero(near)[0]:
-        jj = np.asarray(tree.query_ball_point(xy[k], reach), int)
-        dd = np.hypot(*(xy[jj] - xy[k]).T)
-        other = np.abs(s[jj] - s[k]) > 1.3 * dd + 2.0
-        if other.any():
-            j = jj[other][np.argmin(dd[other])]
-            has_o[k], o[k], on[k] = True, xy[j], nrm[j]
+    j, _ = nearest_other_branch(xy, s, reach, which=near)
+    has_o = j >= 0
+    o[has_o], on[has_o] = xy[j[has_o]], nrm[j[has_o]]
     return has_o, o, on
 
 

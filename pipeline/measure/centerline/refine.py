@@ -148,36 +148,63 @@ def _distractor_tree(distractors, poly: np.ndarray, cfg: dict):
     return cKDTree(dpts), dpts, dnrm
 
 
-def _neighbours(pts: np.ndarray, nrm: np.ndarray, half_w: np.ndarray, step: float, sig0: float, dtree, dpts, dnrm):
-    """Per point, the nearest other branch of the curve or rejected ridge within its window: whether
-    there is one, its point and the normal of the line the pixels are split at, and the distances
-    to the other branch (``sep``) and to a distractor (``sep_d``)."""
+def nearest_other_branch(pts: np.ndarray, s: np.ndarray, radius: float,
+                         which: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per point, the nearest point of another branch of the curve within ``radius`` px: one the
+    curve reaches only by folding back on itself (the arc between them more than 1.3 times their
+    distance plus 2 px).
+
+    Parameters
+    ----------
+    pts : (N, 2) array
+        The curve's points, px.
+    s : (N,) array
+        Their arc length, px.
+    radius : float
+        How far to look, px.
+    which : (N,) bool array, optional
+        The points to look from (default: all).
+
+    Returns
+    -------
+    index : (N,) int array
+        The other branch's nearest point, -1 where there is none.
+    distance : (N,) array
+        Its distance, inf where there is none.
+    """
     from scipy.spatial import cKDTree
-    # the other branch: nearest point of the curve farther than a window along the arc
-    tree = cKDTree(pts)
-    s = np.arange(len(pts)) * step
-    has_o = np.zeros(len(pts), np.bool_)
-    o = np.zeros((len(pts), 2))
-    on = np.zeros((len(pts), 2))
-    sep = np.full(len(pts), np.inf)
-    sep_d = np.full(len(pts), np.inf)
-    rad = float(np.max(half_w)) + 3.0 * sig0
-    for k, lst in enumerate(tree.query_ball_point(pts, rad)):
+
+    n = len(pts)
+    index, distance = np.full(n, -1, np.int64), np.full(n, np.inf)
+    ks = np.arange(n) if which is None else np.flatnonzero(which)
+    if n == 0 or len(ks) == 0:
+        return index, distance
+    for k, lst in zip(ks, cKDTree(pts).query_ball_point(pts[ks], radius)):
         if len(lst) == 0:
             continue
         jj = np.asarray(lst)
         dd = np.hypot(pts[jj, 0] - pts[k, 0], pts[jj, 1] - pts[k, 1])
-        # another branch: the curve between the two points has folded back on itself
         other = np.abs(s[jj] - s[k]) > 1.3 * dd + 2.0
-        if not other.any():
-            continue
-        bj = jj[other][np.argmin(dd[other])]
-        # the nearest point of the other branch (not its tangent line, which runs on past a bounce)
-        sep[k] = float(dd[other].min())
-        if sep[k] < half_w[k] + 3.0 * sig0:
-            has_o[k] = True
-            o[k] = pts[bj]
-            on[k] = nrm[bj]
+        if other.any():
+            m = int(np.argmin(np.where(other, dd, np.inf)))
+            index[k], distance[k] = jj[m], dd[m]
+    return index, distance
+
+
+def _neighbours(pts: np.ndarray, nrm: np.ndarray, half_w: np.ndarray, step: float, sig0: float, dtree, dpts, dnrm):
+    """Per point, the nearest other branch of the curve or rejected ridge within its window: whether
+    there is one, its point and the normal of the line the pixels are split at, and the distances
+    to the other branch (``sep``) and to a distractor (``sep_d``)."""
+    has_o = np.zeros(len(pts), np.bool_)
+    o = np.zeros((len(pts), 2))
+    on = np.zeros((len(pts), 2))
+    sep_d = np.full(len(pts), np.inf)
+    # the nearest point of the other branch (not its tangent line, which runs on past a bounce)
+    bj, sep = nearest_other_branch(pts, np.arange(len(pts)) * step, float(np.max(half_w)) + 3.0 * sig0)
+    for k in np.nonzero(sep < half_w + 3.0 * sig0)[0]:
+        has_o[k] = True
+        o[k] = pts[bj[k]]
+        on[k] = nrm[bj[k]]
     if dtree is not None:
         # a rejected ridge (ghost, stray line) inside the window: split the pixels between them
         dd, jj = dtree.query(pts, distance_upper_bound=float(np.max(half_w)) + 3.0 * sig0)
