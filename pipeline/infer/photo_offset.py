@@ -106,7 +106,8 @@ def render_band(cfg_k: dict, cam, pix: np.ndarray) -> np.ndarray:
     mean of ``render.supersample``^2 camera rays placed by ``render.pixel_filter``
     (:func:`pipeline.render.pixels.sample_offsets`, each pixel's own strata), and with
     ``render.edge_supersample`` a pilot of pixel centres first whose edge pixels
-    (:func:`pipeline.render.render.edge_pixels`) get edge_supersample^2 rays."""
+    (:func:`pipeline.render.render.edge_pixels`) get edge_supersample^2 rays
+    (:func:`pipeline.render.render.pixel_sampling`)."""
     from ..optics import scene as sc
     from ..physics import medium as md
     from ..render import pixels as px
@@ -114,16 +115,15 @@ def render_band(cfg_k: dict, cam, pix: np.ndarray) -> np.ndarray:
 
     r = cfg_k["render"]
     scene = sc.tank_scene(cfg_k, liquid=md.liquid_from_config(cfg_k), extra_points=np.array([cam.center]))
-    filt, seed, W, H = str(r.get("pixel_filter", "box")), int(r.get("seed", 0)), int(cam.width), int(cam.height)
-    k = int(r.get("supersample") or 1)
-    ke = int(r.get("edge_supersample") or k)
+    filt, k, ke, fsig = R.pixel_sampling(r)
+    seed, W, H = int(r.get("seed", 0)), int(cam.width), int(cam.height)
     if not len(pix):
         return np.zeros((0, 2))
 
     def sampled(sel: np.ndarray, kk: int) -> np.ndarray:
         # each pixel's own jittered strata, as the renderer draws them (one pattern for all pixels
         # would shift the whole band by its jitter: 0.13 px on the camera SBC's draw 6)
-        off = np.stack([px.sample_offsets(kk, filt, seed, int(y) * W + int(x)) for x, y in pix[sel]])
+        off = np.stack([px.sample_offsets(kk, filt, seed, int(y) * W + int(x), fsig) for x, y in pix[sel]])
         rays = (pix[sel][:, None, :].astype(float) + off).reshape(-1, 2)
         return R.radiance_at_pixels(cfg_k, scene, cam, rays).reshape(int(sel.sum()), kk * kk, 2).mean(axis=1)
 
@@ -133,7 +133,7 @@ def render_band(cfg_k: dict, cam, pix: np.ndarray) -> np.ndarray:
     pilot = R.radiance_at_pixels(cfg_k, scene, cam, pix.astype(float))
     img = np.zeros((H, W))
     img[pix[:, 1], pix[:, 0]] = pilot.sum(axis=1)
-    edge = R.edge_pixels(img, str(r.get("pixel_filter", "box")))[pix[:, 1], pix[:, 0]]
+    edge = R.edge_pixels(img, filt, fsig)[pix[:, 1], pix[:, 0]]
     out = pilot.copy()
     if k > 1:
         out[~edge] = sampled(~edge, k)

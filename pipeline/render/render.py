@@ -427,6 +427,17 @@ def edge_pixels(centre: np.ndarray, pixel_filter: str, sigma: float = px.GAUSSIA
     return hi - lo > EDGE_CONTRAST * hi
 
 
+def pixel_sampling(render: dict) -> tuple[str, int, int, float]:
+    """How :func:`camera_stage` samples a pixel, from the config's ``render`` section: the pixel
+    filter, ``supersample`` k, ``edge_supersample`` ke (k when unset: no pilot pass) and the
+    Gaussian's sigma (``pixel_filter_sigma``, an optional key: absent, Mitsuba's 0.5 px). The
+    image-offset model of the fit (:func:`pipeline.infer.photo_offset.render_band`) samples its
+    band of pixels by the same rules."""
+    k = int(render.get("supersample") or 1)
+    return (str(render.get("pixel_filter", "box")), k, int(render.get("edge_supersample") or k),
+            float(render.get("pixel_filter_sigma") or px.GAUSSIAN_SIGMA))
+
+
 def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.PhotonGrid, hg_g: float,
                  progress: bool = True, want_map: bool = False) -> dict:
     """Trace the camera rays of every pixel (``render.supersample``^2 per pixel, filtered as
@@ -458,8 +469,7 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
     n2cam = float(scene.media[scene.box_medium[reg]].index(cam.center[None])[0] ** 2)
     lens, lk, tilt, Rm = px.lens_params(cam)
     exact = exact_camera_rays(cfg, kinds)
-    k, ke = r["supersample"], r["edge_supersample"] or r["supersample"]
-    fsig = float(r.get("pixel_filter_sigma") or px.GAUSSIAN_SIGMA)  # optional key: absent, Mitsuba's 0.5
+    filt, k, ke, fsig = pixel_sampling(r)
     out = np.zeros((H, W, 2))
     rmap = np.full((H, W, 8), np.nan) if want_map else np.zeros((1, 1, 8))
     band = 8 * _TILE
@@ -476,7 +486,7 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
             nt = ntx * ((r1 - r0 + _TILE - 1) // _TILE)
             order = np.random.default_rng(nt).permutation(nt)  # fixed: it only balances the threads
             st = np.zeros(nt, np.int64)
-            _camera_kernel(r0, r1, W, _TILE, order, kmap[r0:r1], px.FILTERS[r["pixel_filter"]], fsig, r["seed"],
+            _camera_kernel(r0, r1, W, _TILE, order, kmap[r0:r1], px.FILTERS[filt], fsig, r["seed"],
                            cam.center, lens, lk, tilt, Rm, boxes, box_med, kinds, pars, tab, off, sigt, opts, exact,
                            boxes[sc.LIQUID].copy(), boxes[sc.GLASS].copy(), n2cam, grid.origin, grid.cell, grid.shape,
                            grid.start, grid.position, grid.direction, grid.power, r["kernel_radius"], hg_g, bg, mk,
@@ -490,7 +500,7 @@ def camera_stage(cfg: dict, cam: cammod.Camera, scene: sc.Scene, grid: ph.Photon
     if passes == 2:  # a pilot of pixel centres finds the edges, which then get ke x ke samples
         pilot = np.zeros((H, W, 2))
         steps += run(np.ones((H, W), np.uint8), pilot, want_map)
-        edges = edge_pixels(pilot.sum(axis=2), r["pixel_filter"], fsig)
+        edges = edge_pixels(pilot.sum(axis=2), filt, fsig)
         kmap[edges] = ke
         if k == 1:  # one ray away from the edges: the pilot's
             out[:] = pilot
