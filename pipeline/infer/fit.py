@@ -27,6 +27,7 @@ import numpy as np
 from .. import config
 from ..atomic import atomic_path, check_writable
 from ..errors import InputError, NotBuiltError
+from ..measure.centerline.result import FLAG_INVALID as _CENTERLINE_INVALID, FLAG_PREDICTED
 from ..physics import index_table
 from .identified import IdentifiedParameterSet, identified_from_fit, mixing_length_sq, photo_times
 from .likelihood import CenterlineData, Likelihood, LogPosterior
@@ -47,9 +48,10 @@ RESULT_NAMES = {**TOLERANCE_CODES, nlopt.MAXEVAL_REACHED: "MAXEVAL_REACHED", nlo
 
 #: Centerline CSV columns the extraction stage writes (DESIGN.md, "Contracts between stages").
 CSV_COLUMNS = ("s_px", "x_px", "y_px", "x_undist_px", "y_undist_px", "sx_px", "sy_px", "width_px", "intensity", "flags")
-#: flag bits of pipeline.measure.centerline that mark a row as not a measurement (FIT_FAILED, OUTLIER,
-#: MASKED, OVERLAP); kept here as numbers so reading a CSV needs no image libraries
-FLAG_INVALID = 8 | 16 | 32 | 64 | 128  # pipeline.measure.centerline: fit failed, outlier, masked, overlap, predicted
+#: flag bits of a centerline CSV row that is not a measurement: the extraction's own (fit failed,
+#: outlier, masked, overlap, unresolved streaks) and predicted across a gap; one definition,
+#: pipeline.measure.centerline.result's, so a bit added there is skipped here too
+FLAG_INVALID = _CENTERLINE_INVALID | FLAG_PREDICTED
 
 #: JSON Schema of the config's ``fit`` section: the one in configs/schema.json (its single source).
 FIT_SCHEMA: dict = config.schema()["properties"]["fit"]

@@ -32,7 +32,9 @@ The method, in order:
 6. *Sub-pixel centre* at full resolution: per point, a Gaussian-plus-linear-background fit of the
    pixels in a small window across the curve (saturated pixels left out: a flank fit), two passes;
    standard error from the fit's sandwich covariance with a measured noise model (variance vs
-   intensity and the residual autocorrelation, see the kernel docstrings).
+   intensity and the residual autocorrelation, see the kernel docstrings).  With a guide, the
+   centres its fan of sub-rays predicts the image cannot localise (the beam's streaks cross or
+   crowd it: :mod:`.fan`, :meth:`.guide.Guide.unresolved`) are flagged, not measurements.
 
 Performance: the ridge search runs on the work image; the full-resolution work is limited to the
 pixels near the curve.
@@ -79,6 +81,7 @@ from .result import (  # noqa: F401
     FLAG_OVERLAP,
     FLAG_PREDICTED,
     FLAG_SATURATED,
+    FLAG_UNRESOLVED,
     Candidate,
     Centerline,
 )

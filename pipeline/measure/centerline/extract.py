@@ -14,7 +14,7 @@ from .distractors import _masks, _reject_distractors, _straight_lines
 from .guide import Guide, apply_guide, apply_regions
 from .path import _beam_path
 from .refine import _measure
-from .result import Centerline
+from .result import FLAG_UNRESOLVED, Centerline
 from .ridges import _ridge_points, _segments
 from .settings import extract_config
 
@@ -48,7 +48,9 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
         than two beam widths are not searched.
     guide : Guide, optional
         The predicted beam (:func:`guide_from_fit`, :func:`guide_from_prior`): segments outside
-        its tube are rejected, and the beam is the live segments in their order along it.
+        its tube are rejected, and the beam is the live segments in their order along it; the
+        points where it predicts the image cannot localise the beam (its streaks cross or crowd
+        it, :meth:`Guide.unresolved`) are flagged ``FLAG_UNRESOLVED``.
     max_jump_px : float, optional
         Longest jump through the bottom glass the image-only linking bridges, px (default
         2.5 ``max_gap_px``; ``extract_file`` passes the tank's bound, see :func:`_link`).
@@ -106,10 +108,12 @@ def extract(image: np.ndarray, meta: dict | None = None, cfg: dict | None = None
         info["guide_rejected_points"] = guide_counts["rejected_points"]
     poly, bridge, piece, ext = _beam_path(candidates, live, cfg, masks, f, (H, W), source, info, guide, max_jump_px)
     # 6. sub-pixel centres at full resolution
-    cl = _measure(loc, sat_loc, masks, poly, bridge, piece, ext, cfg, candidates)
+    cl = _measure(loc, sat_loc, masks, poly, bridge, piece, ext, cfg, candidates, guide)
     cl.candidates = candidates
     cl.masks = masks.named
     cl.info.update(info)
+    if guide is not None:
+        cl.info["guide_unresolved_points"] = int(np.sum((cl.flags & FLAG_UNRESOLVED) != 0))
     if camera is not None:
         _undistort(cl, camera)
     cl.info["seconds"] = time.perf_counter() - t_start

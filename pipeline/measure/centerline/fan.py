@@ -16,7 +16,9 @@ its most powerful part goes on.  The beam is the ridge of the bundle's streaks s
 resolution (:func:`streak_sigma_px`).  Before any parting (a smooth profile) the bundle is the
 whole beam and its ridge is the central ray's curve to a few hundredths of a pixel.
 :func:`beam_image` does it all for a forward model's parameters and says where the ridge is
-clear of the part that went on; :func:`sub_ray_nodes` gives the renderer's own sub-rays (their
+clear of the part that went on, and (:class:`Bundle`) where the image cannot localise the beam: other
+streaks of it beside its own, the ridge's jumps between streaks (what
+:meth:`.guide.Guide.unresolved` flags); :func:`sub_ray_nodes` gives the renderer's own sub-rays (their
 heights and elevations: in a horizontally stratified liquid a sideways offset or tilt only moves
 a sub-ray in depth), so that on a render the prediction is that render's streaks.
 """
@@ -24,6 +26,7 @@ a sub-ray in depth), so that on a render the prediction is that render's streaks
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -128,9 +131,67 @@ def streak_sigma_px(config: dict, px_per_m: float) -> float:
     return float(np.sqrt(r * r / 5.0 + s * s))
 
 
+class Bundle(NamedTuple):
+    """The beam's image from its sub-rays (:func:`bundle_centre`, :func:`beam_image`): the ridge
+    (N, 2) px, the bundle's half extent across it (N,) px, where it is ``clear`` of the part of the
+    beam that went on and of the turns (N,) bool, ``crowd`` (N,) px: how far across the ridge the
+    nearest other streak of the beam that stands out beside the beam's lies (inf where there is
+    none; :func:`_nearest_streak`), and ``end`` (N, 2): at the two rows where the ridge jumps from one streak to
+    another (:func:`beam_image`), the unit vector out of the stretch each ends, zero elsewhere (and
+    all zero from :func:`bundle_centre`)."""
+
+    ridge: np.ndarray
+    half: np.ndarray
+    clear: np.ndarray
+    crowd: np.ndarray
+    end: np.ndarray
+
+
+def _nearest_streak(v: np.ndarray, w: np.ndarray, c: float, sigma_px: float, share: float,
+                    reach: float) -> float:
+    """Offset from ``c`` (the beam's ridge) of the nearest other streak the sub-rays seen here
+    make (``v`` their offsets, NaN where not seen; ``w`` their powers): another peak of their
+    summed streak profiles (each a Gaussian of sd ``sigma_px``) within ``reach`` that rises above
+    the lowest level between it and the beam's peak by at least ``share`` of the beam's peak; inf
+    when there is none.  A peak that stands out, not a group of sub-rays: a fan of a hundred
+    sub-rays samples a spread beam as a few sub-rays here and there (bumps on its tail), which a
+    continuous beam's image does not show as streaks."""
+    if not np.isfinite(c):
+        return np.inf
+    near = np.isfinite(v) & (np.abs(v - c) <= reach + 3.0 * sigma_px)
+    if not near.any():
+        return np.inf
+    h = 0.25
+    grid = c + np.arange(-reach, reach + h, h)
+    prof = np.exp(-0.5 * ((grid[:, None] - v[None, near]) / sigma_px) ** 2) @ w[near]
+    peaks = np.flatnonzero((prof[1:-1] >= prof[:-2]) & (prof[1:-1] > prof[2:])) + 1
+    if len(peaks) < 2:
+        return np.inf
+    own = peaks[np.argmin(np.abs(grid[peaks] - c))]
+    best = np.inf
+    for p in peaks[peaks != own]:
+        valley = float(prof[min(p, own):max(p, own) + 1].min())
+        if prof[p] - valley >= share * prof[own]:
+            best = min(best, abs(float(grid[p]) - c))
+    return best
+
+
+def _cos_slope(xs: np.ndarray, v: np.ndarray, jump: float) -> np.ndarray:
+    """Cosine of the curve ``v(xs)``'s angle to the chord, along each run of rows without a gap or
+    a step over ``jump`` (1 on single rows)."""
+    out = np.ones(len(xs))
+    fin = np.flatnonzero(np.isfinite(v))
+    cut = (np.diff(fin) > 1) | (np.abs(np.diff(v[fin])) > jump)
+    for run in np.split(fin, np.flatnonzero(cut) + 1):
+        if len(run) >= 2:
+            out[run] = 1.0 / np.sqrt(1.0 + np.gradient(v[run], xs[run]) ** 2)
+    return out
+
+
 def bundle_centre(curves: list[np.ndarray], weights: np.ndarray, central: np.ndarray, sigma_px: float,
                   split_px: float = 3.0, min_share: float = 0.1, part_px: float = 10.0, step_px: float = 0.5,
-                  gap_px: float = 5.0, clear_px: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+                  gap_px: float = 5.0, clear_px: float = 0.0, crowd_share: float = 0.25,
+                  crowd_px: float = 20.0) -> Bundle | None:
     """The beam's image from its projected sub-rays: the ridge of the bundle that bends with the
     central ray, following its brightest part wherever it spreads again.
 
@@ -157,14 +218,18 @@ def bundle_centre(curves: list[np.ndarray], weights: np.ndarray, central: np.nda
         The ridge is ``clear`` where the main streak of the part left out at the first parting
         (the part that goes on) is farther than this: elsewhere the image cannot tell the two
         parts apart (where they part, and where the bent part turns back into it).
+    crowd_share, crowd_px : float
+        Another streak the image shows beside the beam's (``crowd``): a peak of all the seen
+        sub-rays' summed streak profiles within ``crowd_px`` of the ridge that stands
+        ``crowd_share`` of the beam's peak above the valley between them (:func:`_nearest_streak`).
 
     Returns
     -------
-    (ridge, half_width, clear) or None
+    Bundle or None
         ``ridge`` (N, 2) px, NaN rows where no sub-ray of the bundle is seen (the bottom glass):
         the peak of the bundle's summed streak profiles (:func:`_ridge`); the bundle's half
-        extent across the beam (N,) px; ``clear`` (N,) bool; None when the central curve is a
-        single point or no sub-ray is seen.
+        extent across the beam (N,) px; ``clear`` (N,) bool; ``crowd`` (N,) px; None when the
+        central curve is a single point or no sub-ray is seen.
 
     Notes
     -----
@@ -204,6 +269,7 @@ def bundle_centre(curves: list[np.ndarray], weights: np.ndarray, central: np.nda
     last = np.nan
     other = np.zeros(0, int)
     clear = np.ones(len(xs), bool)
+    crowd = np.full(len(xs), np.inf)
     for i in range(i0, len(xs)):
         seen = member & np.isfinite(V[:, i])
         if not seen.any():
@@ -247,6 +313,7 @@ def bundle_centre(curves: list[np.ndarray], weights: np.ndarray, central: np.nda
             go = max(np.split(oo, np.flatnonzero(np.diff(V[oo, i]) > split_px) + 1), key=lambda g: w[g].sum())
             near = bool(np.min(np.abs(V[go, i] - centre[i])) <= clear_px)
         clear[i] = (parted or len(parts) < 2) and not near
+        crowd[i] = _nearest_streak(V[:, i], w, centre[i], sigma_px, crowd_share, crowd_px)
     # a run of a few columns off its neighbours on both sides is the ridge touching another
     # streak for a moment (a part with no peak of its own there), not the beam going there
     fin = np.flatnonzero(np.isfinite(centre))
@@ -262,9 +329,10 @@ def bundle_centre(curves: list[np.ndarray], weights: np.ndarray, central: np.nda
     if not len(idx):
         return None
     sl = slice(idx[0], idx[-1] + 1)
-    xs, centre, half, clear = xs[sl], centre[sl], half[sl], clear[sl]
+    xs, centre, half, clear, crowd = xs[sl], centre[sl], half[sl], clear[sl], crowd[sl]
     pts = xs[:, None] * axis[None, :] + centre[:, None] * perp[None, :]
-    return pts, half, clear
+    # the offsets were measured across the chord: across the ridge they are shorter by its slope
+    return Bundle(pts, half, clear, crowd * _cos_slope(xs, centre, split_px), np.zeros((len(xs), 2)))
 
 
 def _scale_px_per_m(curves: list[np.ndarray], fan: Fan, axis: np.ndarray, gap_px: float) -> float | None:
@@ -288,13 +356,15 @@ def _scale_px_per_m(curves: list[np.ndarray], fan: Fan, axis: np.ndarray, gap_px
 
 
 def beam_image(model, theta: dict, photo: int, config: dict, fan: Fan | None = None,
-               gap_px: float = 5.0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+               gap_px: float = 5.0, crowding: bool = False):
     """The beam's image as extraction should find it (:func:`bundle_centre`) for the forward
     model's parameters ``theta`` and photo: the ridge (N, 2) px in beam order, stretches the
     camera does not see left out (a jump over ``gap_px`` between consecutive rows), the
     bundle's half extent across it (N,) px and where it is ``clear`` (N,) bool: farther than two
     FWHM of the beam (``extract.beam_sigma_px``) from the part of the beam that went on, on a
-    stretch of the ridge at least MIN_PIECE_PX long.
+    stretch of the ridge at least MIN_PIECE_PX long.  With ``crowding`` the :class:`Bundle`,
+    which also says how far the nearest other streak of the beam lies (``crowd``) and where the
+    ridge jumps between streaks (``end``): what the image cannot localise.
 
     ``fan`` defaults to the renderer's own sub-rays (``render.sub_rays``, ``render.seed``:
     :func:`sub_ray_nodes`), so that on a render the prediction is that render's streaks.  None
@@ -319,13 +389,42 @@ def beam_image(model, theta: dict, photo: int, config: dict, fan: Fan | None = N
     out = bundle_centre(curves, fan.weight, central, sigma, gap_px=gap_px, clear_px=clear_px)
     if out is None:
         return None
-    pts, half, clear = out
-    ok = np.isfinite(pts[:, 0])
-    pts, half, clear = pts[ok], half[ok], clear[ok]
+    ok = np.isfinite(out.ridge[:, 0])
+    pts, half, clear, crowd, _ = (a[ok] for a in out)
     # stretches of the ridge shorter than MIN_PIECE_PX between its jumps are the turns and
     # bounces, where the bent part's streaks cross and swap: not clear which one is the beam
-    brk = np.flatnonzero(np.hypot(*np.diff(pts, axis=0).T) > 3.0)
+    step = np.hypot(*np.diff(pts, axis=0).T)
+    brk = np.flatnonzero(step > 3.0)
     for run in np.split(np.arange(len(pts)), brk + 1):
         if len(run) < 2 or np.hypot(*np.diff(pts[run], axis=0).T).sum() < MIN_PIECE_PX:
             clear[run] = False
-    return pts, half, clear
+    if not crowding:
+        return pts, half, clear
+    # where the ridge jumps between streaks with no stretch unseen between (not the bottom
+    # glass's gap), one streak ends (into the glass, or spread out) and another is the brightest
+    return Bundle(pts, half, clear, crowd, jump_ends(pts, np.diff(np.flatnonzero(ok)) == 1))
+
+
+def jump_ends(pts: np.ndarray, adjacent: np.ndarray, jump_px: float = 3.0,
+              min_len: float = MIN_PIECE_PX) -> np.ndarray:
+    """At the two rows of a ridge ``pts`` (N, 2) either side of each step over ``jump_px`` between
+    rows that are ``adjacent`` (N - 1,) (no row unseen between them: a jump from one streak to
+    another, not a gap of the view) and between two stretches at least ``min_len`` long (the
+    beam before and after; a shorter one is a turn's, not clear anyway, or the last rows before
+    the view ends), the unit vector out of the stretch that row ends; zero elsewhere.  A centre
+    past the end of the streak it was on is on neither (:class:`Bundle`)."""
+    pts = np.asarray(pts, float)
+    end = np.zeros((len(pts), 2))
+    if len(pts) < 2:
+        return end
+    step = np.hypot(*np.diff(pts, axis=0).T)
+    brk = step > jump_px
+    run = np.r_[0, np.cumsum(brk)]  # which stretch each row is on
+    length = np.bincount(run[1:], weights=np.where(brk, 0.0, step), minlength=run[-1] + 1)
+    for j in np.flatnonzero(brk & np.asarray(adjacent, bool)):
+        if min(length[run[j]], length[run[j + 1]]) < min_len:
+            continue
+        for e, inner in ((j, j - 1), (j + 1, j + 2)):
+            t = pts[e] - pts[inner]  # both stretches are long: the row inside is on the same one
+            end[e] = t / max(float(np.hypot(*t)), 1e-12)
+    return end

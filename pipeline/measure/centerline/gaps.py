@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from .profile import _normals_pieces, _runs
-from .result import FLAG_INVALID, FLAG_MASKED, FLAG_PREDICTED
+from .result import FLAG_INVALID, FLAG_MASKED, FLAG_PREDICTED, FLAG_UNRESOLVED
 
 
 def _scatter_floor(xy: np.ndarray, se: np.ndarray, ok: np.ndarray, nrm: np.ndarray, piece: np.ndarray,
@@ -191,7 +191,9 @@ def _fill_gaps(xy, se, nrm, params, fl, piece, step, max_gap, fit_len, corr_pts,
     sides continue each other (tangents within 25 degrees) one cubic through both interpolates
     the gap; where they meet at a corner (a bounce) each side is extended to the two curves'
     intersection, which must lie ahead of both ends.  Gaps longer than ``max_gap`` px, gaps with
-    masked points (a marker hides the beam) and the open ends of the curve are left as they are.
+    masked points (a marker hides the beam) or points a guide predicts unresolved (the beam's
+    streaks cross there: the sides do not say where it is) and the open ends of the curve are left
+    as they are.
     The predicted points carry ``FLAG_PREDICTED``, the prediction's standard error (the side fit's
     covariance, inflated for the correlation of neighbouring centres and any excess scatter) and
     no width or intensity.
@@ -210,7 +212,8 @@ def _fill_gaps(xy, se, nrm, params, fl, piece, step, max_gap, fit_len, corr_pts,
     repl = []  # (first index replaced, last index replaced, new points, their sd)
     for a, k in _runs(~ok, piece):
         b = k - 1  # invalid run a..b
-        if a == 0 or k >= n or piece[a - 1] != piece[a] or piece[k] != piece[a] or np.any(fl[a:b + 1] & FLAG_MASKED):
+        if a == 0 or k >= n or piece[a - 1] != piece[a] or piece[k] != piece[a] \
+                or np.any(fl[a:b + 1] & (FLAG_MASKED | FLAG_UNRESOLVED)):
             continue
         if repl and a - 1 <= repl[-1][1]:
             continue

@@ -11,6 +11,8 @@ values with the spread of curves drawn from ``fit.parameters``' priors.  The all
 each point is ``extract.guide_min_px + extract.guide_sigmas * sd`` with ``sd`` the RMS distance of
 the drawn curves from the reference there.  A live segment is cut to its longest run of points
 inside the tube; what is left outside is rejected with the reason (how far off, what was allowed).
+The fan's whole prediction stays with the guide: where it says the image cannot localise the beam
+(its streaks cross or crowd it, :meth:`Guide.unresolved`) the measured centres are flagged.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import cv2
 import numpy as np
 
 from ...errors import InputError
+from .fan import Bundle
 from .result import Candidate
 from .ridges import _arc
 
@@ -33,12 +36,48 @@ from .ridges import _arc
 class Guide:
     """A predicted beam: ``curve`` (M, 2) px in beam order, the RMS spread ``sd`` (M,) px of the
     drawn curves about it, ``source`` (for messages: "fit MAP", "prior"), ``photo`` (which
-    photo's time the prediction is for, :func:`photo_setup`)."""
+    photo's time the prediction is for, :func:`photo_setup`) and ``image``, the fan's prediction
+    of the beam's image the curve was cut from (:class:`.fan.Bundle`, all its rows: what the
+    image cannot localise, :meth:`unresolved`; None for a central ray's curve)."""
 
     curve: np.ndarray
     sd: np.ndarray
     source: str
     photo: str = ""
+    image: Bundle | None = None
+
+    def unresolved(self, pts: np.ndarray, half_window: np.ndarray) -> np.ndarray:
+        """Where the guide predicts that the image cannot localise the beam.
+
+        Parameters
+        ----------
+        pts : (N, 2) array
+            Fitted centres, px.
+        half_window : (N,) array
+            Half width across the beam of each fit's window of pixels, px.
+
+        Returns
+        -------
+        (N,) bool array
+            True where the fan's row nearest the point (:class:`.fan.Bundle`) is not ``clear``
+            (the bent part within two FWHM of the part that went on, a turn's short stretches
+            between the ridge's jumps), where the point lies past the end of a stretch from which
+            the ridge jumps to another streak, or where another streak of the beam stands out
+            inside the window or nearer the point than the beam's own ridge.  All False without
+            the fan's prediction; a smooth profile's fan is one streak, clear, without jumps or
+            crowding, so nothing is flagged.
+        """
+        pts = np.asarray(pts, float)
+        out = np.zeros(len(pts), bool)
+        img = self.image
+        if img is None or not len(img.ridge) or not len(pts):
+            return out
+        from scipy.spatial import cKDTree
+        d, j = cKDTree(img.ridge).query(pts)
+        crowd = img.crowd[j]
+        past = np.einsum("ij,ij->i", pts - img.ridge[j], img.end[j]) > 0.0
+        return ~img.clear[j] | past | (crowd <= np.asarray(half_window, float)) | (d >= 0.5 * crowd)
+
     def tolerance(self, cfg: dict) -> np.ndarray:
         """Allowed distance (px) from the curve at each of its points."""
         return float(cfg["guide_min_px"]) + float(cfg["guide_sigmas"]) * self.sd
@@ -168,29 +207,30 @@ def _curves(config: dict, thetas: list[dict], photo: int) -> tuple[object, list[
     return fm, out
 
 
-def _beam_guide(fm, config: dict, theta: dict, photo: int, curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """The guide's curve and spread: the beam's image predicted from a fan of sub-rays across the
-    laser's width (:func:`pipeline.measure.centerline.fan.beam_image`: on a sharp profile the
-    bent part of the beam is not where its central ray is), with the spread of the drawn central
-    curves about the reference one, carried over along the beam's direction.  The central ray's
-    curve where the fan cannot be made (a laser without width)."""
+def _beam_guide(fm, config: dict, theta: dict, photo: int, curves: list[np.ndarray]) -> dict:
+    """The guide's ``curve`` and spread ``sd``: the beam's image predicted from a fan of sub-rays
+    across the laser's width (:func:`pipeline.measure.centerline.fan.beam_image`: on a sharp
+    profile the bent part of the beam is not where its central ray is), with the spread of the
+    drawn central curves about the reference one, carried over along the beam's direction, and the
+    fan's whole prediction (``image``).  The central ray's curve where the fan cannot be made (a
+    laser without width)."""
     from . import fan
     ref = curves[0]
     sd = _spread(ref, curves[1:])
     try:
-        img = fan.beam_image(fm, theta, photo, config, fan=fan.guide_fan(config))
+        img = fan.beam_image(fm, theta, photo, config, fan=fan.guide_fan(config), crowding=True)
     except (InputError, ValueError):  # a sub-ray the model does not accept: the central ray's curve
         img = None
-    if img is None or int(np.sum(img[2])) < 2:
-        return ref, sd
+    if img is None or int(np.sum(img.clear)) < 2:
+        return {"curve": ref, "sd": sd}
     # where the bent part of a split beam runs into the part that went on, or its streaks cross
     # at a turn, the image cannot tell which is the beam: no tube there (a gap of the curve, as
     # the bottom glass's jump is)
-    pts = img[0][img[2]]
+    pts = img.ridge[img.clear]
     axis = (ref[-1] - ref[0]) / np.hypot(*(ref[-1] - ref[0]))
     u = ref @ axis
     order = np.argsort(u)
-    return pts, np.interp(pts @ axis, u[order], sd[order])
+    return {"curve": pts, "sd": np.interp(pts @ axis, u[order], sd[order]), "image": img}
 
 
 def guide_from_fit(config: dict, fit_path: str | os.PathLike, photo: int | None = None, n_draws: int = 24,
@@ -229,7 +269,7 @@ def guide_from_fit(config: dict, fit_path: str | os.PathLike, photo: int | None 
     fm, curves = _curves(cfg, _with_pose_draws(cfg, thetas, seed), k)
     if not curves or len(curves[0]) < 2:
         raise InputError(f"{path}: the fit's MAP curve does not reach the image.")
-    return Guide(*_beam_guide(fm, cfg, thetas[0], k, curves), "fit MAP", note)
+    return Guide(source="fit MAP", photo=note, **_beam_guide(fm, cfg, thetas[0], k, curves))
 
 
 def guide_from_prior(config: dict, photo: int | None = None, n_draws: int = 24, seed: int = 0,
@@ -253,7 +293,7 @@ def guide_from_prior(config: dict, photo: int | None = None, n_draws: int = 24, 
         return None
     if not curves or len(curves[0]) < 2:
         return None
-    return Guide(*_beam_guide(fm, cfg, thetas[0], k, curves), "prior", note)
+    return Guide(source="prior", photo=note, **_beam_guide(fm, cfg, thetas[0], k, curves))
 
 
 def _runs_of(ok: np.ndarray) -> list[tuple[int, int]]:

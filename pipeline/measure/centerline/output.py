@@ -23,7 +23,7 @@ from ...optics.camera import camera_from_config
 from .extract import extract
 from .guide import guide_from_fit, guide_from_prior
 from .path import predict_beam_geometry
-from .result import FLAG_INVALID, FLAG_NAMES, FLAG_PREDICTED, Centerline
+from .result import FLAG_INVALID, FLAG_NAMES, FLAG_PREDICTED, FLAG_UNRESOLVED, Centerline
 from .settings import extract_config
 
 
@@ -78,8 +78,9 @@ def _jsonable(x):
 
 
 def draw_overlay(image: np.ndarray, cl: Centerline | None, max_width: int = 2400) -> np.ndarray:
-    """8-bit BGR overlay: the image, the centerline (green: valid, red: flagged invalid), the
-    rejected candidates (coloured by reason) and the masks (blue), with a legend."""
+    """8-bit BGR overlay: the image, the centerline (green: valid, red: flagged invalid, orange and
+    tagged ``streaks``: where the guide predicts the image cannot localise the beam), the rejected
+    candidates (coloured by reason) and the masks (blue), with a legend."""
     img = np.asarray(image, np.float32)
     g = img if img.ndim == 3 else np.repeat(img[:, :, None], 3, axis=2)
     scale = float(np.percentile(g, 99.7)) or 1.0
@@ -125,19 +126,28 @@ def draw_overlay(image: np.ndarray, cl: Centerline | None, max_width: int = 2400
             cv2.polylines(out, [q], True, (255, 80, 0), 1, cv2.LINE_AA, shift=sh)
             legend["masked: " + name] = (255, 80, 0)
         if len(cl.x):
-            valid = cl.valid
+            # 0 valid, 1 flagged, 2 flagged because the guide predicts the image cannot localise
+            # the beam there: drawn apart, with a tag, so the overlay says why per stretch
+            kind = np.where(cl.valid, 0, np.where((cl.flags & FLAG_UNRESOLVED) != 0, 2, 1))
+            colour = {0: (0, 255, 0), 1: (0, 0, 255), 2: (0, 165, 255)}
             xy = np.column_stack([cl.x, cl.y])
-            # draw runs of equal validity, broken where the curve jumps (the bottom glass, an occluder)
+            # draw runs of one kind, broken where the curve jumps (the bottom glass, an occluder)
             step = np.r_[0.0, np.hypot(*np.diff(xy, axis=0).T)]
             jump = step > 5.0 * max(float(np.nanmedian(step[1:])) if len(step) > 1 else 1.0, 0.5)
             start = 0
             for i in range(1, len(xy) + 1):
-                if i == len(xy) or valid[i] != valid[start] or jump[i]:
+                if i == len(xy) or kind[i] != kind[start] or jump[i]:
                     first = start if (start == 0 or jump[start]) else start - 1
-                    pl(xy[first:i], (0, 255, 0) if valid[start] else (0, 0, 255), 1)
+                    pl(xy[first:i], colour[kind[start]], 1)
+                    if kind[start] == 2:
+                        mid = xy[(start + i) // 2]
+                        at = (int(round((mid[0] + 0.5) * z + 2)), int(round((mid[1] + 0.5) * z + 10)))
+                        cv2.putText(out, "streaks", at, cv2.FONT_HERSHEY_PLAIN, 0.7, colour[2], 1, cv2.LINE_AA)
                     start = i
-            legend["centerline (valid)"] = (0, 255, 0)
-            legend["centerline (flagged)"] = (0, 0, 255)
+            legend["centerline (valid)"] = colour[0]
+            legend["centerline (flagged)"] = colour[1]
+            if (kind == 2).any():
+                legend["streaks: the guide predicts the image cannot localise the beam"] = colour[2]
     y = 18
     entries = list(legend.items())[:12]
     if entries:

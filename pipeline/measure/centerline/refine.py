@@ -31,16 +31,20 @@ from .result import (
     FLAG_OVERLAP,
     FLAG_PREDICTED,
     FLAG_SATURATED,
+    FLAG_UNRESOLVED,
     Centerline,
 )
 from .ridges import _arc
 
 
 def _measure(loc: np.ndarray, sat_loc: np.ndarray, masks, poly: np.ndarray, bridge: np.ndarray,
-             piece: np.ndarray, ext: list[tuple[int, bool, float]], cfg: dict, candidates: list) -> Centerline:
+             piece: np.ndarray, ext: list[tuple[int, bool, float]], cfg: dict, candidates: list,
+             guide=None) -> Centerline:
     """The sub-pixel centres along the linked curve at full resolution (:func:`_refine`), after the
     glow of the saturated spots the beam runs into is subtracted; the rejected candidates other
-    than short pieces and straight lines are the distractors whose nearness is flagged."""
+    than short pieces and straight lines are the distractors whose nearness is flagged; with a
+    ``guide`` (:class:`.guide.Guide`) the points it predicts the image cannot localise are
+    flagged ``FLAG_UNRESOLVED``."""
     usable = (~cv2.dilate(sat_loc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)) & (masks.fit == 0)
     distractors = [c.points for c in candidates if c.reason and c.reason != "short"
                    and not c.reason.startswith("straight")]
@@ -49,13 +53,15 @@ def _measure(loc: np.ndarray, sat_loc: np.ndarray, masks, poly: np.ndarray, brid
     if masks.spot_halo.any():
         loc_fit, glow = _subtract_spot_glow(loc, masks.spot_halo > 0, masks.spot_core > 0, ~usable, poly,
                                             band=4.0 * sig_beam + 2.0, reach=2.0 * sig_beam)
-    return _refine(loc_fit, usable, sat_loc, masks.fit > 0, poly, bridge, piece, cfg, distractors, glow=glow, ext=ext)
+    return _refine(loc_fit, usable, sat_loc, masks.fit > 0, poly, bridge, piece, cfg, distractors, glow=glow, ext=ext,
+                   guide=guide)
 
 
 def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractors=(), glow=None,
-            ext=()) -> Centerline:
+            ext=(), guide=None) -> Centerline:
     """Profile fits along the linked curve in two passes (the second re-centred, with the widths of
-    the first), the beam's ends, flags, standard errors and the gaps filled: the Centerline."""
+    the first), the beam's ends, flags (those a ``guide`` predicts unresolved too), standard errors
+    and the gaps filled: the Centerline."""
     dtree, dpts, dnrm = _distractor_tree(distractors, poly, cfg)
     step = float(cfg["step_px"])
     sig0 = float(cfg["beam_sigma_px"])
@@ -107,6 +113,13 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
     beyond = _beyond_ends(loc64, usable_c, pts0, piece, ext, new, ok, params, sat_half, sig0)
     fl[beyond] |= FLAG_OUTLIER
     ok = ok & ~beyond
+    if guide is not None:
+        # the fitted centres the guide's fan says the image cannot localise (its streaks cross or
+        # crowd the beam's within the fit's window): flagged after both passes, so that no other
+        # centre moves; no error model, floor or gap prediction is made from them
+        turn = ok & guide.unresolved(new, hw_sig * sigma_est + sat_half)
+        fl[turn] |= FLAG_UNRESOLVED
+        ok = ok & ~turn
     sigma_perp, floor, rho, vcoef = _standard_errors(args, params, stats, acf, acfn, vm, vr, ok, fl, glow, pts0, new, nrm,
                                          piece, step, max_pix)
     keep = ~beyond

@@ -32,14 +32,17 @@ FLAG_OVERLAP = 64         # branches closer than 2.5 sigma: the two profiles can
 FLAG_PREDICTED = 128      # not measured: predicted across a short gap from the measured curve on both sides
 
 
+FLAG_UNRESOLVED = 256     # the guide predicts the image cannot localise the beam here (its streaks cross or crowd it)
+
+
 #: A point with any of these flags is not a measurement; the fit stage must skip it.
-FLAG_INVALID = FLAG_FIT_FAILED | FLAG_OUTLIER | FLAG_MASKED | FLAG_OVERLAP
+FLAG_INVALID = FLAG_FIT_FAILED | FLAG_OUTLIER | FLAG_MASKED | FLAG_OVERLAP | FLAG_UNRESOLVED
 
 
 FLAG_NAMES = {FLAG_SATURATED: "saturated_core_flank_fit", FLAG_NEAR_BRANCH: "near_other_branch",
               FLAG_BRIDGE: "bridged_gap", FLAG_FIT_FAILED: "fit_failed", FLAG_OUTLIER: "outlier",
               FLAG_MASKED: "masked", FLAG_OVERLAP: "branches_overlap",
-              FLAG_PREDICTED: "predicted_across_gap"}
+              FLAG_PREDICTED: "predicted_across_gap", FLAG_UNRESOLVED: "streaks_unresolved"}
 
 
 # =================================================================================================
