@@ -135,12 +135,14 @@ def draw_overlay(image: np.ndarray, cl: Centerline | None, max_width: int = 2400
             step = np.r_[0.0, np.hypot(*np.diff(xy, axis=0).T)]
             jump = step > 5.0 * max(float(np.nanmedian(step[1:])) if len(step) > 1 else 1.0, 0.5)
             start = 0
+            tagged = np.full(2, np.inf)  # where the last tag went: runs close together share one
             for i in range(1, len(xy) + 1):
                 if i == len(xy) or kind[i] != kind[start] or jump[i]:
                     first = start if (start == 0 or jump[start]) else start - 1
                     pl(xy[first:i], colour[kind[start]], 1)
-                    if kind[start] == 2:
-                        mid = xy[(start + i) // 2]
+                    mid = xy[(start + i) // 2]
+                    if kind[start] == 2 and not np.hypot(*(mid - tagged)) < 40.0:
+                        tagged = mid
                         at = (int(round((mid[0] + 0.5) * z + 2)), int(round((mid[1] + 0.5) * z + 10)))
                         cv2.putText(out, "streaks", at, cv2.FONT_HERSHEY_PLAIN, 0.7, colour[2], 1, cv2.LINE_AA)
                     start = i
