@@ -322,32 +322,31 @@ def test_split_scene_points_the_image_cannot_localise_are_flagged(split_truth_gu
     """At the turns and bounces the bent part's streaks cross and swap, and the extraction's fits
     sat on another streak (up to 14.8 px off the beam's image) as valid points. The guide's fan
     predicts where (pipeline.measure.centerline.fan: stretches that are not clear, the ridge's
-    jumps between streaks, other streaks inside the fit window): those points are flagged
-    ``streaks_unresolved``, not reported as wrong centres. Measured: 27 of 662 valid points over
-    1 px (17 over 3 px) -> 4 of 633 (none over 3 px), completeness 0.977 unchanged; the 4 lie at
-    the bounce tips, where the dive goes into the bottom glass (1.0-1.8 px off)."""
+    jumps between streaks, other streaks inside the fit window, the bounce tips where the spread
+    beam's streak goes into the glass): those points are flagged ``streaks_unresolved``, not
+    reported as wrong centres. Measured: 27 of 662 valid points over 1 px (17 over 3 px) -> 4 of
+    633 (none over 3 px; the 4 at the bounce tips, 1.0-1.8 px off) -> 0 of 627 with the tips
+    flagged, completeness 0.977 -> 0.973."""
     r = split_truth_guided
     cl = r["centerline"]
     unresolved = (cl.flags & C.FLAG_UNRESOLVED) != 0
     assert unresolved.any() and cl.info["guide_unresolved_points"] == int(unresolved.sum())
     assert not (cl.valid & unresolved).any()
     assert r["completeness"] >= 0.95
-    assert r["points_over_3px"] == 0, r["points_over_3px"]
-    # what is left over 1 px lies at a tip: within 3 px of where a piece of the beam's image ends
-    xy = cl.xy()
-    pieces = r["truth"]["pieces"]
-    far = xy[np.min([distance_to_polyline(xy, p)[0] for p in pieces], axis=0) > 1.0]
-    ends = np.array([p[k] for p in pieces for k in (0, -1)])
-    assert len(far) <= 0.01 * len(xy)
-    assert all(np.min(np.hypot(*(ends - q).T)) <= 3.0 for q in far), far
+    assert r["n_false"] == 0, r["n_false"]  # no valid point over 1 px from the beam's image
+    # the two bounce tips (the ends of the dives, pieces 0 and 2) are flagged, not left out
+    xy = np.column_stack([cl.x, cl.y])
+    for piece in (r["truth"]["pieces"][0], r["truth"]["pieces"][2]):
+        near = np.hypot(*(xy - piece[-1]).T) <= 3.0
+        assert (near & unresolved).any(), piece[-1]
 
 
 @pytest.mark.xfail(strict=True, reason="issue 16 item 3, not all met on the continuous render (8192 sub-rays; truth "
-                   "the Gaussian centre of its clean radiance across the beam): with the fit guide completeness 0.977 "
-                   "(bar 0.95: met), 4 of 633 points over 1 px (1.0-1.8 px, at the two bounce tips, x ~ 114 and 535 px; "
-                   "the turns' points the guide predicts the image cannot localise are flagged, and the faint line across "
-                   "the second bounce), rms 0.358 px (bar 0.1): the photo pipeline (Bayer, demosaicing, JPEG) blurs this thin "
-                   "beam's edge-and-tail profile, which moves its Gaussian centre ~0.35 px towards the tail (0.21 px with "
+                   "the Gaussian centre of its clean radiance across the beam): with the fit guide completeness "
+                   "0.973 (bar 0.95: met), no point over 1 px (met: the turns' and bounce tips' points the guide predicts "
+                   "the image cannot localise are flagged, and the faint line across the second bounce), rms 0.356 px "
+                   "(bar 0.1: not met): the photo pipeline (Bayer, demosaicing, JPEG) blurs this thin "
+                   "beam's edge-and-tail profile, which moves its Gaussian centre ~0.35 px towards the tail (0.20 px with "
                    "extract.localise: luma); a clean 2048-sub-ray render of the scene gives rms 0.081 px "
                    "but 48 of 693 points over 1 px at the turns (docs/extraction.md)")
 def test_split_scene_meets_the_real_scene_bars_with_a_fit_guide(split_truth_guided):
@@ -363,7 +362,7 @@ def test_split_scene_luma_localisation_halves_the_photo_offset(split_truth_guide
     tail. The JPEG's chroma (subsampled 2 x 2, coarsely quantised) is part of the green channel;
     its luma is not. Localised on the luma (``extract.localise: luma``) the points within 1 px of
     the beam's image are centred closer to it, every leg, against the same truth (the clean
-    render's centre). Measured: rms 0.358 -> 0.204 px (0.359 -> 0.207 before the points the guide
+    render's centre). Measured: rms 0.356 -> 0.203 px (0.359 -> 0.207 before the points the guide
     predicts the image cannot localise were flagged), legs' mean offsets -0.34/+0.37/-0.34/+0.31
     -> -0.17/+0.19/-0.19/+0.17 px; what is left is the demosaicing's blur (docs/extraction.md)."""
     from pipeline.measure.centerline.bench import split_scene_case

@@ -120,3 +120,70 @@ def test_overlay_tags_the_unresolved_stretch():
     ov = C.draw_overlay(np.zeros((80, 120, 3), np.float32), cl)
     orange = np.all(ov == (0, 165, 255), axis=2)
     assert orange[38:43, 50:70].any() and not orange[38:43, 12:40].any()
+
+
+def _dive(spread_slope, n=24, glass=50.0, rng=None, spread_y=1.5):
+    """``n`` sub-rays diving from y = 10 +- ``spread_y`` at slopes 0.4 +- ``spread_slope`` into the bottom glass at
+    y = ``glass`` and rising again 50 px further on (unseen in between: through the glass): each
+    curve's dive, then a gap, then its rise."""
+    rng = rng or np.random.default_rng(5)
+    out = []
+    for y0, s in zip(rng.uniform(-spread_y, spread_y, n) + 10.0, 0.4 + rng.uniform(-spread_slope, spread_slope, n), strict=True):
+        hit = (glass - y0) / s
+        x1 = np.arange(0.0, hit, 0.5)
+        x2 = np.arange(hit + 50.0, hit + 110.0, 0.5)
+        out.append(np.vstack([np.column_stack([x1, y0 + s * x1]), np.column_stack([x2, glass - s * (x2 - hit - 50.0)])]))
+    return out
+
+
+def _tips(curves, sigma=1.5):
+    from pipeline.measure.centerline.fan import leaving_share, tip_rows
+    mid = curves[len(curves) // 2]
+    b = bundle_centre(curves, np.full(len(curves), 1.0 / len(curves)), mid, sigma_px=sigma)
+    ridge = b.ridge[np.isfinite(b.ridge[:, 0])]
+    axis = (mid[-1] - mid[0]) / np.hypot(*(mid[-1] - mid[0]))
+    half = b.half[np.isfinite(b.ridge[:, 0])]
+    return ridge, tip_rows(ridge, leaving_share(curves, np.full(len(curves), 1.0 / len(curves)), ridge, axis, sigma),
+                           half, sigma)
+
+
+def test_the_tip_where_the_beams_streak_goes_into_the_glass_is_unresolved():
+    # the split scene's bounce tips: the bent part is spread (its sub-rays reach the glass over
+    # ~10 px), its streak's sub-rays go into the glass one after another and the ridge slides onto
+    # those that dive later; the glass cuts the profile across the beam. From where half the
+    # ridge's own sub-rays' power leaves the view to the end of the dive, the rows are a tip
+    curves = _dive(0.03)
+    ridge, tip = _tips(curves)
+    hits = np.array([c[np.flatnonzero(np.hypot(*np.diff(c, axis=0).T) > 5.0)[0], 0] for c in curves])
+    dive = ridge[:, 0] < hits.max() + 1.0
+    assert tip.any() and not tip[~dive].any()  # at the dive's end, none on the rise
+    t = np.flatnonzero(tip)
+    assert np.all(np.diff(t) == 1) and t[-1] == np.flatnonzero(dive)[-1]  # one run, to the dive's end
+    # it starts after the first sub-rays went in and before the last (within the spread of the hits)
+    assert hits.min() - 2.0 < ridge[t[0], 0] < hits.max()
+    n = len(ridge)
+    b = Bundle(ridge, np.ones(n), np.ones(n, bool), np.full(n, np.inf), np.zeros((n, 2)), tip)
+    pts = ridge[[t[0] + 2, t[0] - 20]] + [0.0, 0.5]  # on the tip, and 10 px before it
+    assert _guide(b).unresolved(pts, np.full(2, 4.0)).tolist() == [True, False]
+    # without the tip rows (the fan's prediction before this rule) the same point was valid
+    assert not _guide(b._replace(tip=None)).unresolved(pts[:1], np.full(1, 4.0)).any()
+
+
+def test_sub_rays_whose_curves_end_leave_no_tip():
+    # a curve that ends (the image's border, the end wall) is not a streak going into the glass
+    curves = [c[:np.flatnonzero(np.hypot(*np.diff(c, axis=0).T) > 5.0)[0] + 1] for c in _dive(0.03)]
+    assert not _tips(curves)[1].any()
+
+
+def test_a_narrow_beams_end_in_the_glass_is_no_tip():
+    # a smooth profile's beam (the real scene, the lab series): its sub-rays lie within a streak sd
+    # of the ridge, go into the glass within a few px and the beam ends in a step the extraction
+    # measures; its profile across is whole up to there. Its own sub-rays leave the view as the
+    # spread beam's do, but nothing is flagged
+    from pipeline.measure.centerline.fan import leaving_share
+    curves = _dive(0.0, spread_y=0.5)
+    ridge, tip = _tips(curves)
+    mid = curves[len(curves) // 2]
+    axis = (mid[-1] - mid[0]) / np.hypot(*(mid[-1] - mid[0]))
+    assert leaving_share(curves, np.full(len(curves), 1.0 / len(curves)), ridge, axis, 1.5).max() >= 0.5
+    assert not tip.any()

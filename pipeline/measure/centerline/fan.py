@@ -17,7 +17,8 @@ resolution (:func:`streak_sigma_px`).  Before any parting (a smooth profile) the
 whole beam and its ridge is the central ray's curve to a few hundredths of a pixel.
 :func:`beam_image` does it all for a forward model's parameters and says where the ridge is
 clear of the part that went on, and (:class:`Bundle`) where the image cannot localise the beam: other
-streaks of it beside its own, the ridge's jumps between streaks (what
+streaks of it beside its own, the ridge's jumps between streaks, the bounce tips where a spread
+beam's streak goes into the glass (:func:`tip_rows`; what
 :meth:`.guide.Guide.unresolved` flags); :func:`sub_ray_nodes` gives the renderer's own sub-rays (their
 heights and elevations: in a horizontally stratified liquid a sideways offset or tilt only moves
 a sub-ray in depth), so that on a render the prediction is that render's streaks.
@@ -136,15 +137,20 @@ class Bundle(NamedTuple):
     (N, 2) px, the bundle's half extent across it (N,) px, where it is ``clear`` of the part of the
     beam that went on and of the turns (N,) bool, ``crowd`` (N,) px: how far across the ridge the
     nearest other streak of the beam that stands out beside the beam's lies (inf where there is
-    none; :func:`_nearest_streak`), and ``end`` (N, 2): at the two rows where the ridge jumps from one streak to
+    none; :func:`_nearest_streak`), ``end`` (N, 2): at the two rows where the ridge jumps from one streak to
     another (:func:`beam_image`), the unit vector out of the stretch each ends, zero elsewhere (and
-    all zero from :func:`bundle_centre`)."""
+    all zero from :func:`bundle_centre`), and ``tip``: the rows where the beam's streak ends into
+    the bottom glass (:func:`tip_rows`)."""
 
     ridge: np.ndarray
     half: np.ndarray
     clear: np.ndarray
     crowd: np.ndarray
     end: np.ndarray
+    #: (N,) bool: the rows of a bounce tip, from where the ridge's own sub-rays leave the view
+    #: (into the bottom glass) to the end of the stretch, shorter than MIN_PIECE_PX
+    #: (:func:`tip_rows`); None (no tip) from :func:`bundle_centre`
+    tip: np.ndarray | None = None
 
 
 def _nearest_streak(v: np.ndarray, w: np.ndarray, c: float, sigma_px: float, share: float,
@@ -390,7 +396,7 @@ def beam_image(model, theta: dict, photo: int, config: dict, fan: Fan | None = N
     if out is None:
         return None
     ok = np.isfinite(out.ridge[:, 0])
-    pts, half, clear, crowd, _ = (a[ok] for a in out)
+    pts, half, clear, crowd, _ = (a[ok] for a in out[:5])
     # stretches of the ridge shorter than MIN_PIECE_PX between its jumps are the turns and
     # bounces, where the bent part's streaks cross and swap: not clear which one is the beam
     step = np.hypot(*np.diff(pts, axis=0).T)
@@ -402,7 +408,64 @@ def beam_image(model, theta: dict, photo: int, config: dict, fan: Fan | None = N
         return pts, half, clear
     # where the ridge jumps between streaks with no stretch unseen between (not the bottom
     # glass's gap), one streak ends (into the glass, or spread out) and another is the brightest
-    return Bundle(pts, half, clear, crowd, jump_ends(pts, np.diff(np.flatnonzero(ok)) == 1))
+    tip = tip_rows(pts, leaving_share(curves, fan.weight, pts, axis, sigma, gap_px=gap_px), half, sigma)
+    return Bundle(pts, half, clear, crowd, jump_ends(pts, np.diff(np.flatnonzero(ok)) == 1), tip)
+
+
+def leaving_share(curves: list[np.ndarray], weights: np.ndarray, ridge: np.ndarray, axis: np.ndarray,
+                  sigma_px: float, lag_px: float = 2.0, gap_px: float = 5.0) -> np.ndarray:
+    """Per row of the ridge (N, 2) px: the share of the power of its own sub-rays (those within
+    ``sigma_px``, one streak sd, of it across the beam ``axis``) that the camera no longer sees
+    ``lag_px`` further along while their curves go on (they entered the bottom glass; a sub-ray
+    whose curve ends there, at the image's border or the end wall, does not count)."""
+    ridge = np.asarray(ridge, float)
+    out = np.zeros(len(ridge))
+    if not len(ridge):
+        return out
+    perp = np.array([-axis[1], axis[0]])
+    xs, c = ridge @ axis, ridge @ perp
+    w = np.asarray(weights, float)
+    own = np.zeros(len(xs))
+    gone = np.zeros(len(xs))
+    for k, cu in enumerate(curves):
+        if len(cu) < 2:
+            continue
+        v = _as_function(cu, np.r_[xs, xs + lag_px], axis, gap_px)
+        now, later = v[:len(xs)], v[len(xs):]
+        u = cu @ axis
+        back = np.flatnonzero(np.diff(u) < 0)
+        u_end = float(np.max(u[:back[0] + 1] if len(back) else u))
+        mine = np.isfinite(now) & (np.abs(now - c) <= sigma_px)
+        own += w[k] * mine
+        gone += w[k] * (mine & ~np.isfinite(later) & (xs + lag_px < u_end))
+    np.divide(gone, own, out=out, where=own > 0)
+    return out
+
+
+def tip_rows(pts: np.ndarray, leaving: np.ndarray, half: np.ndarray, sigma_px: float, share: float = 0.5,
+             jump_px: float = 3.0, min_len: float = MIN_PIECE_PX) -> np.ndarray:
+    """The rows of a ridge ``pts`` (N, 2) at the tip of a spread beam going into the glass.
+
+    In each stretch between the ridge's jumps over ``jump_px``: from the first row where at least
+    ``share`` of its own sub-rays' power leaves the view (``leaving``, :func:`leaving_share`),
+    less than ``min_len`` of arc is left to the stretch's end and the bundle there is spread wider
+    than a streak (its half extent ``half`` over the streak sd ``sigma_px``), to the stretch's
+    end.  There the sub-rays go into the glass one after another over several px, the ridge
+    slides onto those that dive later, and the glass cuts the profile across the beam on one side:
+    the fit sees a truncated profile.  A bundle within one streak sd of its ridge (a smooth
+    profile's beam, whose image is the blur's) ends at the glass in a step, which the extraction
+    measures (``glow._beam_end``), its profile across whole up to there: no tip."""
+    pts = np.asarray(pts, float)
+    tip = np.zeros(len(pts), bool)
+    if len(pts) < 2:
+        return tip
+    step = np.hypot(*np.diff(pts, axis=0).T)
+    for run in np.split(np.arange(len(pts)), np.flatnonzero(step > jump_px) + 1):
+        arc_left = np.r_[np.cumsum(step[run[:-1]][::-1])[::-1], 0.0]  # arc from each row to the run's end
+        at = np.flatnonzero((np.asarray(leaving)[run] >= share) & (arc_left < min_len))
+        if len(at) and np.asarray(half)[run[at[0]]] > sigma_px:
+            tip[run[at[0]]:run[-1] + 1] = True
+    return tip
 
 
 def jump_ends(pts: np.ndarray, adjacent: np.ndarray, jump_px: float = 3.0,

@@ -61,11 +61,12 @@ class Guide:
         (N,) bool array
             True where the fan's row nearest the point (:class:`.fan.Bundle`) is not ``clear``
             (the bent part within two FWHM of the part that went on, a turn's short stretches
-            between the ridge's jumps), where the point lies past the end of a stretch from which
-            the ridge jumps to another streak, or where another streak of the beam stands out
-            inside the window or nearer the point than the beam's own ridge.  All False without
-            the fan's prediction; a smooth profile's fan is one streak, clear, without jumps or
-            crowding, so nothing is flagged.
+            between the ridge's jumps), where it is a bounce tip (``tip``: the spread beam's streak
+            goes into the glass, which cuts the profile; :func:`.fan.tip_rows`), where the point
+            lies past the end of a stretch from which the ridge jumps to another streak, or where
+            another streak of the beam stands out inside the window or nearer the point than the
+            beam's own ridge.  All False without the fan's prediction; a smooth profile's fan is
+            one streak, clear, without jumps, crowding or tips, so nothing is flagged.
         """
         pts = np.asarray(pts, float)
         out = np.zeros(len(pts), bool)
@@ -76,7 +77,8 @@ class Guide:
         d, j = cKDTree(img.ridge).query(pts)
         crowd = img.crowd[j]
         past = np.einsum("ij,ij->i", pts - img.ridge[j], img.end[j]) > 0.0
-        return ~img.clear[j] | past | (crowd <= np.asarray(half_window, float)) | (d >= 0.5 * crowd)
+        tip = img.tip[j] if img.tip is not None else np.zeros(len(pts), bool)
+        return ~img.clear[j] | tip | past | (crowd <= np.asarray(half_window, float)) | (d >= 0.5 * crowd)
 
     def tolerance(self, cfg: dict) -> np.ndarray:
         """Allowed distance (px) from the curve at each of its points."""

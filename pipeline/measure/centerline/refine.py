@@ -115,8 +115,9 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
     ok = ok & ~beyond
     if guide is not None:
         # the fitted centres the guide's fan says the image cannot localise (its streaks cross or
-        # crowd the beam's within the fit's window): flagged after both passes, so that no other
-        # centre moves; no error model, floor or gap prediction is made from them
+        # crowd the beam's within the fit's window, the glass cuts it at a bounce tip): flagged
+        # after both passes, so that no other centre moves; no error model, floor or gap
+        # prediction is made from them
         turn = ok & guide.unresolved(new, hw_sig * sigma_est + sat_half)
         fl[turn] |= FLAG_UNRESOLVED
         ok = ok & ~turn

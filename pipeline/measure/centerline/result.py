@@ -32,7 +32,7 @@ FLAG_OVERLAP = 64         # branches closer than 2.5 sigma: the two profiles can
 FLAG_PREDICTED = 128      # not measured: predicted across a short gap from the measured curve on both sides
 
 
-FLAG_UNRESOLVED = 256     # the guide predicts the image cannot localise the beam here (its streaks cross or crowd it)
+FLAG_UNRESOLVED = 256     # the guide predicts the image cannot localise the beam here (its streaks cross or crowd it, the glass cuts it at a bounce tip)
 
 
 #: A point with any of these flags is not a measurement; the fit stage must skip it.
