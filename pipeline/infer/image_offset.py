@@ -54,6 +54,44 @@ def centerline_geometry(path: str | Path) -> dict[str, np.ndarray]:
             "intensity": c["intensity"], "flags": c["flags"], "path": str(path)}
 
 
+def model_render_config(cfg: dict, theta: Mapping[str, float], k: int, fm_seen, sub_rays: int | None = None):
+    """The render config and camera of the photo model (:mod:`pipeline.infer.photo_offset`) for
+    photo k at ``theta``: :func:`pipeline.workflow.report.render_config` with the config's
+    ``render.sub_rays`` (or ``sub_rays``), ``kernel_radius``, ``photon_spacing``, ``seed`` and
+    ``pixel_filter``, and the camera the renderer uses for it (with the fitted camera offsets).
+
+    Parameters
+    ----------
+    cfg : dict
+        The experiment config as the fit used it.
+    theta : mapping
+        The parameter values (fixed ones included).
+    k : int
+        The photo.
+    fm_seen : ForwardModel
+        The forward model in seen coordinates (its camera and photo times).
+    sub_rays : int, optional
+        Laser sub-rays in place of the config's.
+
+    Returns
+    -------
+    cfg_k : dict
+        The render config.
+    cam_k : Camera
+        The camera the renderer uses for ``cfg_k``.
+    """
+    from ..optics.camera import camera_from_config
+    from ..workflow.report import render_config
+
+    cam = fm_seen.camera_at(theta, k)
+    r = cfg["render"]
+    cfg_k = render_config(cfg, theta, k, float(fm_seen.times[k]), cam,
+                          sub_rays=int(r["sub_rays"] if sub_rays is None else sub_rays))
+    for key in ("kernel_radius", "photon_spacing", "seed", "pixel_filter"):  # render_config keeps the rest
+        cfg_k["render"][key] = r[key]
+    return cfg_k, camera_from_config(cfg_k["camera"])
+
+
 def predict_offsets(cfg: dict, theta: Mapping[str, float], k: int, geom: Mapping[str, Any],
                     fm_seen=None) -> np.ndarray:
     """The predicted offset (px, along the normal, seen pixels) of the extracted beam centre from
@@ -80,19 +118,12 @@ def predict_offsets(cfg: dict, theta: Mapping[str, float], k: int, geom: Mapping
     """
     from ..measure.centerline.guide import _pieces
     from ..measure.centerline.offsets import signed_offsets
-    from ..optics.camera import camera_from_config
-    from ..workflow.report import render_config
     from .forward import ForwardModel
     from .photo_offset import extracted_centres
 
     if fm_seen is None:
         fm_seen = ForwardModel(cfg, coordinates="seen")
-    cam = fm_seen.camera_at(theta, k)
-    r = cfg["render"]
-    cfg_k = render_config(cfg, theta, k, float(fm_seen.times[k]), cam, sub_rays=int(r["sub_rays"]))
-    for key in ("kernel_radius", "photon_spacing", "seed", "pixel_filter"):  # render_config keeps the rest
-        cfg_k["render"][key] = r[key]
-    cam_k = camera_from_config(cfg_k["camera"])  # with camera_dx/dz: the camera the renderer uses
+    cfg_k, cam_k = model_render_config(cfg, theta, k, fm_seen)
     xy, nrm, s = geom["seen"], geom["normal"], geom["s"]
     n = len(xy)
     if not n:

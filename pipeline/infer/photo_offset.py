@@ -24,9 +24,17 @@ the extractor's own functions:
    at ``photo.jpeg_quality``, decoded as :func:`pipeline.imageio.read_image` decodes it;
 4. the extractor's saturation mask (:func:`~pipeline.measure.centerline.colour._saturation`), its
    saturated half-width along the normal, its usable-pixel rule (the clipped pixels dilated by 3 x
-   3) and its profile fit (:func:`~pipeline.measure.centerline.profile.fit_profiles`) at the CSV's
-   points, normals and widths, the pixels split with another branch where the CSV says the
-   extractor split them (:func:`other_branch`): the window the extractor's last pass fitted there.
+   3) and its profile fit (:func:`~pipeline.measure.centerline.profile.fit_profiles`) in its two
+   passes (:func:`two_passes`), started at the CSV's points along its normals, the pixels split
+   with another branch where the CSV says the extractor split them (:func:`other_branch`). The
+   CSV holds the last pass's centres and widths, not the window it fitted (centred on the first
+   pass's smoothed centres, as wide as the first pass's smoothed widths): on a thin asymmetric
+   profile the window moves the centre (the split scene: one fit at the CSV's points and widths
+   missed the photo's centre by 0.06-0.09 px per leg, docs/extraction.md);
+5. the exposure matched to the photo's fitted amplitudes twice: first with the clean model's,
+   then with the model photo's own (blur lowers a thin beam's fitted peak: on a 2048-sub-ray
+   render of the split scene the clean amplitudes gave 0.68 of the photo's exposure, the second
+   match 1.006 of it).
 
 The noise makes each realisation's centre scatter like the photo's; the centres of ``REALISATIONS``
 realisations are averaged (the extractor's *expected* centre is what the correction needs). The
@@ -47,6 +55,9 @@ import numpy as np
 
 #: noise realisations whose extracted centres are averaged
 REALISATIONS = 8
+#: the photo's fitted amplitudes (linear, full well 1) the exposure is matched on against the model
+#: photo's: below this, away from the clipping that makes them no measure of it
+EXPOSURE_MAX_AMPLITUDE = 0.7
 #: the band reaches this far (px) beyond the widest fit window: the 3 x 3 dilation of the clipped
 #: pixels, the demosaicing's neighbours and the saturated half-width's reach
 MARGIN_PX = 5.0
@@ -161,6 +172,61 @@ def _fit_at(img: np.ndarray, usable: np.ndarray, xy: np.ndarray, nrm: np.ndarray
     return params
 
 
+def pieces_of(xy: np.ndarray, step: float) -> np.ndarray:
+    """Piece index of each CSV point: a new piece after a step over 3 ``step_px`` (where the
+    extractor's curve jumped; the rows of invalid fits left out make shorter gaps)."""
+    if len(xy) < 2:
+        return np.zeros(len(xy), np.int64)
+    return np.concatenate([[0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T) > 3.0 * step)]).astype(np.int64)
+
+
+def two_passes(loc: np.ndarray, usable: np.ndarray, sat_loc: np.ndarray, xy: np.ndarray, nrm: np.ndarray,
+               piece: np.ndarray, ecfg: Mapping[str, Any], other=None) -> tuple[np.ndarray, np.ndarray]:
+    """The extractor's two passes of profile fits (:func:`pipeline.measure.centerline.refine._refine`)
+    on ``loc``, started at the points ``xy`` along the normals ``nrm``: the first with windows of
+    ``profile_halfwidth_sigma`` x ``beam_sigma_px`` (plus the saturated half-width), its valid
+    centres smoothed along each piece (Gaussian of 1.5 ``step_px``) and its widths (clipped to 0.5-3
+    ``beam_sigma_px``, a failed fit the widths' trend, smoothed over 5 points) the second's start
+    and window.
+
+    Returns
+    -------
+    params : ndarray, shape (N, 6)
+        The second pass's fit (:func:`~pipeline.measure.centerline.profile.fit_profiles`), its
+        centre (column 1) as the offset from ``xy`` along ``nrm``; NaN where a fit failed or its
+        centre is implausible (more than max(1.5, 0.75 widths) from its window's centre; the
+        CSV's points passed the extractor's other rules in the photo).
+    sigma_est : ndarray, shape (N,)
+        The second pass's window width (sd, px).
+    """
+    from scipy.ndimage import gaussian_filter1d
+
+    from ..measure.centerline.profile import _saturated_halfwidth, _smooth_pieces, _width_trend
+
+    sig0, hw_sig = float(ecfg["beam_sigma_px"]), float(ecfg["profile_halfwidth_sigma"])
+    step = float(ecfg["step_px"])
+    reach = 6.0 * sig0 + 10
+    pts, s_est = np.asarray(xy, float), np.full(len(xy), sig0)
+    for it in range(2):
+        sat_half = _saturated_halfwidth(sat_loc, pts, nrm, reach)
+        params = _fit_at(loc, usable, pts, nrm, hw_sig * s_est + sat_half, s_est, ecfg, other)
+        mu, sg = params[:, 1], params[:, 3]
+        fin = np.isfinite(mu)
+        trend = _width_trend(sg, fin) if fin.any() else np.full(len(sg), sig0)
+        ok = fin & (np.abs(mu) <= np.maximum(1.5, 0.75 * trend))
+        if it == 0 and ok.any():
+            ok &= (sg >= 0.4 * trend) & (sg <= 2.5 * trend)  # the extractor's width rule: which fits re-centre
+            upd = pts.copy()
+            upd[ok] += mu[ok, None] * nrm[ok]
+            pts = _smooth_pieces(upd, piece, max(1.0, 1.5 / step))
+            s_est = np.where(ok, np.clip(sg, 0.5 * sig0, 3 * sig0), _width_trend(sg, ok))
+            s_est = np.clip(gaussian_filter1d(s_est, 5.0, mode="nearest"), 0.5, None)
+    params = params.copy()
+    params[:, 1] = np.sum((pts - xy) * nrm, axis=1) + mu
+    params[~ok] = np.nan
+    return params, s_est
+
+
 def other_branch(geom: Mapping[str, np.ndarray], reach: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the extractor split a window's pixels with another branch of the beam (its
     ``near_other_branch`` flag in the CSV): the nearest point of the curve within ``reach`` px that
@@ -181,6 +247,15 @@ def other_branch(geom: Mapping[str, np.ndarray], reach: float) -> tuple[np.ndarr
     has_o = j >= 0
     o[has_o], on[has_o] = xy[j[has_o]], nrm[j[has_o]]
     return has_o, o, on
+
+
+def _amplitude_ratio(A_photo: np.ndarray, A_model: np.ndarray, unsat: np.ndarray) -> float:
+    """Median ratio of the photo's fitted amplitudes to the model's, over the points whose core did
+    not clip (all valid points where fewer than 10 did); NaN where none is valid."""
+    ratio = A_photo / A_model
+    good = np.isfinite(ratio) & (ratio > 0)
+    use = good & unsat if (good & unsat).sum() >= 10 else good
+    return float(np.median(ratio[use])) if use.any() else math.nan
 
 
 def _read_back(img8: np.ndarray, kind: str, quality: int) -> np.ndarray:
@@ -265,35 +340,54 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
     A_photo = np.asarray(geom.get("intensity", np.full(len(xy), np.nan)), float)
     flags = np.asarray(geom.get("flags", np.zeros(len(xy))), float)
     unsat = (np.nan_to_num(flags).astype(np.int64) & FLAG_SATURATED) == 0
-    ratio = A_photo / p_clean[:, 0]
-    good = np.isfinite(ratio) & (ratio > 0)
-    use = good & unsat if (good & unsat).sum() >= 10 else good
-    scale = float(np.median(ratio[use])) if use.any() else math.nan
+    scale = _amplitude_ratio(A_photo, p_clean[:, 0], unsat)
     out = {"scale": scale, "n_pixels": int(len(pix)), "kind": kind, "mu_clean": p_clean[:, 1]}
     if not math.isfinite(scale):
         out.update(mu=np.full(len(xy), np.nan), saturated=np.zeros(len(xy)))
         return out
     p = cfg["photo"]
-    if kind == "linear":
-        img = (beam[..., None] * colour + bg[..., None]) * scale
-        sets, meta = [img.astype(np.float32)], {"encoding": "linear", "saturation": math.inf}
-    else:
+    piece = pieces_of(xy, float(ecfg["step_px"]))
+
+    def photos(k: float, n_real: int, rng) -> tuple[list[np.ndarray], dict]:
+        if kind == "linear":
+            img = (beam[..., None] * colour + bg[..., None]) * k
+            return [img.astype(np.float32)], {"encoding": "linear", "saturation": math.inf}
         # the photo's units are the full well: scale and ambient as fractions of it
-        e = ((beam[..., None] * colour + bg[..., None]) * scale + float(p["ambient"])) * float(p["full_well"])
-        rng = np.random.default_rng([17, int(seed)]) if noise else None
-        n_real = int(realisations) if noise else 1
-        sets = [_read_back(sensor(e, p, rng), kind, int(p["jpeg_quality"])) for _ in range(n_real)]
-        meta = {"encoding": "srgb", "saturation": 1.0}
-    mus, sats = [], []
-    for img in sets:
+        e = ((beam[..., None] * colour + bg[..., None]) * k + float(p["ambient"])) * float(p["full_well"])
+        return ([_read_back(sensor(e, p, rng), kind, int(p["jpeg_quality"])) for _ in range(n_real)],
+                {"encoding": "srgb", "saturation": 1.0})
+
+    def measured(img: np.ndarray, meta: dict) -> tuple[np.ndarray, np.ndarray]:
         _, loc, chans = _colour_signals(img, ecfg, "<model>")
         sat_loc, _ = _saturation(img, meta, ecfg, chans)
         usable = ~cv2.dilate(sat_loc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        params = two_passes(loc, usable, sat_loc, xy, nrm, piece, ecfg, other)[0]
         sat_half = _saturated_halfwidth(sat_loc, xy, nrm, reach)
-        mu = _fit_at(loc, usable, xy, nrm, hw_sig * sigma + sat_half, sigma, ecfg, other)[:, 1]
-        # the extractor's plausibility rule: a centre more than 0.75 widths (or 1.5 px) off is no point
-        mu[~(np.abs(mu) <= np.maximum(1.5, 0.75 * sigma))] = np.nan
-        mus.append(mu)
+        lost = ~np.isfinite(params[:, 1])
+        if lost.any():
+            # a point the emulated passes lose (on a clipped core: the second pass's fit failed
+            # where the photo's did not, the CSV holds it): one fit at the CSV's point and width
+            one = _fit_at(loc, usable, xy, nrm, hw_sig * sigma + sat_half, sigma, ecfg, other)
+            one[~(np.abs(one[:, 1]) <= np.maximum(1.5, 0.75 * sigma))] = np.nan
+            params[lost] = one[lost]
+        return params, sat_half
+
+    # the blur lowers a thin beam's fitted peak: the exposure again, on the model photo's own
+    # amplitudes (noise-free), where they scale with it (no clipped pixel near: a linear photo's
+    # scale exactly, and a nearly clipped one's are no measure of it)
+    linear_fit = unsat & (A_photo < EXPOSURE_MAX_AMPLITUDE)
+    if kind != "linear" and linear_fit.sum() >= 10:
+        (img0,), meta0 = photos(scale, 1, None)
+        again = _amplitude_ratio(np.where(linear_fit, A_photo, np.nan), measured(img0, meta0)[0][:, 0], linear_fit)
+        if math.isfinite(again):
+            scale *= again
+    out["scale"] = scale
+    sets, meta = photos(scale, int(realisations) if noise else 1,
+                        np.random.default_rng([17, int(seed)]) if noise and kind != "linear" else None)
+    mus, sats = [], []
+    for img in sets:
+        params, sat_half = measured(img, meta)
+        mus.append(params[:, 1])
         sats.append(sat_half > 0)
     # a window the extractor split with a line the CSV does not hold (a rejected ridge: a ghost, the
     # bottom glass's glow) cannot be fitted as it was: no prediction there (interpolated along the
