@@ -64,9 +64,12 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
         there with ``--guide prior``; ``completeness_split_scene``, ``points_over_3px_split_scene``,
         ``median_px_split_scene``, ``max_px_split_scene``, ``rms_px_split_scene`` on the beam a sharp layer splits
         (tests/data/split_scene, :func:`split_scene_case`; absent without it or with
-        ``include_split=False``: four more extractions), the same with the
+        ``include_split=False``: six more extractions), the same with the
         suffix ``_prior_guide`` and ``_truth_guide`` (a fit guide at the scene's own parameters),
         and ``_truth_guide_luma`` (that guide, ``extract.localise: luma``);
+        ``rms_px_split_scene_photo_model`` and ``max_leg_mean_px_split_scene_photo_model`` (the
+        truth-guided extraction minus the fit's photo model's centres at the truth, 2048 sub-rays:
+        :func:`split_scene_photo_model_case`), the same with ``_512`` (the fit's default sub-rays);
         ``rms_px_bending_scene_clean``, ``completeness_bending_scene_clean``,
         ``max_false_segment_px_bending_scene_clean`` and the same ``_photo`` on the widening beam of
         tests/data/bending_scene (:func:`bending_scene_case`);
@@ -166,6 +169,14 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
             for fig in ("completeness", "points_over_3px", "median_px", "max_px", "rms_px"):
                 v = rs[fig]  # no point within 1 px of the beam: no RMS (null, not NaN, in the JSON)
                 out[f"{fig}_{key}"] = None if isinstance(v, float) and not np.isfinite(v) else v
+        # what the fit compares: the extraction against its photo model's prediction at the truth,
+        # with 2048 sub-rays and with the fit's default 512 (the 512-sub-ray beam is not continuous
+        # on this split beam's second bounce)
+        for sfx, n_sub in (("", 2048), ("_512", 512)):
+            with tempfile.TemporaryDirectory() as td:
+                pm = split_scene_photo_model_case(td, sub_rays=n_sub)
+            out[f"rms_px_split_scene_photo_model{sfx}"] = pm["rms_px"]
+            out[f"max_leg_mean_px_split_scene_photo_model{sfx}"] = float(np.nanmax(np.abs(pm["leg_means_px"])))
     out["threads"] = int(get_num_threads())
     return out
 
@@ -405,6 +416,65 @@ def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None
         else np.zeros(0)
     return {**r, "points_over_3px": int((d > 3.0).sum()), "median_px": float(np.median(d)) if len(d) else None,
             "max_px": float(d.max()) if len(d) else None}
+
+
+def split_scene_photo_model_case(workdir: str | os.PathLike, sub_rays: int = 2048, seed: int = 0) -> dict[str, Any]:
+    """The split scene's photo against the fit's photo model at the scene's own parameters.
+
+    The committed photo (tests/data/split_scene) is extracted with the truth's fit guide
+    (:func:`split_scene_case`); at its CSV's points the photo model of the fit
+    (:func:`pipeline.infer.photo_offset.extracted_centres`, with ``sub_rays`` laser sub-rays in
+    place of the scene's 8192; the render and camera of :func:`pipeline.infer.image_offset.predict_offsets`)
+    predicts where the extractor puts the centre. The fit compares the extraction with that
+    prediction, not with the clean radiance's centre (the truth), which a photo does not hold
+    (docs/extraction.md, "What the fit compares").
+
+    Returns
+    -------
+    dict
+        Over the valid points within 1 px of the truth where the model predicts a centre, along the
+        normals (px): ``rms_px`` and ``median_px`` of extracted minus predicted, ``leg_means_px``
+        (per clear stretch of ``visible``: dive, rise, dive, rise), ``rms_px_truth`` and
+        ``leg_means_px_truth`` (extracted minus truth), ``model_leg_means_px`` (predicted minus
+        truth: the photo's shift as the model sees it), ``n`` (points) and ``n_near``,
+        ``scale`` (the model's exposure), ``seconds`` (the model), and the extraction's ``case``.
+    """
+    import time
+
+    from ... import config as config_mod
+    from ...infer.forward import ForwardModel
+    from ...infer.image_offset import centerline_geometry, model_render_config
+    from ...infer.photo_offset import extracted_centres
+
+    workdir = Path(workdir)
+    case = split_scene_case(workdir, guide="truth")
+    csv = workdir / "real_scene.csv"  # real_scene_case's name for it, with its sidecar
+    geom = centerline_geometry(csv)
+    cfg = config_mod.load(SPLIT_SCENE / "scene.yaml")
+    theta = {n: float(cfg["medium"][n]) for n in ("D", "sigma0", "h0", "w_bottom")}
+    cfg_k, cam_k = model_render_config(cfg, theta, 0, ForwardModel(cfg, coordinates="seen"), sub_rays=sub_rays)
+    t0 = time.perf_counter()
+    got = extracted_centres(cfg, cfg_k, cam_k, geom, csv, seed=seed)
+    seconds = time.perf_counter() - t0
+    xy, nrm = geom["seen"], geom["normal"]
+    off, d = signed_offsets(xy, nrm, case["truth"]["pieces"])  # extracted minus truth
+    near = d <= 1.0
+    resid = -got["mu"]  # the extracted centre is the CSV point: minus the model's offset from it
+    ok = near & np.isfinite(resid)
+
+    def legs(v: np.ndarray, m: np.ndarray) -> list[float]:
+        out = []
+        for pc in case["truth"]["visible"]:
+            sel = m & (xy[:, 0] >= pc[:, 0].min()) & (xy[:, 0] <= pc[:, 0].max())
+            out.append(float(np.mean(v[sel])) if sel.any() else float("nan"))
+        return out
+
+    return {"rms_px": float(np.sqrt(np.mean(resid[ok] ** 2))) if ok.any() else float("nan"),
+            "median_px": float(np.median(resid[ok])) if ok.any() else float("nan"),
+            "leg_means_px": legs(resid, ok), "rms_px_truth": float(np.sqrt(np.mean(off[ok] ** 2))) if ok.any() else float("nan"),
+            "leg_means_px_truth": legs(off, ok), "model_leg_means_px": legs(got["mu"] + off, ok),
+            "n": int(ok.sum()), "n_near": int(near.sum()), "scale": float(got["scale"]), "seconds": seconds,
+            "sub_rays": int(sub_rays), "case": case}
 
 
 def bending_scene_case(workdir: str | os.PathLike, scene_dir: str | os.PathLike = BENDING_SCENE) -> dict[str, Any]:
