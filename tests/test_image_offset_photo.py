@@ -17,6 +17,7 @@ import copy
 
 import cv2
 import numpy as np
+import pytest
 
 
 def test_prediction_follows_the_extractor_on_a_clipped_photo(bouncing_render_case, tmp_path):
@@ -61,3 +62,60 @@ def test_prediction_follows_the_extractor_on_a_clipped_photo(bouncing_render_cas
     old = float(np.median([abs(np.median(clean[j])) for j in stretches]))
     assert new < 0.03, (new, old)
     assert old > 0.06 and old > 3.0 * new, (new, old)
+
+
+@pytest.mark.slow
+def test_the_model_takes_the_photos_background_level_not_the_configs(tmp_path):
+    """No config describes the brightness of the scene behind the tank: a photo whose background is
+    0.25 x the config's (tests/data/real_scene's config without its markers, rendered, its background
+    scaled before the photo pipeline) must be modelled with the photo's background level, as a
+    model whose config holds that level exactly would model it."""
+    import yaml
+
+    from pipeline import cli, config
+    from pipeline.imageio import read_exr
+    from pipeline.infer.forward import ForwardModel
+    from pipeline.infer.image_offset import centerline_geometry, model_render_config
+    from pipeline.infer.photo_offset import extracted_centres
+    from pipeline.measure.centerline import extract_file
+    from pipeline.measure.centerline.bench import REAL_SCENE
+    from pipeline.render import photo
+    from pipeline.render.render import laser_rgb
+
+    k = 0.25
+    raw = yaml.safe_load((REAL_SCENE / "scene.yaml").read_text())
+    raw.pop("markers")
+    (tmp_path / "scene.yaml").write_text(yaml.safe_dump(raw))
+    cfg = config.load(tmp_path / "scene.yaml")
+    assert cli.main(["simulate", str(tmp_path / "scene.yaml"), "-o", str(tmp_path / "scene.exr")]) == 0
+    ch, _ = read_exr(tmp_path / "scene.exr")
+    rgb = np.stack([ch["R"], ch["G"], ch["B"]], -1).astype(float)
+    laser = np.asarray(laser_rgb(cfg["laser"]["wavelength"]), float)
+    # the render is the beam's radiance times the laser colour plus a grey background: separated
+    coef = np.linalg.lstsq(np.column_stack([laser, np.ones(3)]), rgb.reshape(-1, 3).T, rcond=None)[0]
+    beam, bg = (c.reshape(rgb.shape[:2]) for c in coef)
+    photo.write_photo(tmp_path / "photo.jpg", beam[..., None] * laser + k * bg[..., None], cfg)
+    csv = tmp_path / "photo.csv"
+    extract_file(tmp_path / "photo.jpg", cfg, csv, config_source=str(tmp_path / "scene.yaml"))
+    geom = centerline_geometry(csv)
+    theta = {n: float(cfg["medium"][n]) for n in ("D", "sigma0", "h0", "w_bottom")}
+    cfg_k, cam_k = model_render_config(cfg, theta, 0, ForwardModel(cfg, coordinates="seen"), sub_rays=96)
+    got = extracted_centres(cfg, cfg_k, cam_k, geom, csv)
+    # the model whose config's background is the photo's
+    cfg_kk = copy.deepcopy(cfg_k)
+    for key in ("white", "black", "wall"):
+        cfg_kk["render"]["background"][key] = k * float(cfg_kk["render"]["background"][key])
+    exact = extracted_centres(cfg, cfg_kk, cam_k, geom, csv, background="config")
+    at_config = extracted_centres(cfg, cfg_k, cam_k, geom, csv, background="config")
+    assert got["background"]["source"] == "photo" and got["background"]["points"] > 0.9 * len(geom["seen"])
+    # measured 2026-12-22: 0.2517 (the points' quartiles 0.2502-0.2533)
+    assert abs(got["background"]["scale"] / k - 1.0) < 0.03, got["background"]
+    ok = np.isfinite(got["mu"]) & np.isfinite(exact["mu"])
+    assert ok.sum() > 0.9 * np.isfinite(exact["mu"]).sum()
+    # measured: 0.015 px RMS from the exact model (over 598 points); the model at the config's
+    # level (4 x brighter than the photo's) 0.40 px from it, 0.40 px from the extraction
+    rms = float(np.sqrt(np.mean((got["mu"][ok] - exact["mu"][ok]) ** 2)))
+    both = np.isfinite(at_config["mu"]) & np.isfinite(exact["mu"])
+    rms_config = float(np.sqrt(np.mean((at_config["mu"][both] - exact["mu"][both]) ** 2)))
+    assert rms < 0.03, (rms, rms_config)
+    assert rms_config > 0.2, (rms, rms_config)

@@ -36,10 +36,17 @@ the extractor's own functions:
    render of the split scene the clean amplitudes gave 0.68 of the photo's exposure, the second
    match 1.006 of it).
 
+The background's level is the photo's own (:func:`background_match`): no config describes the
+brightness of the scene behind the tank exactly, as none describes the beam's exposure. The
+config's background radiance (``render.background``) gives the pattern; its level is matched to
+the photo's (read as ``rrte extract`` reads it, the extractor's localisation signal) in the band's
+pixels clear of the beam, beyond 3 fitted widths of every CSV point, and unclipped (the
+config's level where the photo cannot be read or nothing is clear, with a note in the result).
+
 The noise makes each realisation's centre scatter like the photo's; the centres of ``REALISATIONS``
 realisations are averaged (the extractor's *expected* centre is what the correction needs). The
-photo's own background, marker masks, spot glows and rejected ridges are not modelled: the band is the beam's
-radiance and the config's background and ambient light only.
+photo's marker masks, spot glows, rejected ridges and whatever else differs from the config's
+background in pattern (not in level: a ruler, a label, a reflection) are not modelled.
 """
 
 from __future__ import annotations
@@ -61,6 +68,13 @@ EXPOSURE_MAX_AMPLITUDE = 0.7
 #: the band reaches this far (px) beyond the widest fit window: the 3 x 3 dilation of the clipped
 #: pixels, the demosaicing's neighbours and the saturated half-width's reach
 MARGIN_PX = 5.0
+#: a band pixel is clear of the beam (its background measured there) beyond this many fitted widths
+#: (sd) of every CSV point: the Gaussian is under 1.2 % of its peak there
+CLEAR_SIGMAS = 3.0
+#: the photo's background is measured per CSV point over the clear pixels within this radius (px)
+BACKGROUND_RADIUS_PX = 20.0
+#: fewest clear pixels that measure a point's background (a point with fewer has none)
+BACKGROUND_MIN_PIXELS = 20
 
 
 def photo_kind(csv_path: str | Path | None) -> str:
@@ -258,6 +272,77 @@ def _amplitude_ratio(A_photo: np.ndarray, A_model: np.ndarray, unsat: np.ndarray
     return float(np.median(ratio[use])) if use.any() else math.nan
 
 
+def photo_signal(csv_path: str | Path | None, ecfg: Mapping[str, Any], shape: tuple[int, int]
+                 ) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+    """The photo the centerline was extracted from (its sidecar's ``input``: as written, else
+    beside the CSV), read as ``rrte extract`` reads it (:func:`pipeline.imageio.read_image`), as
+    the extractor's localisation signal (:func:`~pipeline.measure.centerline.colour._colour_signals`).
+
+    Returns
+    -------
+    loc : ndarray (H, W) or None
+        The signal; None where the photo cannot be used (then ``note`` says why).
+    sat : ndarray (H, W) of bool or None
+        Its clipped localisation pixels (:func:`~pipeline.measure.centerline.colour._saturation`).
+    note : str
+        Which file was read, or why none was.
+    """
+    from ..errors import InputError
+    from ..imageio import read_image
+    from ..measure.centerline.colour import _colour_signals, _saturation
+    from ..measure.centerline.output import _sha256
+
+    side = _sidecar(csv_path)
+    name = side.get("input")
+    if not name:
+        return None, None, "the CSV's sidecar names no input photo"
+    cands = [Path(name)] + ([Path(csv_path).parent / Path(name).name] if csv_path is not None else [])
+    path = next((c for c in cands if c.is_file()), None)
+    if path is None:
+        return None, None, f"the photo {name} is not found (nor beside the CSV)"
+    want = side.get("input_sha256")
+    if want and _sha256(path) != want:
+        return None, None, f"{path} is not the photo the CSV was extracted from (its SHA-256 differs)"
+    H, W = shape
+    try:
+        img, meta = read_image(path, expect_size=(W, H))
+        _, loc, chans = _colour_signals(img, dict(ecfg), str(path))
+    except InputError as err:
+        return None, None, f"{path}: {err}"
+    sat, _ = _saturation(img, meta, dict(ecfg), chans)
+    return loc, sat, str(path)
+
+
+def background_match(photo: np.ndarray, m0: np.ndarray, m1: np.ndarray, pix: np.ndarray, clear: np.ndarray,
+                     xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The photo's background level against the model's, per CSV point: the least-squares scale
+    ``f`` of ``photo - m0 = f (m1 - m0)`` (``m0`` the model's signal without background, ``m1`` with
+    it) over the ``clear`` band pixels (``pix``) within :data:`BACKGROUND_RADIUS_PX` of the point.
+
+    Returns
+    -------
+    f : ndarray (N,)
+        NaN where fewer than :data:`BACKGROUND_MIN_PIXELS` pixels are clear or the model has no
+        background there.
+    n : ndarray (N,)
+        The clear pixels each point's scale was measured on.
+    """
+    from scipy.spatial import cKDTree
+
+    q = pix[clear]
+    f, n = np.full(len(xy), np.nan), np.zeros(len(xy), np.int64)
+    if not len(q) or not len(xy):
+        return f, n
+    a = (photo - m0)[q[:, 1], q[:, 0]].astype(float)
+    b = (m1 - m0)[q[:, 1], q[:, 0]].astype(float)
+    for i, sel in enumerate(cKDTree(q).query_ball_point(xy, BACKGROUND_RADIUS_PX)):
+        n[i] = len(sel)
+        bb = float(np.dot(b[sel], b[sel])) if sel else 0.0
+        if len(sel) >= BACKGROUND_MIN_PIXELS and bb > 0:
+            f[i] = float(np.dot(a[sel], b[sel])) / bb
+    return f, n
+
+
 def _read_back(img8: np.ndarray, kind: str, quality: int) -> np.ndarray:
     """The 8-bit sRGB image as :func:`pipeline.imageio.read_image` gives it (linear), through a JPEG
     at ``quality`` first for a JPEG photo."""
@@ -272,8 +357,72 @@ def _read_back(img8: np.ndarray, kind: str, quality: int) -> np.ndarray:
     return _decode_integer(img8, Path("<model>"))[0]
 
 
+def _photo_background(photos, scale: float, csv_path, ecfg: Mapping[str, Any], shape: tuple[int, int],
+                      pix: np.ndarray, xy: np.ndarray, sigma: np.ndarray, beam: np.ndarray, bg: np.ndarray, how: str):
+    """The background's exposure of the model photo (``photos(k, kb, 1, None)``: one noise-free photo
+    with the beam at exposure ``k`` and the config's background at ``kb``) matched to the photo's:
+    ``kb`` (a number, or per pixel for ``how="local"``; None for the config's level: the beam's
+    exposure, whatever it becomes) and the result's ``background`` entry."""
+    from scipy.ndimage import median_filter
+    from scipy.spatial import cKDTree
+
+    from ..measure.centerline.colour import _colour_signals, _saturation
+
+    info: dict[str, Any] = {"source": "config", "points": 0}
+    if how == "config":
+        info["note"] = "the config's background level (background='config')"
+        return None, info
+    if not np.any(bg[pix[:, 1], pix[:, 0]] > 0):
+        info["note"] = "the config renders no background in the band (render.background): none to match"
+        return None, info
+    loc_p, sat_p, note = photo_signal(csv_path, ecfg, shape)
+    info["note"] = note
+    if loc_p is None or not len(pix) or not len(xy):
+        info["note"] = f"the config's background level: {note}"
+        warnings.warn(f"photo model: {info['note']}", stacklevel=3)
+        return None, info
+
+    def signal(kb) -> tuple[np.ndarray, np.ndarray]:
+        (img,), meta = photos(scale, kb, 1, None)
+        _, loc, chans = _colour_signals(img, dict(ecfg), "<model>")
+        return loc, _saturation(img, meta, dict(ecfg), chans)[0]
+
+    # clear of the beam: beyond CLEAR_SIGMAS fitted widths of every CSV point, where the model's
+    # beam is under 1 % of its peak, and away from the photo's clipped pixels (their 5 x 5 block)
+    d, near = cKDTree(xy).query(pix)
+    b_pix = beam[pix[:, 1], pix[:, 0]]
+    peak = float(np.max(b_pix, initial=0.0))
+    sat_p = cv2.dilate(sat_p.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    clear = (d > CLEAR_SIGMAS * sigma[near]) & (b_pix <= 0.01 * peak) & ~sat_p[pix[:, 1], pix[:, 0]]
+    m0, _ = signal(0.0)
+    f = np.ones(len(xy))
+    for _ in range(2):
+        # twice: the config's background may clip in the model (its clipped pixels are left out),
+        # at the first match's level it does not
+        kb_try = scale * (float(np.nanmedian(f)) if np.isfinite(f).any() else 1.0)
+        m1, sat_m = signal(kb_try)
+        fi, n = background_match(loc_p, m0, m1, pix, clear & ~sat_m[pix[:, 1], pix[:, 0]], xy)
+        f = fi * kb_try / scale
+    ok = np.isfinite(f)
+    if not ok.any():
+        info["note"] = f"the config's background level: no clear band pixels in {note}"
+        warnings.warn(f"photo model: {info['note']}", stacklevel=3)
+        return None, info
+    fg = float(np.median(f[ok]))
+    info.update(source="photo", points=int(ok.sum()), point_scale_iqr=[float(v) for v in np.percentile(f[ok], [25, 75])])
+    if how == "global":
+        return scale * fg, info
+    # per point, smoothed along the curve; a point without clear pixels takes the global scale
+    fl = median_filter(np.where(ok, f, fg), size=21, mode="nearest")
+    H, W = shape
+    kb = np.full((H, W), scale * fg)
+    kb[pix[:, 1], pix[:, 0]] = scale * fl[near]
+    return kb, info
+
+
 def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray], csv_path: str | Path | None = None,
-                      realisations: int = REALISATIONS, seed: int = 0, noise: bool = True) -> dict[str, Any]:
+                      realisations: int = REALISATIONS, seed: int = 0, noise: bool = True,
+                      background: str = "local") -> dict[str, Any]:
     """Where the extractor would put the beam's centre in the model's photo at each point of ``geom``.
 
     Parameters
@@ -296,6 +445,11 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
         Their random seed.
     noise : bool
         Without (False): one noise-free photo of the model.
+    background : {"local", "global", "config"}
+        The background's level: the photo's per point (:func:`background_match`; each band pixel
+        the scale of its nearest point, a running median over 21 points), the photo's as one scale
+        of the config's background (the points' median), or the config's. Per point follows light
+        the config does not hold (the real scene's reflection band: docs/extraction.md).
 
     Returns
     -------
@@ -304,8 +458,13 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
         where no fit), ``mu_clean`` (N,): the same fit's centre in the clean, unclipped model
         (the radiance's own centre, what the correction predicted before), ``scale`` (the
         exposure), ``saturated`` (N,): the fraction of realisations in which the point's window
-        had clipped pixels, ``n_pixels`` and ``kind``.
+        had clipped pixels, ``n_pixels``, ``kind`` and ``background``: ``source`` (``"photo"`` or
+        ``"config"``), ``scale`` (the model's background over the config's, relative to the beam),
+        ``points`` (the points whose background was measured) and ``point_scale_iqr`` (their
+        scales' quartiles), ``note`` (the photo read, or why the config's level was used).
     """
+    if background not in ("local", "global", "config"):
+        raise ValueError(f"background must be 'local', 'global' or 'config', not {background!r}")
     from ..measure.centerline.colour import _colour_signals, _saturation
     from ..measure.centerline.profile import _saturated_halfwidth
     from ..measure.centerline.result import FLAG_NEAR_BRANCH, FLAG_SATURATED
@@ -348,12 +507,13 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
     p = cfg["photo"]
     piece = pieces_of(xy, float(ecfg["step_px"]))
 
-    def photos(k: float, n_real: int, rng) -> tuple[list[np.ndarray], dict]:
+    def photos(k: float, kb, n_real: int, rng) -> tuple[list[np.ndarray], dict]:
+        # k: the beam's exposure; kb: the background's (a number or per pixel)
+        rad = beam[..., None] * colour * k + (bg * kb)[..., None]
         if kind == "linear":
-            img = (beam[..., None] * colour + bg[..., None]) * k
-            return [img.astype(np.float32)], {"encoding": "linear", "saturation": math.inf}
+            return [rad.astype(np.float32)], {"encoding": "linear", "saturation": math.inf}
         # the photo's units are the full well: scale and ambient as fractions of it
-        e = ((beam[..., None] * colour + bg[..., None]) * k + float(p["ambient"])) * float(p["full_well"])
+        e = (rad + float(p["ambient"])) * float(p["full_well"])
         return ([_read_back(sensor(e, p, rng), kind, int(p["jpeg_quality"])) for _ in range(n_real)],
                 {"encoding": "srgb", "saturation": 1.0})
 
@@ -372,17 +532,25 @@ def extracted_centres(cfg: dict, cfg_k: dict, cam, geom: Mapping[str, np.ndarray
             params[lost] = one[lost]
         return params, sat_half
 
+    kb, out["background"] = _photo_background(photos, scale, csv_path, ecfg, (H, W), pix, xy, sigma, beam, bg,
+                                              background)
+    scale_bg = scale  # the exposure the points' background scales were measured against
     # the blur lowers a thin beam's fitted peak: the exposure again, on the model photo's own
     # amplitudes (noise-free), where they scale with it (no clipped pixel near: a linear photo's
     # scale exactly, and a nearly clipped one's are no measure of it)
     linear_fit = unsat & (A_photo < EXPOSURE_MAX_AMPLITUDE)
     if kind != "linear" and linear_fit.sum() >= 10:
-        (img0,), meta0 = photos(scale, 1, None)
+        (img0,), meta0 = photos(scale, scale if kb is None else kb, 1, None)
         again = _amplitude_ratio(np.where(linear_fit, A_photo, np.nan), measured(img0, meta0)[0][:, 0], linear_fit)
         if math.isfinite(again):
             scale *= again
     out["scale"] = scale
-    sets, meta = photos(scale, int(realisations) if noise else 1,
+    if kb is None:  # the config's level: the background exposed as the beam is
+        kb = scale
+    out["background"]["scale"] = float(np.median(np.atleast_1d(kb)) / scale)
+    if "point_scale_iqr" in out["background"]:
+        out["background"]["point_scale_iqr"] = [v * scale_bg / scale for v in out["background"]["point_scale_iqr"]]
+    sets, meta = photos(scale, kb, int(realisations) if noise else 1,
                         np.random.default_rng([17, int(seed)]) if noise and kind != "linear" else None)
     mus, sats = [], []
     for img in sets:

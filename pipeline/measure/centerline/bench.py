@@ -418,7 +418,8 @@ def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None
             "max_px": float(d.max()) if len(d) else None}
 
 
-def split_scene_photo_model_case(workdir: str | os.PathLike, sub_rays: int = 2048, seed: int = 0) -> dict[str, Any]:
+def split_scene_photo_model_case(workdir: str | os.PathLike, sub_rays: int = 2048, seed: int = 0,
+                                 background: str = "local") -> dict[str, Any]:
     """The split scene's photo against the fit's photo model at the scene's own parameters.
 
     The committed photo (tests/data/split_scene) is extracted with the truth's fit guide
@@ -437,7 +438,10 @@ def split_scene_photo_model_case(workdir: str | os.PathLike, sub_rays: int = 204
         (per clear stretch of ``visible``: dive, rise, dive, rise), ``rms_px_truth`` and
         ``leg_means_px_truth`` (extracted minus truth), ``model_leg_means_px`` (predicted minus
         truth: the photo's shift as the model sees it), ``n`` (points) and ``n_near``,
-        ``scale`` (the model's exposure), ``seconds`` (the model), and the extraction's ``case``.
+        ``scale`` (the model's exposure), ``background`` (its background's level: the photo's, per point or with
+        ``background="global"`` one scale, or with ``"config"`` the config's;
+        :func:`~pipeline.infer.photo_offset.extracted_centres`),
+        ``seconds`` (the model), and the extraction's ``case``.
     """
     import time
 
@@ -454,7 +458,7 @@ def split_scene_photo_model_case(workdir: str | os.PathLike, sub_rays: int = 204
     theta = {n: float(cfg["medium"][n]) for n in ("D", "sigma0", "h0", "w_bottom")}
     cfg_k, cam_k = model_render_config(cfg, theta, 0, ForwardModel(cfg, coordinates="seen"), sub_rays=sub_rays)
     t0 = time.perf_counter()
-    got = extracted_centres(cfg, cfg_k, cam_k, geom, csv, seed=seed)
+    got = extracted_centres(cfg, cfg_k, cam_k, geom, csv, seed=seed, background=background)
     seconds = time.perf_counter() - t0
     xy, nrm = geom["seen"], geom["normal"]
     off, d = signed_offsets(xy, nrm, case["truth"]["pieces"])  # extracted minus truth
@@ -473,7 +477,8 @@ def split_scene_photo_model_case(workdir: str | os.PathLike, sub_rays: int = 204
             "median_px": float(np.median(resid[ok])) if ok.any() else float("nan"),
             "leg_means_px": legs(resid, ok), "rms_px_truth": float(np.sqrt(np.mean(off[ok] ** 2))) if ok.any() else float("nan"),
             "leg_means_px_truth": legs(off, ok), "model_leg_means_px": legs(got["mu"] + off, ok),
-            "n": int(ok.sum()), "n_near": int(near.sum()), "scale": float(got["scale"]), "seconds": seconds,
+            "n": int(ok.sum()), "n_near": int(near.sum()), "scale": float(got["scale"]),
+            "background": got["background"], "seconds": seconds,
             "sub_rays": int(sub_rays), "case": case}
 
 
