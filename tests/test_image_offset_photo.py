@@ -108,12 +108,12 @@ def test_the_model_takes_the_photos_background_level_not_the_configs(tmp_path):
     exact = extracted_centres(cfg, cfg_kk, cam_k, geom, csv, background="config")
     at_config = extracted_centres(cfg, cfg_k, cam_k, geom, csv, background="config")
     assert got["background"]["source"] == "photo" and got["background"]["points"] > 0.9 * len(geom["seen"])
-    # measured 2026-12-22: 0.2517 (the points' quartiles 0.2502-0.2533)
+    # measured 2026-12-22 (96 sub-rays): 0.2515 (the points' quartiles 0.2499-0.2530)
     assert abs(got["background"]["scale"] / k - 1.0) < 0.03, got["background"]
     ok = np.isfinite(got["mu"]) & np.isfinite(exact["mu"])
     assert ok.sum() > 0.9 * np.isfinite(exact["mu"]).sum()
-    # measured: 0.015 px RMS from the exact model (over 598 points); the model at the config's
-    # level (4 x brighter than the photo's) 0.40 px from it, 0.40 px from the extraction
+    # measured: 0.012 px RMS from the exact model over 598 points (one global scale: 0.015); the
+    # model at the config's level (4 x the photo's) 0.40 px from it and from the extraction
     rms = float(np.sqrt(np.mean((got["mu"][ok] - exact["mu"][ok]) ** 2)))
     both = np.isfinite(at_config["mu"]) & np.isfinite(exact["mu"])
     rms_config = float(np.sqrt(np.mean((at_config["mu"][both] - exact["mu"][both]) ** 2)))
