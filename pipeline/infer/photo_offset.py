@@ -39,14 +39,17 @@ the extractor's own functions:
 The background's level is the photo's own (:func:`background_match`): no config describes the
 brightness of the scene behind the tank exactly, as none describes the beam's exposure. The
 config's background radiance (``render.background``) gives the pattern; its level is matched to
-the photo's (read as ``rrte extract`` reads it, the extractor's localisation signal) in the band's
-pixels clear of the beam, beyond 3 fitted widths of every CSV point, and unclipped (the
-config's level where the photo cannot be read or nothing is clear, with a note in the result).
+the photo's (read as ``rrte extract`` reads it, the extractor's localisation signal) per CSV point,
+in the band's pixels clear of the beam (beyond 3 fitted widths of every CSV point, unclipped); the
+config's level where it renders no background there, the photo cannot be read or nothing is clear,
+with a note in the result. On the real scene, whose photo's background is 0.14 x its config's,
+the extraction minus the model went from 0.405 to 0.039 px RMS (docs/extraction.md).
 
 The noise makes each realisation's centre scatter like the photo's; the centres of ``REALISATIONS``
 realisations are averaged (the extractor's *expected* centre is what the correction needs). The
 photo's marker masks, spot glows, rejected ridges and whatever else differs from the config's
-background in pattern (not in level: a ruler, a label, a reflection) are not modelled.
+background in pattern (a ruler, a label; an additive reflection as far as the per-point level
+does not follow it) are not modelled.
 """
 
 from __future__ import annotations
