@@ -119,3 +119,9 @@ def test_the_model_takes_the_photos_background_level_not_the_configs(tmp_path):
     rms_config = float(np.sqrt(np.mean((at_config["mu"][both] - exact["mu"][both]) ** 2)))
     assert rms < 0.03, (rms, rms_config)
     assert rms_config > 0.2, (rms, rms_config)
+    # without the photo: the config's level, said so
+    (tmp_path / "photo.jpg").rename(tmp_path / "elsewhere.jpg")
+    with pytest.warns(UserWarning, match="config's background level"):
+        lost = extracted_centres(cfg, cfg_k, cam_k, geom, csv)
+    assert lost["background"]["source"] == "config" and "not found" in lost["background"]["note"]
+    np.testing.assert_array_equal(lost["mu"], at_config["mu"])
