@@ -46,7 +46,8 @@ SPLIT_GROUPS = {
 # stable: a group keeps its tests' order.
 SLOW_GROUPS_FIRST = ("test_workflow.py", "test_sample.py", "test_extract_render.py", "test_chain.py",
                      "test_chain.py::one_photo", "test_render.py", "test_workflow.py::chain",
-                     "test_extract_render.py::bright", "test_report.py", "test_render.py::noise", "test_centerline.py", "test_stratified.py")
+                     "test_extract_render.py::bright", "test_report.py", "test_render.py::noise", "test_split_photo_model.py",
+                     "test_image_offset_photo.py", "test_centerline.py", "test_stratified.py")
 
 
 def _group(item) -> str:
