@@ -202,9 +202,8 @@ def two_passes(loc: np.ndarray, usable: np.ndarray, sat_loc: np.ndarray, xy: np.
     """The extractor's two passes of profile fits (:func:`pipeline.measure.centerline.refine._refine`)
     on ``loc``, started at the points ``xy`` along the normals ``nrm``: the first with windows of
     ``profile_halfwidth_sigma`` x ``beam_sigma_px`` (plus the saturated half-width), its valid
-    centres smoothed along each piece (Gaussian of 1.5 ``step_px``) and its widths (clipped to 0.5-3
-    ``beam_sigma_px``, a failed fit the widths' trend, smoothed over 5 points) the second's start
-    and window.
+    centres and widths the second's start and window
+    (:func:`pipeline.measure.centerline.refine.second_pass_start`, as the extractor's).
 
     Returns
     -------
@@ -216,9 +215,8 @@ def two_passes(loc: np.ndarray, usable: np.ndarray, sat_loc: np.ndarray, xy: np.
     sigma_est : ndarray, shape (N,)
         The second pass's window width (sd, px).
     """
-    from scipy.ndimage import gaussian_filter1d
-
-    from ..measure.centerline.profile import _saturated_halfwidth, _smooth_pieces, _width_trend
+    from ..measure.centerline.profile import _saturated_halfwidth, _width_trend
+    from ..measure.centerline.refine import second_pass_start
 
     sig0, hw_sig = float(ecfg["beam_sigma_px"]), float(ecfg["profile_halfwidth_sigma"])
     step = float(ecfg["step_px"])
@@ -233,11 +231,7 @@ def two_passes(loc: np.ndarray, usable: np.ndarray, sat_loc: np.ndarray, xy: np.
         ok = fin & (np.abs(mu) <= np.maximum(1.5, 0.75 * trend))
         if it == 0 and ok.any():
             ok &= (sg >= 0.4 * trend) & (sg <= 2.5 * trend)  # the extractor's width rule: which fits re-centre
-            upd = pts.copy()
-            upd[ok] += mu[ok, None] * nrm[ok]
-            pts = _smooth_pieces(upd, piece, max(1.0, 1.5 / step))
-            s_est = np.where(ok, np.clip(sg, 0.5 * sig0, 3 * sig0), _width_trend(sg, ok))
-            s_est = np.clip(gaussian_filter1d(s_est, 5.0, mode="nearest"), 0.5, None)
+            pts, s_est = second_pass_start(pts, nrm, mu, sg, ok, piece, step, sig0, s_est)
     params = params.copy()
     params[:, 1] = np.sum((pts - xy) * nrm, axis=1) + mu
     params[~ok] = np.nan

@@ -101,13 +101,7 @@ def _refine(loc, usable, sat_loc, excluded, poly, bridge, piece, cfg, distractor
         result = (pts.copy(), nrm, params, stats, acf, acfn, vm, vr, fl, args, max_pix, new, ok, sat_half)
         if it == 0:
             # second pass: re-centre on the measured points, re-estimate tangents and widths
-            upd = pts.copy()
-            upd[ok] = new[ok]
-            pts = _smooth_pieces(upd, piece, max(1.0, 1.5 / step))
-            if ok.any():
-                # a failed fit takes the width of the valid ones around it (the beam may widen)
-                sigma_est = np.where(ok, np.clip(sg, 0.5 * sig0, 3 * sig0), _width_trend(sg, ok))
-                sigma_est = np.clip(gaussian_filter1d(sigma_est, 5.0, mode="nearest"), 0.5, None)
+            pts, sigma_est = second_pass_start(pts, nrm, mu0, sg, ok, piece, step, sig0, sigma_est)
     pts0, nrm, params, stats, acf, acfn, vm, vr, fl, args, max_pix, new, ok, sat_half = result
     # the open ends were extended past the detected ridge: drop the points beyond the beam's end
     beyond = _beyond_ends(loc64, usable_c, pts0, piece, ext, new, ok, params, sat_half, sig0)
@@ -237,6 +231,51 @@ def _neighbours(pts: np.ndarray, nrm: np.ndarray, half_w: np.ndarray, step: floa
                 on[k] = dnrm[j] if abs(float(u @ dnrm[j])) >= math.cos(math.radians(30.0)) else u
                 sep_d[k] = d_line
     return has_o, o, on, sep, sep_d
+
+
+def second_pass_start(pts: np.ndarray, nrm: np.ndarray, mu: np.ndarray, width: np.ndarray, ok: np.ndarray,
+                      piece: np.ndarray, step: float, sig0: float,
+                      sigma_est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the second pass of profile fits starts and how wide its windows are, from the first.
+
+    Parameters
+    ----------
+    pts, nrm : (N, 2) arrays
+        The first pass's points and unit normals, px.
+    mu, width : (N,) arrays
+        Its fitted centres (offsets along ``nrm``) and widths (sd), px.
+    ok : (N,) bool array
+        The fits that count (valid, plausible).
+    piece : (N,) int array
+        Piece of the curve each point is on (no smoothing across pieces).
+    step : float
+        Spacing of the points, px (``extract.step_px``).
+    sig0 : float
+        The beam's nominal sd, px (``extract.beam_sigma_px``).
+    sigma_est : (N,) array
+        The first pass's window widths: kept where no fit counts.
+
+    Returns
+    -------
+    pts : (N, 2) array
+        The valid centres (the others where they were) smoothed along each piece.
+    sigma_est : (N,) array
+        The valid widths (clipped to 0.5-3 ``sig0``), a failed fit the trend of the valid ones
+        around it (the beam may widen), smoothed over 5 points.
+
+    Notes
+    -----
+    The fit's photo model (:func:`pipeline.infer.photo_offset.two_passes`) starts its second pass
+    here too: on a thin asymmetric profile the window moves the centre, so the model must fit the
+    window the extractor fitted.
+    """
+    upd = pts.copy()
+    upd[ok] += mu[ok, None] * nrm[ok]
+    pts = _smooth_pieces(upd, piece, max(1.0, 1.5 / step))
+    if ok.any():
+        sigma_est = np.where(ok, np.clip(width, 0.5 * sig0, 3 * sig0), _width_trend(width, ok))
+        sigma_est = np.clip(gaussian_filter1d(sigma_est, 5.0, mode="nearest"), 0.5, None)
+    return pts, sigma_est
 
 
 def _flag_fits(params: np.ndarray, stats: np.ndarray, flags: np.ndarray, has_o: np.ndarray, sep: np.ndarray,
