@@ -161,22 +161,24 @@ def bench_extract(seed: int = 7, include_24mp: bool = True, include_split: bool 
     # image alone, with the prior's and the truth's guide (docs/extraction.md says how far it falls short)
     if include_split and (SPLIT_SCENE / "photo.jpg").is_file():
         import tempfile
-        for key, guide, ext in (("split_scene", None, None), ("split_scene_prior_guide", "prior", None),
-                                ("split_scene_truth_guide", "truth", None),
-                                ("split_scene_truth_guide_luma", "truth", {"localise": "luma"})):
-            with tempfile.TemporaryDirectory() as td:
-                rs = split_scene_case(td, guide=guide, extract=ext)
-            for fig in ("completeness", "points_over_3px", "median_px", "max_px", "rms_px"):
-                v = rs[fig]  # no point within 1 px of the beam: no RMS (null, not NaN, in the JSON)
-                out[f"{fig}_{key}"] = None if isinstance(v, float) and not np.isfinite(v) else v
-        # what the fit compares: the extraction against its photo model's prediction at the truth,
-        # with 2048 sub-rays and with the fit's default 512 (the 512-sub-ray beam is not continuous
-        # on this split beam's second bounce)
-        for sfx, n_sub in (("", 2048), ("_512", 512)):
-            with tempfile.TemporaryDirectory() as td:
-                pm = split_scene_photo_model_case(td, sub_rays=n_sub)
-            out[f"rms_px_split_scene_photo_model{sfx}"] = pm["rms_px"]
-            out[f"max_leg_mean_px_split_scene_photo_model{sfx}"] = float(np.nanmax(np.abs(pm["leg_means_px"])))
+        with tempfile.TemporaryDirectory() as td:
+            cases = {}
+            for key, guide, ext in (("split_scene", None, None), ("split_scene_prior_guide", "prior", None),
+                                    ("split_scene_truth_guide", "truth", None),
+                                    ("split_scene_truth_guide_luma", "truth", {"localise": "luma"})):
+                (Path(td) / key).mkdir()
+                cases[key] = (Path(td) / key, split_scene_case(Path(td) / key, guide=guide, extract=ext))
+                for fig in ("completeness", "points_over_3px", "median_px", "max_px", "rms_px"):
+                    v = cases[key][1][fig]  # no point within 1 px of the beam: no RMS (null, not NaN, in the JSON)
+                    out[f"{fig}_{key}"] = None if isinstance(v, float) and not np.isfinite(v) else v
+            # what the fit compares: the truth-guided extraction against its photo model's prediction
+            # at the truth, with 2048 sub-rays and with the fit's default 512 (the 512-sub-ray beam is
+            # not continuous on this split beam's second bounce)
+            wd, rs = cases["split_scene_truth_guide"]
+            for sfx, n_sub in (("", 2048), ("_512", 512)):
+                pm = split_scene_photo_model_case(wd, sub_rays=n_sub, case=rs)
+                out[f"rms_px_split_scene_photo_model{sfx}"] = pm["rms_px"]
+                out[f"max_leg_mean_px_split_scene_photo_model{sfx}"] = float(np.nanmax(np.abs(pm["leg_means_px"])))
     out["threads"] = int(get_num_threads())
     return out
 
@@ -419,11 +421,12 @@ def split_scene_case(workdir: str | os.PathLike, guide: str | os.PathLike | None
 
 
 def split_scene_photo_model_case(workdir: str | os.PathLike, sub_rays: int = 2048, seed: int = 0,
-                                 background: str = "local") -> dict[str, Any]:
+                                 background: str = "local", case: dict[str, Any] | None = None) -> dict[str, Any]:
     """The split scene's photo against the fit's photo model at the scene's own parameters.
 
     The committed photo (tests/data/split_scene) is extracted with the truth's fit guide
-    (:func:`split_scene_case`); at its CSV's points the photo model of the fit
+    (:func:`split_scene_case`; ``case``: that extraction already made in ``workdir``, not made
+    again); at its CSV's points the photo model of the fit
     (:func:`pipeline.infer.photo_offset.extracted_centres`, with ``sub_rays`` laser sub-rays in
     place of the scene's 8192; the render and camera of :func:`pipeline.infer.image_offset.predict_offsets`)
     predicts where the extractor puts the centre. The fit compares the extraction with that
@@ -451,7 +454,8 @@ def split_scene_photo_model_case(workdir: str | os.PathLike, sub_rays: int = 204
     from ...infer.photo_offset import extracted_centres
 
     workdir = Path(workdir)
-    case = split_scene_case(workdir, guide="truth")
+    if case is None:
+        case = split_scene_case(workdir, guide="truth")
     csv = workdir / "real_scene.csv"  # real_scene_case's name for it, with its sidecar
     geom = centerline_geometry(csv)
     cfg = config_mod.load(SPLIT_SCENE / "scene.yaml")
